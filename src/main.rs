@@ -27,6 +27,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Model bundle maintenance.
     Bundle(cli::bundle::BundleArgs),
+    /// Performance figures (DESIGN 7): model, pipeline and loopback HTTP benchmarks.
+    Bench(cli::bench::BenchArgs),
     /// Generate one sequence offline through the serving pipeline.
     Generate(cli::generate::GenerateArgs),
     /// Train a network of the bundle.
@@ -51,6 +53,7 @@ fn main() {
         Command::Template(args) => cli::template::run(args),
         Command::Eval(args) => cli::eval::run(args),
         Command::Bundle(args) => cli::bundle::run(args),
+        Command::Bench(args) => cli::bench::run(args),
         Command::Generate(args) => cli::generate::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Data(args) => cli::data::run(args),

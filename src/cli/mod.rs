@@ -1,5 +1,6 @@
 //! Subcommand implementations of the `fc4dfs` binary, one module per job.
 
+pub mod bench;
 pub mod bundle;
 pub mod data;
 pub mod eval;

@@ -1,0 +1,1414 @@
+//! `fc4dfs bench` (DESIGN 7): FC-LSTM rollout, MIADNet encode and decode at several batch sizes
+//! against the same run's matmul roofline, the in-process pipeline and server job, the response
+//! encoders, and the real server over loopback HTTP with 1, 4 and 16 concurrent clients; every
+//! figure is a median (or percentile) of several runs, gathered into one [`BenchReport`].
+//!
+//! [`run`] does the whole job synchronously (it starts its own async runtime for the HTTP part).
+//! The server is the library's own ([`crate::server::AppState`] + [`crate::server::serve`]) on
+//! `127.0.0.1:0`; nothing here is a second server.
+
+use crate::bundle::model::{BundleError, Decoder};
+use crate::data::Profile;
+use crate::export::fc4d::{self, Fc4dHeader};
+use crate::nn::miadnet::IdentityFeatures;
+use crate::pipeline::{
+    BundleGenerator, DECODE_CHUNK, Frame, GenerateParams, Generator, OutputKind,
+};
+use crate::server::generation::{Chunk, encoder_for};
+use crate::server::request::{Format, Prepared, RequestFields, prepare};
+use crate::server::{self, AppState, ServerConfig};
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Frames of the end-to-end request (in-process and HTTP).
+pub const REQUEST_FRAMES: usize = 30;
+/// Frame rate of every benchmarked request.
+pub const REQUEST_FPS: f32 = 30.0;
+/// Rollout lengths timed.
+pub const ROLLOUT_FRAMES: [usize; 2] = [30, 120];
+/// Decode batch sizes timed (frames per `decode` call).
+pub const DECODE_BATCHES: [usize; 3] = [1, 8, 32];
+/// Concurrent HTTP clients per cell.
+pub const HTTP_CLIENTS: [usize; 3] = [1, 4, 16];
+/// Streaming formats driven over HTTP.
+pub const HTTP_FORMATS: [Format; 2] = [Format::Ndjson, Format::Fc4d];
+/// Side of the roofline matmul.
+pub const MATMUL_N: usize = 2048;
+/// Per-frame decode speed-up of batch 32 over batch 8 above which batching decode work across
+/// requests is judged worth building.
+pub const BATCHING_WORTH_IT: f64 = 1.15;
+
+/// Why the benchmark could not finish.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("model bundle {} refused", dir.display())]
+    Bundle {
+        dir: PathBuf,
+        #[source]
+        source: BundleError,
+    },
+    #[error("{stage}: {message}")]
+    Model {
+        stage: &'static str,
+        message: String,
+    },
+    #[error("in-process server, {stage}: {message}")]
+    Server {
+        stage: &'static str,
+        message: String,
+    },
+    #[error("HTTP benchmark: {0}")]
+    Http(String),
+    #[error("cannot start the async runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+}
+
+fn model_err<E: std::fmt::Display>(stage: &'static str) -> impl FnOnce(E) -> BenchError {
+    move |e| BenchError::Model {
+        stage,
+        message: e.to_string(),
+    }
+}
+
+fn server_err<E: std::fmt::Display>(stage: &'static str) -> impl FnOnce(E) -> BenchError {
+    move |e| BenchError::Server {
+        stage,
+        message: e.to_string(),
+    }
+}
+
+/// How much work each measurement does.
+#[derive(Debug, Clone)]
+pub struct BenchPlan {
+    /// Timed runs (after one warm-up) of the rollout, encode and decode measurements.
+    pub reps: usize,
+    /// Timed runs of whole 30-frame requests (pipeline, server job, response encoding).
+    pub request_reps: usize,
+    /// Timed runs of the roofline matmul.
+    pub matmul_reps: usize,
+    /// Each HTTP cell runs at least this long...
+    pub http_cell: Duration,
+    /// ...and at least this many requests per client.
+    pub http_min_per_client: usize,
+}
+
+impl BenchPlan {
+    /// The figures to publish (run on a release build on a quiet machine).
+    pub fn full() -> Self {
+        Self {
+            reps: 9,
+            request_reps: 7,
+            matmul_reps: 5,
+            http_cell: Duration::from_secs(8),
+            http_min_per_client: 3,
+        }
+    }
+
+    /// Few repetitions, one request per HTTP client: for tests and CI; noisy.
+    pub fn quick() -> Self {
+        Self {
+            reps: 2,
+            request_reps: 1,
+            matmul_reps: 2,
+            http_cell: Duration::ZERO,
+            http_min_per_client: 1,
+        }
+    }
+}
+
+/// What to benchmark.
+#[derive(Debug, Clone)]
+pub struct BenchConfig {
+    pub bundle: PathBuf,
+    pub quick: bool,
+    pub plan: BenchPlan,
+}
+
+impl BenchConfig {
+    pub fn new(bundle: impl Into<PathBuf>, quick: bool) -> Self {
+        Self {
+            bundle: bundle.into(),
+            quick,
+            plan: if quick {
+                BenchPlan::quick()
+            } else {
+                BenchPlan::full()
+            },
+        }
+    }
+}
+
+/// The whole report (`fc4dfs bench --json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub meta: Meta,
+    /// Reasons to distrust these figures (debug build, quick mode, busy machine, failed requests).
+    pub warnings: Vec<String>,
+    pub matmul: Matmul,
+    pub rollout: Rollout,
+    pub decoder: DecoderReport,
+    pub in_process: InProcess,
+    pub encoding: Encoding,
+    pub http: Http,
+    pub breakdown: BTreeMap<String, Breakdown>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Meta {
+    pub bundle: String,
+    pub bundle_dir: String,
+    pub vertex_count: usize,
+    pub landmark_count: usize,
+    pub decoder_variant: String,
+    pub label: String,
+    pub threads: Threads,
+    pub cpus: usize,
+    /// 1-minute load average when the bench started (Linux only).
+    pub load_average_1m: Option<f64>,
+    /// `debug` or `release`.
+    pub build_profile: String,
+    pub quick: bool,
+    pub version: String,
+    pub git_commit: Option<String>,
+    /// Uncommitted changes to tracked files when the bench ran.
+    pub git_dirty: Option<bool>,
+    /// UTC start time, RFC 3339.
+    pub timestamp: String,
+    pub unix_time_s: u64,
+    /// Wall time of the whole bench.
+    pub elapsed_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Threads {
+    pub rayon: usize,
+    pub candle: usize,
+    pub inference_workers: usize,
+    pub tokio_workers: usize,
+}
+
+/// Candle f32 matmul on a `MATMUL_N`^3 product: the roofline.
+#[derive(Debug, Clone, Serialize)]
+pub struct Matmul {
+    pub n: usize,
+    pub runs: usize,
+    pub ms: f64,
+    pub gflops: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Rollout {
+    pub batch: usize,
+    pub runs: usize,
+    pub cases: Vec<RolloutCase>,
+    /// Per frame, of the 30-frame rollout.
+    pub ms_per_frame: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RolloutCase {
+    pub frames: usize,
+    pub ms_per_call: f64,
+    pub ms_per_frame: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DecoderReport {
+    pub variant: String,
+    /// `MiadNet::flops_per_frame` (2 per multiply-add); `null` for the PCA decoder.
+    pub flops_per_frame: Option<u64>,
+    pub runs: usize,
+    /// `encode` of one neutral (once per request).
+    pub encode_ms: f64,
+    pub batches: Vec<DecodeBatch>,
+    /// Frames per `decode` call in the pipeline (`DECODE_CHUNK`).
+    pub pipeline_chunk: usize,
+    /// The decode of a 30-frame request's 29 frames in pipeline-sized chunks.
+    pub pipeline_decode_ms: f64,
+    /// Per-frame decode time at batch 1 over batch 8.
+    pub batch8_speedup_over_1: f64,
+    /// Per-frame decode time at batch 8 over batch 32: what batching decode work across
+    /// requests (chunks of 8 from several requests into one call of 32) would gain.
+    pub batch32_speedup_over_8: f64,
+    /// Whether `batch32_speedup_over_8` exceeds `BATCHING_WORTH_IT`.
+    pub cross_request_batching_worth_it: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DecodeBatch {
+    pub batch: usize,
+    pub ms_per_call: f64,
+    pub ms_per_frame: f64,
+    pub frames_per_s: f64,
+    pub gflops: Option<f64>,
+    /// `gflops` over the matmul roofline.
+    pub fraction_of_matmul: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct InProcess {
+    pub frames: usize,
+    pub runs: usize,
+    /// `BundleGenerator::generate` with a sink, on this thread.
+    pub pipeline: Timing,
+    /// The server's job path without HTTP: prepare, worker pool, encoder, channel; per format.
+    pub server_job: BTreeMap<String, Timing>,
+}
+
+/// Times from the start of a request, medians over the runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    /// Frame 0 (the neutral, sent after the rollout and the identity encode).
+    pub ttff_ms: f64,
+    /// Frame 1, the first decoded frame.
+    pub first_decoded_frame_ms: f64,
+    pub total_ms: f64,
+    /// Response bytes (server job only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bytes: Option<usize>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Encoding {
+    pub frames: usize,
+    pub runs: usize,
+    /// The server's encoder per format, 30 frames: header, frames, end.
+    pub formats: BTreeMap<String, EncodingCase>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EncodingCase {
+    pub ms: f64,
+    pub ms_per_frame: f64,
+    pub bytes: usize,
+    pub mb_per_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Http {
+    pub addr: String,
+    pub frames: usize,
+    pub workers: usize,
+    pub cell_seconds: f64,
+    pub min_requests_per_client: usize,
+    pub cells: Vec<HttpCell>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct HttpCell {
+    pub format: String,
+    pub clients: usize,
+    /// Completed requests (status 200, whole stream read and well terminated).
+    pub requests: usize,
+    pub errors: usize,
+    pub wall_s: f64,
+    pub requests_per_s: f64,
+    pub frames_per_s: f64,
+    /// Send to last byte of the body.
+    pub latency_ms_p50: f64,
+    pub latency_ms_p99: f64,
+    /// Send to the first body byte (the stream header, sent before any model work).
+    pub ttfb_ms_p50: f64,
+    /// Send to the end of frame 0's bytes.
+    pub ttff_ms_p50: f64,
+    pub response_bytes: usize,
+}
+
+/// What a single (1-client) request's time goes to, per format.
+#[derive(Debug, Clone, Serialize)]
+pub struct Breakdown {
+    /// HTTP latency p50 at 1 client.
+    pub http_total_ms: f64,
+    /// rollout, identity_encode, decode: isolated medians; frame_assembly: pipeline total minus
+    /// those three; response_encoding: the encoder alone; server_job_overhead: server job total
+    /// minus pipeline total minus encoding (pool queue, channel); network: HTTP total minus
+    /// server job total. Residuals can come out slightly negative from noise.
+    pub components_ms: BTreeMap<String, f64>,
+    pub dominant: String,
+    /// `dominant`'s share of `http_total_ms`.
+    pub dominant_share: f64,
+}
+
+/// Run every measurement on the bundle in `config.bundle`.
+pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
+    let started = Instant::now();
+    let unix_time_s = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let load_average_1m = load_average();
+    let cpus = std::thread::available_parallelism().map_or(1, usize::from);
+    let plan = &config.plan;
+    let generator =
+        Arc::new(
+            BundleGenerator::load(&config.bundle).map_err(|source| BenchError::Bundle {
+                dir: config.bundle.clone(),
+                source,
+            })?,
+        );
+    let label = pick_label(generator.info().labels.as_slice())?;
+    tracing::info!(bundle = %config.bundle.display(), quick = config.quick, "bench: starting");
+
+    let matmul = bench_matmul(plan.matmul_reps)?;
+    tracing::info!(gflops = matmul.gflops, "bench: matmul roofline");
+    let components = Components::new(&generator, &label)?;
+    let rollout = components.bench_rollout(plan.reps)?;
+    tracing::info!(ms_per_frame = rollout.ms_per_frame, "bench: rollout");
+    let decoder = components.bench_decoder(plan.reps, matmul.gflops)?;
+    tracing::info!(encode_ms = decoder.encode_ms, "bench: decoder");
+    let pipeline = bench_pipeline(&generator, &label, plan.request_reps)?;
+    tracing::info!(total_ms = pipeline.total_ms, "bench: in-process pipeline");
+
+    let server_config = ServerConfig {
+        addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+        workers: ServerConfig::default().workers,
+        queue_depth: 64,
+        drain_grace: Duration::from_secs(2),
+        ..ServerConfig::default()
+    };
+    let workers = server_config.workers;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("fc4dfs-bench")
+        .build()
+        .map_err(BenchError::Runtime)?;
+    let dyn_generator: Arc<dyn Generator> = generator.clone();
+    let (server_job, encoding, http) =
+        runtime.block_on(bench_server(server_config, dyn_generator, &label, plan))?;
+    drop(runtime);
+
+    let breakdown = HTTP_FORMATS
+        .iter()
+        .filter_map(|format| {
+            let name = format.as_str();
+            let cell = http
+                .cells
+                .iter()
+                .find(|c| c.format == name && c.clients == 1)?;
+            let job = server_job.get(name)?;
+            let enc = encoding.formats.get(name)?;
+            Some((
+                name.to_string(),
+                breakdown_of(&rollout, &decoder, &pipeline, enc, job, cell),
+            ))
+        })
+        .collect();
+
+    let bundle = generator.bundle();
+    let (git_commit, git_dirty) = git_state();
+    let build_profile = if cfg!(debug_assertions) {
+        "debug"
+    } else {
+        "release"
+    };
+    let mut warnings = Vec::new();
+    if cfg!(debug_assertions) {
+        warnings.push(
+            "debug build (dev profile): figures are not representative; use `cargo build --release`"
+                .to_string(),
+        );
+    }
+    if config.quick {
+        warnings.push("quick mode: few repetitions, figures are noisy".to_string());
+    }
+    if let Some(load) = load_average_1m.filter(|l| *l > 0.5 * cpus as f64) {
+        warnings.push(format!(
+            "the machine was busy when the bench started (1-minute load {load:.2} on {cpus} CPUs)"
+        ));
+    }
+    let errors: usize = http.cells.iter().map(|c| c.errors).sum();
+    if errors > 0 {
+        warnings.push(format!("{errors} HTTP requests failed"));
+    }
+    let meta = Meta {
+        bundle: bundle.manifest.name.clone(),
+        bundle_dir: config.bundle.display().to_string(),
+        vertex_count: generator.info().vertex_count,
+        landmark_count: generator.info().landmark_count,
+        decoder_variant: bundle.decoder_variant_name().to_string(),
+        label,
+        threads: Threads {
+            rayon: rayon::current_num_threads(),
+            candle: candle_core::utils::get_num_threads(),
+            inference_workers: workers,
+            tokio_workers: cpus,
+        },
+        cpus,
+        load_average_1m,
+        build_profile: build_profile.to_string(),
+        quick: config.quick,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        git_commit,
+        git_dirty,
+        timestamp: rfc3339(unix_time_s),
+        unix_time_s,
+        elapsed_s: started.elapsed().as_secs_f64(),
+    };
+    tracing::info!(elapsed_s = meta.elapsed_s, "bench: done");
+    Ok(BenchReport {
+        meta,
+        warnings,
+        matmul,
+        rollout,
+        decoder,
+        in_process: InProcess {
+            frames: REQUEST_FRAMES,
+            runs: plan.request_reps,
+            pipeline,
+            server_job,
+        },
+        encoding,
+        http,
+        breakdown,
+    })
+}
+
+/// `high_smile` when the model has it, else its first label.
+fn pick_label(labels: &[String]) -> Result<String, BenchError> {
+    labels
+        .iter()
+        .find(|l| *l == "high_smile")
+        .or_else(|| labels.first())
+        .cloned()
+        .ok_or_else(|| BenchError::Model {
+            stage: "labels",
+            message: "the model has no labels".into(),
+        })
+}
+
+fn params(label: &str) -> GenerateParams {
+    GenerateParams {
+        label: label.to_string(),
+        profile: Profile::Return,
+        frames: REQUEST_FRAMES,
+        fps: REQUEST_FPS,
+        neutral: None,
+        intensity: 1.0,
+        output: OutputKind::Positions,
+        include_landmarks: false,
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// Median of `values` (mean of the middle two for an even count); NaN when empty.
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => v[n / 2],
+        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// Nearest-rank percentile `p` (0..=100) of `values`; NaN when empty.
+pub fn percentile(values: &[f64], p: f64) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (p / 100.0 * v.len() as f64).ceil() as usize;
+    v[rank.clamp(1, v.len()) - 1]
+}
+
+/// Median wall time in ms of `runs` runs of `f`, after one warm-up run.
+fn median_ms(
+    runs: usize,
+    mut f: impl FnMut() -> Result<(), BenchError>,
+) -> Result<f64, BenchError> {
+    f()?;
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        f()?;
+        times.push(ms(t.elapsed()));
+    }
+    Ok(median(&times))
+}
+
+fn bench_matmul(runs: usize) -> Result<Matmul, BenchError> {
+    let n = MATMUL_N;
+    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).map_err(model_err("matmul"))?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).map_err(model_err("matmul"))?;
+    let ms = median_ms(runs, || {
+        let c = a.matmul(&b).map_err(model_err("matmul"))?;
+        std::hint::black_box(c);
+        Ok(())
+    })?;
+    Ok(Matmul {
+        n,
+        runs: runs.max(1),
+        ms,
+        gflops: 2.0 * (n as f64).powi(3) / (ms * 1e6),
+    })
+}
+
+/// The networks' inputs for one request on the template, prepared once.
+struct Components<'a> {
+    generator: &'a BundleGenerator,
+    label: u32,
+    lm0: Tensor,
+    lm0_flat: Tensor,
+    neutral: Tensor,
+}
+
+impl<'a> Components<'a> {
+    fn new(generator: &'a BundleGenerator, label: &str) -> Result<Self, BenchError> {
+        let bundle = generator.bundle();
+        let label = bundle
+            .labels
+            .iter()
+            .position(|l| l == label)
+            .ok_or_else(|| BenchError::Model {
+                stage: "labels",
+                message: format!("unknown label {label}"),
+            })? as u32;
+        let template = &bundle.topology.template.vertices;
+        let lms = crate::mesh::gather_points(template, &bundle.topology.landmarks);
+        let norm = &bundle.normalizer;
+        let lm0 = Tensor::from_vec(norm.normalize_flat(&lms), (1, lms.len(), 3), &Device::Cpu)
+            .map_err(model_err("inputs"))?;
+        let neutral = Tensor::from_vec(
+            norm.normalize_flat(template),
+            (1, template.len(), 3),
+            &Device::Cpu,
+        )
+        .map_err(model_err("inputs"))?;
+        let lm0_flat = lm0.squeeze(0).map_err(model_err("inputs"))?;
+        Ok(Self {
+            generator,
+            label,
+            lm0,
+            lm0_flat,
+            neutral,
+        })
+    }
+
+    /// `[frames, 68, 3]` normalised landmarks.
+    fn rollout(&self, frames: usize) -> Result<Tensor, BenchError> {
+        self.generator
+            .bundle()
+            .landmarks
+            .rollout(
+                &self.lm0,
+                &[self.label],
+                &[Profile::Return.index() as u32],
+                frames,
+                REQUEST_FPS,
+            )
+            .map_err(model_err("rollout"))?
+            .squeeze(0)
+            .map_err(model_err("rollout"))
+    }
+
+    fn bench_rollout(&self, runs: usize) -> Result<Rollout, BenchError> {
+        let mut cases = Vec::new();
+        for frames in ROLLOUT_FRAMES {
+            let ms_per_call = median_ms(runs, || {
+                std::hint::black_box(self.rollout(frames)?);
+                Ok(())
+            })?;
+            cases.push(RolloutCase {
+                frames,
+                ms_per_call,
+                ms_per_frame: ms_per_call / frames as f64,
+            });
+        }
+        let ms_per_frame = cases
+            .iter()
+            .find(|c| c.frames == REQUEST_FRAMES)
+            .map_or(f64::NAN, |c| c.ms_per_frame);
+        Ok(Rollout {
+            batch: 1,
+            runs: runs.max(1),
+            cases,
+            ms_per_frame,
+        })
+    }
+
+    fn decode(
+        &self,
+        features: &IdentityFeatures,
+        rolled: &Tensor,
+        start: usize,
+        len: usize,
+    ) -> Result<(), BenchError> {
+        let decoder = self.generator.bundle().decoder.as_dyn();
+        let delta = rolled
+            .narrow(0, start, len)
+            .and_then(|t| t.broadcast_sub(&self.lm0_flat))
+            .map_err(model_err("decode"))?;
+        let out = decoder
+            .decode(features, &delta, &self.lm0_flat)
+            .map_err(model_err("decode"))?;
+        std::hint::black_box(out);
+        Ok(())
+    }
+
+    fn bench_decoder(&self, runs: usize, matmul_gflops: f64) -> Result<DecoderReport, BenchError> {
+        let bundle = self.generator.bundle();
+        let decoder = bundle.decoder.as_dyn();
+        let encode_ms = median_ms(runs, || {
+            std::hint::black_box(decoder.encode(&self.neutral).map_err(model_err("encode"))?);
+            Ok(())
+        })?;
+        let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
+        let longest = DECODE_BATCHES.iter().copied().max().unwrap_or(1);
+        let rolled = self.rollout(longest.max(REQUEST_FRAMES) + 1)?;
+        let flops = match &bundle.decoder {
+            Decoder::Miad(m) => Some(m.flops_per_frame() as u64),
+            Decoder::Pca(_) => None,
+        };
+        let mut batches = Vec::new();
+        for batch in DECODE_BATCHES {
+            let ms_per_call = median_ms(runs, || self.decode(&features, &rolled, 1, batch))?;
+            let ms_per_frame = ms_per_call / batch as f64;
+            let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
+            batches.push(DecodeBatch {
+                batch,
+                ms_per_call,
+                ms_per_frame,
+                frames_per_s: 1e3 / ms_per_frame,
+                gflops,
+                fraction_of_matmul: gflops.map(|g| g / matmul_gflops),
+            });
+            tracing::info!(batch, ms_per_frame, "bench: decode");
+        }
+        let pipeline_decode_ms = median_ms(runs, || {
+            let mut start = 1;
+            while start < REQUEST_FRAMES {
+                let len = DECODE_CHUNK.min(REQUEST_FRAMES - start);
+                self.decode(&features, &rolled, start, len)?;
+                start += len;
+            }
+            Ok(())
+        })?;
+        let per_frame = |b: usize| {
+            batches
+                .iter()
+                .find(|x| x.batch == b)
+                .map_or(f64::NAN, |x| x.ms_per_frame)
+        };
+        let batch32_speedup_over_8 = per_frame(8) / per_frame(32);
+        let batch8_speedup_over_1 = per_frame(1) / per_frame(8);
+        Ok(DecoderReport {
+            variant: bundle.decoder_variant_name().to_string(),
+            flops_per_frame: flops,
+            runs: runs.max(1),
+            encode_ms,
+            batches,
+            pipeline_chunk: DECODE_CHUNK,
+            pipeline_decode_ms,
+            batch8_speedup_over_1,
+            batch32_speedup_over_8,
+            cross_request_batching_worth_it: batch32_speedup_over_8 > BATCHING_WORTH_IT,
+        })
+    }
+}
+
+/// The pipeline on this thread, timing frame 0, frame 1 and the end through the sink.
+fn bench_pipeline(
+    generator: &BundleGenerator,
+    label: &str,
+    runs: usize,
+) -> Result<Timing, BenchError> {
+    let params = params(label);
+    let mut first = Vec::new();
+    let mut decoded = Vec::new();
+    let mut total = Vec::new();
+    for run in 0..=runs.max(1) {
+        let t0 = Instant::now();
+        let (mut t_first, mut t_decoded) = (None, None);
+        let frames = generator
+            .generate(&params, &mut |frame: Frame| {
+                match frame.index {
+                    0 => t_first = Some(t0.elapsed()),
+                    1 => t_decoded = Some(t0.elapsed()),
+                    _ => {}
+                }
+                std::hint::black_box(frame);
+                ControlFlow::Continue(())
+            })
+            .map_err(model_err("pipeline"))?;
+        let elapsed = t0.elapsed();
+        let (Some(a), Some(b)) = (t_first, t_decoded) else {
+            return Err(BenchError::Model {
+                stage: "pipeline",
+                message: format!("produced {frames} frames"),
+            });
+        };
+        if run > 0 {
+            first.push(ms(a));
+            decoded.push(ms(b));
+            total.push(ms(elapsed));
+        }
+    }
+    Ok(Timing {
+        ttff_ms: median(&first),
+        first_decoded_frame_ms: median(&decoded),
+        total_ms: median(&total),
+        bytes: None,
+    })
+}
+
+fn prepared(
+    generator: &dyn Generator,
+    state: &AppState,
+    label: &str,
+    format: Format,
+) -> Result<Prepared, BenchError> {
+    let fields = RequestFields {
+        label: label.to_string(),
+        profile: Some(Profile::Return),
+        frames: Some(REQUEST_FRAMES),
+        fps: Some(REQUEST_FPS),
+        format: Some(format),
+        ..Default::default()
+    };
+    prepare(fields, generator, state.request_limits(), Format::Json)
+        .map_err(|e| server_err("prepare")(e.message))
+}
+
+/// Start the real server on loopback, time the job path in-process, the encoders, then HTTP.
+async fn bench_server(
+    config: ServerConfig,
+    generator: Arc<dyn Generator>,
+    label: &str,
+    plan: &BenchPlan,
+) -> Result<(BTreeMap<String, Timing>, Encoding, Http), BenchError> {
+    let addr = config.addr;
+    let workers = config.workers;
+    let state = AppState::with_generator(config, generator.clone())
+        .await
+        .map_err(server_err("start"))?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(server_err("bind"))?;
+    let local = listener.local_addr().map_err(server_err("bind"))?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let serving = tokio::spawn(server::serve(listener, state.clone(), async move {
+        let _ = stopped.await;
+    }));
+    tracing::info!(addr = %local, "bench: server listening");
+
+    let outcome = async {
+        let mut jobs = BTreeMap::new();
+        for format in HTTP_FORMATS {
+            let timing = bench_server_job(&state, &generator, label, format, plan).await?;
+            jobs.insert(format.as_str().to_string(), timing);
+        }
+        let encoding = bench_encoding(&state, &generator, label, plan)?;
+        let http = bench_http(local, workers, &generator, label, plan).await?;
+        Ok::<_, BenchError>((jobs, encoding, http))
+    }
+    .await;
+    let _ = stop.send(());
+    match serving.await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => tracing::warn!(error = %e, "bench: the server stopped with an error"),
+        Err(e) => tracing::warn!(error = %e, "bench: the server task failed"),
+    }
+    outcome
+}
+
+/// Chunks of a streaming response: header, one per frame, end.
+async fn bench_server_job(
+    state: &AppState,
+    generator: &Arc<dyn Generator>,
+    label: &str,
+    format: Format,
+    plan: &BenchPlan,
+) -> Result<Timing, BenchError> {
+    let mut first = Vec::new();
+    let mut decoded = Vec::new();
+    let mut total = Vec::new();
+    let mut bytes = 0;
+    for run in 0..=plan.request_reps.max(1) {
+        let t0 = Instant::now();
+        let prepared = prepared(generator.as_ref(), state, label, format)?;
+        let mut receiver = state
+            .start_job(generator.clone(), &prepared, true, state.deadline())
+            .await
+            .map_err(|e| server_err("job")(e.message))?;
+        let (mut chunks, mut t_first, mut t_decoded) = (0usize, None, None);
+        bytes = 0;
+        while let Some(chunk) = receiver.recv().await {
+            match chunk {
+                Chunk::Data(data) => {
+                    chunks += 1;
+                    bytes += data.len();
+                    match chunks {
+                        2 => t_first = Some(t0.elapsed()),
+                        3 => t_decoded = Some(t0.elapsed()),
+                        _ => {}
+                    }
+                }
+                Chunk::Failed(e) => return Err(server_err("job")(e.message)),
+            }
+        }
+        let elapsed = t0.elapsed();
+        let (Some(a), Some(b)) = (t_first, t_decoded) else {
+            return Err(server_err("job")(format!(
+                "the stream had only {chunks} chunks"
+            )));
+        };
+        if chunks != REQUEST_FRAMES + 2 {
+            return Err(server_err("job")(format!(
+                "the stream had {chunks} chunks, expected {}",
+                REQUEST_FRAMES + 2
+            )));
+        }
+        if run > 0 {
+            first.push(ms(a));
+            decoded.push(ms(b));
+            total.push(ms(elapsed));
+        }
+    }
+    Ok(Timing {
+        ttff_ms: median(&first),
+        first_decoded_frame_ms: median(&decoded),
+        total_ms: median(&total),
+        bytes: Some(bytes),
+    })
+}
+
+/// The server's response encoders over one request's 30 frames.
+fn bench_encoding(
+    state: &AppState,
+    generator: &Arc<dyn Generator>,
+    label: &str,
+    plan: &BenchPlan,
+) -> Result<Encoding, BenchError> {
+    let mut frames = Vec::new();
+    generator
+        .generate(&params(label), &mut |f| {
+            frames.push(f);
+            ControlFlow::Continue(())
+        })
+        .map_err(model_err("encoding frames"))?;
+    let faces = &generator.template().faces;
+    let mut formats = BTreeMap::new();
+    for format in HTTP_FORMATS {
+        let prepared = prepared(generator.as_ref(), state, label, format)?;
+        let mut times = Vec::new();
+        let mut bytes = 0;
+        for run in 0..=plan.request_reps.max(1) {
+            let input = frames.clone();
+            let t0 = Instant::now();
+            let mut encoder = encoder_for(&prepared, faces);
+            let enc = |e: crate::server::ApiError| server_err("encoding")(e.message);
+            bytes = encoder.begin().map_err(enc)?.map_or(0, |b| b.len());
+            let n = input.len();
+            for frame in input {
+                bytes += encoder.frame(frame).map_err(enc)?.map_or(0, |b| b.len());
+            }
+            bytes += encoder.finish(n).map_err(enc)?.len();
+            if run > 0 {
+                times.push(ms(t0.elapsed()));
+            }
+        }
+        let t = median(&times);
+        formats.insert(
+            format.as_str().to_string(),
+            EncodingCase {
+                ms: t,
+                ms_per_frame: t / frames.len() as f64,
+                bytes,
+                mb_per_s: bytes as f64 / (t * 1e3),
+            },
+        );
+    }
+    Ok(Encoding {
+        frames: frames.len(),
+        runs: plan.request_reps.max(1),
+        formats,
+    })
+}
+
+/// One HTTP request's figures.
+struct Sample {
+    latency_ms: f64,
+    ttfb_ms: f64,
+    ttff_ms: f64,
+    bytes: usize,
+}
+
+/// How frame 0's end shows in a response body.
+#[derive(Clone, Copy)]
+enum FirstFrame {
+    /// The second newline (after the header line).
+    Ndjson,
+    /// This many bytes (header and one frame record).
+    Bytes(usize),
+}
+
+/// POST one request and read its whole body, checking that the stream ends well.
+async fn one_request(
+    client: &reqwest::Client,
+    url: &str,
+    body: &serde_json::Value,
+    format: Format,
+    first_frame: FirstFrame,
+) -> Result<Sample, String> {
+    let t0 = Instant::now();
+    let mut response = client
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .map_err(|e| e.to_string())?;
+    let status = response.status();
+    let (mut ttfb, mut ttff) = (None, None);
+    let (mut bytes, mut newlines) = (0usize, 0usize);
+    let mut tail: Vec<u8> = Vec::new();
+    while let Some(chunk) = response.chunk().await.map_err(|e| e.to_string())? {
+        if chunk.is_empty() {
+            continue;
+        }
+        ttfb.get_or_insert_with(|| t0.elapsed());
+        bytes += chunk.len();
+        let reached = match first_frame {
+            FirstFrame::Ndjson => {
+                newlines += chunk.iter().filter(|b| **b == b'\n').count();
+                newlines >= 2
+            }
+            FirstFrame::Bytes(n) => bytes >= n,
+        };
+        if reached {
+            ttff.get_or_insert_with(|| t0.elapsed());
+        }
+        tail.extend_from_slice(&chunk);
+        if tail.len() > 512 {
+            tail.drain(..tail.len() - 512);
+        }
+    }
+    let latency = t0.elapsed();
+    if !status.is_success() {
+        return Err(format!(
+            "status {status}: {}",
+            String::from_utf8_lossy(&tail)
+        ));
+    }
+    let complete = match format {
+        Format::Fc4d => {
+            let end = tail.len().checked_sub(5).map(|i| &tail[i..]);
+            matches!(end, Some([fc4d::TAG_END, rest @ ..])
+                if u32::from_le_bytes([rest[0], rest[1], rest[2], rest[3]]) as usize == REQUEST_FRAMES)
+        }
+        _ => String::from_utf8_lossy(&tail)
+            .lines()
+            .last()
+            .is_some_and(|l| l.contains("\"done\":true")),
+    };
+    match (complete, ttfb, ttff) {
+        (true, Some(ttfb), Some(ttff)) => Ok(Sample {
+            latency_ms: ms(latency),
+            ttfb_ms: ms(ttfb),
+            ttff_ms: ms(ttff),
+            bytes,
+        }),
+        _ => Err(format!("the {} stream ended early", format.as_str())),
+    }
+}
+
+fn http_client() -> Result<reqwest::Client, BenchError> {
+    reqwest::Client::builder()
+        .pool_max_idle_per_host(1)
+        .tcp_nodelay(true)
+        .timeout(Duration::from_secs(300))
+        .build()
+        .map_err(|e| BenchError::Http(format!("cannot build a client: {e}")))
+}
+
+async fn bench_http(
+    addr: SocketAddr,
+    workers: usize,
+    generator: &Arc<dyn Generator>,
+    label: &str,
+    plan: &BenchPlan,
+) -> Result<Http, BenchError> {
+    let url = format!("http://{addr}/v1/generate");
+    let vertex_count = generator.info().vertex_count as u32;
+    let fc4d_first = fc4d::HEADER_LEN
+        + Fc4dHeader::new(
+            vertex_count,
+            None,
+            REQUEST_FRAMES as u32,
+            REQUEST_FPS,
+            OutputKind::Positions,
+            false,
+        )
+        .frame_record_len();
+    let warm = http_client()?;
+    let mut cells = Vec::new();
+    for format in HTTP_FORMATS {
+        let first = match format {
+            Format::Fc4d => FirstFrame::Bytes(fc4d_first),
+            _ => FirstFrame::Ndjson,
+        };
+        let body = serde_json::json!({
+            "label": label,
+            "frames": REQUEST_FRAMES,
+            "fps": REQUEST_FPS,
+            "format": format.as_str(),
+        });
+        one_request(&warm, &url, &body, format, first)
+            .await
+            .map_err(|e| BenchError::Http(format!("warm-up request: {e}")))?;
+        for clients in HTTP_CLIENTS {
+            let cell = run_cell(&url, &body, format, first, clients, plan).await?;
+            tracing::info!(
+                format = cell.format,
+                clients,
+                requests_per_s = cell.requests_per_s,
+                p50_ms = cell.latency_ms_p50,
+                "bench: HTTP cell"
+            );
+            cells.push(cell);
+        }
+    }
+    Ok(Http {
+        addr: addr.to_string(),
+        frames: REQUEST_FRAMES,
+        workers,
+        cell_seconds: plan.http_cell.as_secs_f64(),
+        min_requests_per_client: plan.http_min_per_client,
+        cells,
+    })
+}
+
+/// `clients` tasks, each with its own keep-alive client, issuing requests back to back.
+async fn run_cell(
+    url: &str,
+    body: &serde_json::Value,
+    format: Format,
+    first: FirstFrame,
+    clients: usize,
+    plan: &BenchPlan,
+) -> Result<HttpCell, BenchError> {
+    let start = Instant::now();
+    let until = start + plan.http_cell;
+    let min = plan.http_min_per_client.max(1);
+    let mut tasks = Vec::with_capacity(clients);
+    for _ in 0..clients {
+        let client = http_client()?;
+        let (url, body) = (url.to_string(), body.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut samples = Vec::new();
+            let mut errors = Vec::new();
+            let mut done = 0;
+            while done < min || Instant::now() < until {
+                match one_request(&client, &url, &body, format, first).await {
+                    Ok(s) => samples.push(s),
+                    Err(e) => errors.push(e),
+                }
+                done += 1;
+            }
+            (samples, errors)
+        }));
+    }
+    let mut samples = Vec::new();
+    let mut errors = Vec::new();
+    for task in tasks {
+        let (s, e) = task
+            .await
+            .map_err(|e| BenchError::Http(format!("a client task failed: {e}")))?;
+        samples.extend(s);
+        errors.extend(e);
+    }
+    let wall = start.elapsed().as_secs_f64();
+    if let Some(e) = errors.first() {
+        tracing::warn!(
+            errors = errors.len(),
+            first = %e,
+            format = format.as_str(),
+            clients,
+            "bench: HTTP requests failed"
+        );
+    }
+    if samples.is_empty() {
+        return Err(BenchError::Http(format!(
+            "every {} request at {clients} clients failed: {}",
+            format.as_str(),
+            errors.first().map_or("", String::as_str)
+        )));
+    }
+    let pick = |f: fn(&Sample) -> f64| samples.iter().map(f).collect::<Vec<_>>();
+    let latency = pick(|s| s.latency_ms);
+    let rps = samples.len() as f64 / wall;
+    Ok(HttpCell {
+        format: format.as_str().to_string(),
+        clients,
+        requests: samples.len(),
+        errors: errors.len(),
+        wall_s: wall,
+        requests_per_s: rps,
+        frames_per_s: rps * REQUEST_FRAMES as f64,
+        latency_ms_p50: median(&latency),
+        latency_ms_p99: percentile(&latency, 99.0),
+        ttfb_ms_p50: median(&pick(|s| s.ttfb_ms)),
+        ttff_ms_p50: median(&pick(|s| s.ttff_ms)),
+        response_bytes: samples.last().map_or(0, |s| s.bytes),
+    })
+}
+
+fn breakdown_of(
+    rollout: &Rollout,
+    decoder: &DecoderReport,
+    pipeline: &Timing,
+    encoding: &EncodingCase,
+    job: &Timing,
+    cell: &HttpCell,
+) -> Breakdown {
+    let rollout_ms = rollout
+        .cases
+        .iter()
+        .find(|c| c.frames == REQUEST_FRAMES)
+        .map_or(f64::NAN, |c| c.ms_per_call);
+    let model = rollout_ms + decoder.encode_ms + decoder.pipeline_decode_ms;
+    let components: BTreeMap<String, f64> = [
+        ("rollout", rollout_ms),
+        ("identity_encode", decoder.encode_ms),
+        ("decode", decoder.pipeline_decode_ms),
+        ("frame_assembly", pipeline.total_ms - model),
+        ("response_encoding", encoding.ms),
+        (
+            "server_job_overhead",
+            job.total_ms - pipeline.total_ms - encoding.ms,
+        ),
+        ("network", cell.latency_ms_p50 - job.total_ms),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let (dominant, largest) = components
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or((String::new(), f64::NAN), |(k, v)| (k.clone(), *v));
+    Breakdown {
+        http_total_ms: cell.latency_ms_p50,
+        components_ms: components,
+        dominant,
+        dominant_share: largest / cell.latency_ms_p50,
+    }
+}
+
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// The current directory's git commit and whether tracked files differ from it (`None` outside a
+/// repository or without git).
+fn git_state() -> (Option<String>, Option<bool>) {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .stderr(std::process::Stdio::null())
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let commit = git(&["rev-parse", "HEAD"]).filter(|c| !c.is_empty());
+    let dirty = commit
+        .as_ref()
+        .and_then(|_| git(&["status", "--porcelain", "--untracked-files=no"]))
+        .map(|s| !s.is_empty());
+    (commit, dirty)
+}
+
+/// `unix` seconds as `YYYY-MM-DDTHH:MM:SSZ`.
+pub fn rfc3339(unix: u64) -> String {
+    let days = (unix / 86_400) as i64;
+    let secs = unix % 86_400;
+    // Howard Hinnant's civil_from_days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
+}
+
+/// The report as a few human-readable lines.
+pub fn render_table(report: &BenchReport) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let m = &report.meta;
+    let _ = writeln!(
+        out,
+        "fc4dfs bench: bundle {} ({} vertices, decoder {}), {} build, {} CPUs, {} candle threads, {} workers{}",
+        m.bundle,
+        m.vertex_count,
+        m.decoder_variant,
+        m.build_profile,
+        m.cpus,
+        m.threads.candle,
+        m.threads.inference_workers,
+        if m.quick { ", quick" } else { "" }
+    );
+    for w in &report.warnings {
+        let _ = writeln!(out, "WARNING: {w}");
+    }
+    let _ = writeln!(
+        out,
+        "matmul {n}x{n}x{n}: {:.1} GFLOP/s ({:.1} ms)",
+        report.matmul.gflops,
+        report.matmul.ms,
+        n = report.matmul.n
+    );
+    for c in &report.rollout.cases {
+        let _ = writeln!(
+            out,
+            "rollout {:>4} frames: {:8.3} ms/frame ({:.2} ms/call)",
+            c.frames, c.ms_per_frame, c.ms_per_call
+        );
+    }
+    let d = &report.decoder;
+    let _ = writeln!(
+        out,
+        "decoder {}: encode {:.2} ms/neutral, {} FLOP/frame",
+        d.variant,
+        d.encode_ms,
+        d.flops_per_frame
+            .map_or_else(|| "n/a".to_string(), |f| format!("{:.3}e9", f as f64 / 1e9))
+    );
+    for b in &d.batches {
+        let _ = writeln!(
+            out,
+            "decode batch {:>2}: {:8.3} ms/frame {:9.2} ms/call {:>8} GFLOP/s",
+            b.batch,
+            b.ms_per_frame,
+            b.ms_per_call,
+            b.gflops.map_or_else(|| "n/a".into(), |g| format!("{g:.1}"))
+        );
+    }
+    let _ = writeln!(
+        out,
+        "decode batch 32 vs 8 per frame: {:.2}x (cross-request batching {})",
+        d.batch32_speedup_over_8,
+        if d.cross_request_batching_worth_it {
+            "worth it"
+        } else {
+            "not worth it"
+        }
+    );
+    let p = &report.in_process.pipeline;
+    let _ = writeln!(
+        out,
+        "in-process pipeline, {} frames: first frame {:.1} ms, first decoded {:.1} ms, total {:.1} ms",
+        report.in_process.frames, p.ttff_ms, p.first_decoded_frame_ms, p.total_ms
+    );
+    for (f, t) in &report.in_process.server_job {
+        let _ = writeln!(
+            out,
+            "in-process server job {f:>6}: first frame {:.1} ms, total {:.1} ms",
+            t.ttff_ms, t.total_ms
+        );
+    }
+    for (f, e) in &report.encoding.formats {
+        let _ = writeln!(
+            out,
+            "encode {} frames as {f:>6}: {:.2} ms, {} bytes",
+            report.encoding.frames, e.ms, e.bytes
+        );
+    }
+    let _ = writeln!(
+        out,
+        "HTTP {:>6} {:>7} {:>8} {:>9} {:>9} {:>9} {:>9}",
+        "format", "clients", "req/s", "p50 ms", "p99 ms", "ttfb ms", "ttff ms"
+    );
+    for c in &report.http.cells {
+        let _ = writeln!(
+            out,
+            "HTTP {:>6} {:>7} {:>8.2} {:>9.1} {:>9.1} {:>9.1} {:>9.1}{}",
+            c.format,
+            c.clients,
+            c.requests_per_s,
+            c.latency_ms_p50,
+            c.latency_ms_p99,
+            c.ttfb_ms_p50,
+            c.ttff_ms_p50,
+            if c.errors > 0 {
+                format!(" ({} errors)", c.errors)
+            } else {
+                String::new()
+            }
+        );
+    }
+    for (f, b) in &report.breakdown {
+        let parts: Vec<String> = b
+            .components_ms
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.1}"))
+            .collect();
+        let _ = writeln!(
+            out,
+            "breakdown {f} ({:.1} ms): {}; dominant {} ({:.0}%)",
+            b.http_total_ms,
+            parts.join(", "),
+            b.dominant,
+            100.0 * b.dominant_share
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_and_percentile() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(&v, 50.0), 50.0);
+        assert_eq!(percentile(&v, 99.0), 99.0);
+        assert_eq!(percentile(&[5.0, 1.0], 99.0), 5.0);
+        assert_eq!(percentile(&[7.0], 0.0), 7.0);
+    }
+
+    #[test]
+    fn rfc3339_dates() {
+        assert_eq!(rfc3339(0), "1970-01-01T00:00:00Z");
+        assert_eq!(rfc3339(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(rfc3339(1_700_000_000), "2023-11-14T22:13:20Z");
+    }
+
+    #[test]
+    fn pick_label_prefers_high_smile() {
+        let labels = |l: &[&str]| l.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(
+            pick_label(&labels(&["a", "high_smile"])).unwrap(),
+            "high_smile"
+        );
+        assert_eq!(pick_label(&labels(&["a", "b"])).unwrap(), "a");
+        assert!(pick_label(&[]).is_err());
+    }
+}

@@ -1,0 +1,187 @@
+//! `fc4dfs bench --json --quick` on a random bundle over the shipped topology: one JSON object with
+//! every figure of DESIGN 7 present, positive and finite, and the 1/4/16 x ndjson/fc4d HTTP cells.
+//! Timings are never asserted.
+
+use fc4dfs::bundle::model::write_random_bundle;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+const TOPOLOGY: &str = "models/default/topology.safetensors";
+
+fn positive(report: &Value, pointer: &str) -> f64 {
+    let x = report
+        .pointer(pointer)
+        .and_then(Value::as_f64)
+        .unwrap_or_else(|| panic!("{pointer} is missing or not a number"));
+    assert!(x.is_finite() && x > 0.0, "{pointer} = {x}");
+    x
+}
+
+fn finite(report: &Value, pointer: &str) -> f64 {
+    let x = report
+        .pointer(pointer)
+        .and_then(Value::as_f64)
+        .unwrap_or_else(|| panic!("{pointer} is missing or not a number"));
+    assert!(x.is_finite(), "{pointer} = {x}");
+    x
+}
+
+#[test]
+fn quick_bench_reports_every_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    let bundle = dir.path().join("bundle");
+    let labels: Vec<String> = ["high_smile", "surprise"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    write_random_bundle(&bundle, Path::new(TOPOLOGY), &labels, 3).unwrap();
+    let out_file = dir.path().join("report.json");
+    let output = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+        .args(["bench", "--json", "--quick", "--bundle"])
+        .arg(&bundle)
+        .arg("--out")
+        .arg(&out_file)
+        .env("FC4DFS_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "bench failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let stdout = String::from_utf8(output.stdout).unwrap();
+    let report: Value = serde_json::from_str(&stdout).expect("stdout is one JSON object");
+    let written: Value =
+        serde_json::from_str(&std::fs::read_to_string(&out_file).unwrap()).unwrap();
+    assert_eq!(written, report, "--out holds the same report");
+
+    assert_eq!(report["meta"]["bundle"], "random-untrained");
+    assert_eq!(report["meta"]["vertex_count"], 6706);
+    assert_eq!(report["meta"]["quick"], true);
+    assert!(
+        ["debug", "release"].contains(&report["meta"]["build_profile"].as_str().unwrap()),
+        "build_profile"
+    );
+    assert!(report["meta"]["timestamp"].as_str().unwrap().ends_with('Z'));
+    for p in [
+        "/meta/cpus",
+        "/meta/threads/rayon",
+        "/meta/threads/candle",
+        "/meta/threads/inference_workers",
+        "/meta/elapsed_s",
+        "/matmul/gflops",
+        "/matmul/ms",
+        "/rollout/ms_per_frame",
+        "/decoder/flops_per_frame",
+        "/decoder/encode_ms",
+        "/decoder/pipeline_decode_ms",
+        "/decoder/batch8_speedup_over_1",
+        "/decoder/batch32_speedup_over_8",
+        "/in_process/pipeline/ttff_ms",
+        "/in_process/pipeline/first_decoded_frame_ms",
+        "/in_process/pipeline/total_ms",
+    ] {
+        positive(&report, p);
+    }
+    assert!(report["decoder"]["cross_request_batching_worth_it"].is_boolean());
+    assert!(report["warnings"].is_array());
+
+    let cases = report["rollout"]["cases"].as_array().unwrap();
+    let frames: Vec<u64> = cases
+        .iter()
+        .map(|c| c["frames"].as_u64().unwrap())
+        .collect();
+    assert_eq!(frames, [30, 120]);
+    for i in 0..cases.len() {
+        positive(&report, &format!("/rollout/cases/{i}/ms_per_call"));
+        positive(&report, &format!("/rollout/cases/{i}/ms_per_frame"));
+    }
+
+    let batches = report["decoder"]["batches"].as_array().unwrap();
+    let sizes: Vec<u64> = batches
+        .iter()
+        .map(|b| b["batch"].as_u64().unwrap())
+        .collect();
+    assert_eq!(sizes, [1, 8, 32]);
+    for i in 0..batches.len() {
+        for key in [
+            "ms_per_call",
+            "ms_per_frame",
+            "frames_per_s",
+            "gflops",
+            "fraction_of_matmul",
+        ] {
+            positive(&report, &format!("/decoder/batches/{i}/{key}"));
+        }
+    }
+
+    for format in ["ndjson", "fc4d"] {
+        for key in ["ttff_ms", "first_decoded_frame_ms", "total_ms", "bytes"] {
+            positive(&report, &format!("/in_process/server_job/{format}/{key}"));
+        }
+        for key in ["ms", "ms_per_frame", "bytes", "mb_per_s"] {
+            positive(&report, &format!("/encoding/formats/{format}/{key}"));
+        }
+        positive(&report, &format!("/breakdown/{format}/http_total_ms"));
+        finite(&report, &format!("/breakdown/{format}/dominant_share"));
+        let components = report["breakdown"][format]["components_ms"]
+            .as_object()
+            .unwrap();
+        for key in [
+            "rollout",
+            "identity_encode",
+            "decode",
+            "frame_assembly",
+            "response_encoding",
+            "server_job_overhead",
+            "network",
+        ] {
+            assert!(
+                components.contains_key(key),
+                "breakdown {format} lacks {key}"
+            );
+            finite(&report, &format!("/breakdown/{format}/components_ms/{key}"));
+        }
+        let dominant = report["breakdown"][format]["dominant"].as_str().unwrap();
+        assert!(components.contains_key(dominant), "dominant {dominant}");
+    }
+
+    let cells = report["http"]["cells"].as_array().unwrap();
+    let mut seen: Vec<(String, u64)> = cells
+        .iter()
+        .map(|c| {
+            (
+                c["format"].as_str().unwrap().to_string(),
+                c["clients"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    seen.sort();
+    let mut want: Vec<(String, u64)> = ["ndjson", "fc4d"]
+        .iter()
+        .flat_map(|f| [1, 4, 16].map(|c| (f.to_string(), c)))
+        .collect();
+    want.sort();
+    assert_eq!(seen, want, "one HTTP cell per format and client count");
+    for (i, cell) in cells.iter().enumerate() {
+        let clients = cell["clients"].as_u64().unwrap();
+        assert_eq!(cell["errors"], 0, "cell {i} had failed requests");
+        assert!(cell["requests"].as_u64().unwrap() >= clients, "cell {i}");
+        for key in [
+            "wall_s",
+            "requests_per_s",
+            "frames_per_s",
+            "latency_ms_p50",
+            "latency_ms_p99",
+            "ttfb_ms_p50",
+            "ttff_ms_p50",
+            "response_bytes",
+        ] {
+            positive(&report, &format!("/http/cells/{i}/{key}"));
+        }
+        let p50 = cell["latency_ms_p50"].as_f64().unwrap();
+        let p99 = cell["latency_ms_p99"].as_f64().unwrap();
+        assert!(p99 >= p50, "cell {i}: p99 {p99} < p50 {p50}");
+    }
+}
