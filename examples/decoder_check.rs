@@ -6,7 +6,11 @@ use fc4dfs::mesh::gather_points;
 
 fn main() -> anyhow::Result<()> {
     let ds = Dataset::open(std::path::Path::new("data/ict4d"))?;
-    let b = ModelBundle::load(std::path::Path::new("models/default"))?;
+    let b = ModelBundle::load(std::path::Path::new(
+        &std::env::args()
+            .nth(1)
+            .unwrap_or_else(|| "models/default".into()),
+    ))?;
     let norm = b.normalizer;
     let dec = b.decoder.as_dyn();
     let ids = b.topology.landmarks.clone();

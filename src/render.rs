@@ -596,7 +596,7 @@ pub fn save_png(image: &RgbImage, path: &Path) -> Result<(), RenderError> {
 
 /// A 5x7 bitmap font for row labels: A-Z (lowercase drawn as uppercase),
 /// 0-9 and common punctuation; other characters draw as `?`.
-mod font {
+pub mod font {
     use image::{Rgb, RgbImage};
 
     pub const WIDTH: u32 = 5;

@@ -280,19 +280,29 @@ fn load_decoder(
     manifest: &Manifest,
     topology: &Topology,
 ) -> Result<Decoder, BundleError> {
-    let path = dir.join(MIADNET_FILE);
-    check_weights_finite(&path)?;
     let sec: DecoderSection = section(manifest_path, manifest, KEY_DECODER)?;
+    load_decoder_file(&dir.join(MIADNET_FILE), &sec, topology)
+}
+
+/// A decoder from its weights file and its section (the manifest's, or an ablation's
+/// `<stem>.json`), over `topology`'s hierarchy; weights are checked finite and shaped.
+pub fn load_decoder_file(
+    path: &Path,
+    sec: &DecoderSection,
+    topology: &Topology,
+) -> Result<Decoder, BundleError> {
+    check_weights_finite(path)?;
     if sec.variant == DecoderVariant::Pca {
-        let pca = PcaDecoder::load(&path).map_err(|e| invalid(&path, e.to_string()))?;
+        let pca = PcaDecoder::load(path).map_err(|e| invalid(path, e.to_string()))?;
         return Ok(Decoder::Pca(pca));
     }
     let config = sec
         .config
-        .ok_or_else(|| invalid(manifest_path, "decoder section has no config".into()))?;
-    let hierarchy = hierarchy_of(topology).map_err(|m| invalid(&dir.join(TOPOLOGY_FILE), m))?;
-    let (model, _) = MiadNet::load(config, Arc::new(hierarchy), &path)
-        .map_err(|e| invalid(&path, e.to_string()))?;
+        .clone()
+        .ok_or_else(|| invalid(path, "decoder section has no config".into()))?;
+    let hierarchy = hierarchy_of(topology).map_err(|m| invalid(path, format!("topology: {m}")))?;
+    let (model, _) = MiadNet::load(config, Arc::new(hierarchy), path)
+        .map_err(|e| invalid(path, e.to_string()))?;
     Ok(Decoder::Miad(model))
 }
 

@@ -1,26 +1,56 @@
-//! `fc4dfs eval`: the end-to-end table (the paper's Table 1) on the held-out identities, as
-//! Markdown, JSON and a contact sheet of ground truth above generated sequences.
+//! `fc4dfs eval`: the paper's tables on the held-out identities as Markdown, JSON and PNG: Table 1 (end to end), Table 2 (decoder cross-validation) and Table 3 (landmark-generator ablation).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use clap::Args;
+use clap::{Args, ValueEnum};
 
-use fc4dfs::bundle::model::ModelBundle;
+use fc4dfs::bundle::model::{DecoderSection, ModelBundle, load_decoder_file};
 use fc4dfs::data::{Dataset, Profile, Split};
-use fc4dfs::eval::e2e::{E2eConfig, e2e_markdown, evaluate_e2e};
+use fc4dfs::eval::decoder_cv::{
+    AllFolds, CvConfig, CvRow, FoldId, cv_markdown, evaluate_fold, frame_errors, heatmap_sequence,
+};
+use fc4dfs::eval::e2e::{
+    E2eConfig, E2ePipeline, LandmarkSource, bundle_pipelines, e2e_markdown, evaluate_pipelines,
+};
+use fc4dfs::eval::lstm_ablation::{LstmEvalConfig, NamedGenerator, evaluate_lstm, lstm_markdown};
+use fc4dfs::eval::metrics::{MeanStd, mm_per_unit};
+use fc4dfs::eval::plot::{PALETTE, PlotSpec, Series, line_plot};
+use fc4dfs::nn::lstm_baselines::LandmarkModel;
+use fc4dfs::nn::miadnet::MeshDecoder;
 use fc4dfs::pipeline::{BundleGenerator, GenerateParams, OutputKind};
 use fc4dfs::render::{Sequence, save_png, sheet_from_sequences};
+
+/// The report tables `eval` can write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Table {
+    /// Table 1: whole pipelines (`reports/e2e.*`).
+    E2e,
+    /// Table 3: landmark generators (`reports/lstm_ablation.*`).
+    Lstm,
+    /// Table 2: decoder cross-validation (`reports/decoder_cv.*`).
+    Decoder,
+}
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     #[arg(long, env = "FC4DFS_DATA")]
     pub data: PathBuf,
+    /// The bundle; ablation models are read from its `ablations/` folder.
     #[arg(long, default_value = "models/default", env = "FC4DFS_BUNDLE")]
     pub bundle: PathBuf,
     #[arg(long, default_value = "reports", env = "FC4DFS_REPORTS")]
     pub out: PathBuf,
-    /// Sequence lengths to evaluate.
+    /// Which tables to write.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "e2e,lstm,decoder",
+        env = "FC4DFS_EVAL_TABLES"
+    )]
+    pub tables: Vec<Table>,
+    /// Sequence lengths of Table 1.
     #[arg(
         long,
         value_delimiter = ',',
@@ -28,51 +58,476 @@ pub struct EvalArgs {
         env = "FC4DFS_EVAL_LENGTHS"
     )]
     pub lengths: Vec<usize>,
-    /// E_mesh is measured on the sequences of this many test identities.
+    /// Sequence lengths of Table 3 (include some outside the training range).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "6,20,25,30,90,120",
+        env = "FC4DFS_EVAL_LSTM_LENGTHS"
+    )]
+    pub lstm_lengths: Vec<usize>,
+    /// Table 1's E_mesh is measured on the sequences of this many test identities.
     #[arg(long, default_value_t = 6, env = "FC4DFS_EVAL_MESH_IDENTITIES")]
     pub mesh_identities: usize,
+    /// Table 2: frames sampled per test sequence.
+    #[arg(long, default_value_t = 10, env = "FC4DFS_EVAL_CV_FRAMES")]
+    pub cv_frames: usize,
+    /// Table 2: every n-th test sequence of a fold.
+    #[arg(long, default_value_t = 1, env = "FC4DFS_EVAL_CV_STRIDE")]
+    pub cv_stride: usize,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let ds = Dataset::open(&args.data)
         .with_context(|| format!("cannot open dataset {}", args.data.display()))?;
-    let started = std::time::Instant::now();
     let generator = BundleGenerator::load(&args.bundle)
         .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", args.bundle.display()))?;
-    let bundle: &ModelBundle = generator.bundle();
+    std::fs::create_dir_all(&args.out)?;
+    if args.tables.contains(&Table::Lstm) {
+        lstm_table(&args, &ds, generator.bundle())?;
+    }
+    if args.tables.contains(&Table::Decoder) {
+        decoder_table(&args, &ds, generator.bundle())?;
+    }
+    if args.tables.contains(&Table::E2e) {
+        e2e_table(&args, &ds, &generator)?;
+    }
+    Ok(())
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn bundle_mm(bundle: &ModelBundle) -> anyhow::Result<f32> {
+    mm_per_unit(&bundle.manifest.units)
+        .ok_or_else(|| anyhow::anyhow!("unknown units {:?}", bundle.manifest.units))
+}
+
+/// Landmark generators of Table 3: `(table name, weights file)`, the bundle's own `fc+tl` last.
+fn lstm_files(bundle: &Path) -> Vec<(String, PathBuf)> {
+    let ab = bundle.join("ablations");
+    let mut out: Vec<(String, PathBuf)> = ["mlp", "lstm", "fc"]
+        .iter()
+        .flat_map(|v| {
+            [
+                (v.to_string(), ab.join(format!("lm_{v}_tw0.safetensors"))),
+                (
+                    format!("{v}+tl"),
+                    ab.join(format!("lm_{v}_tw0p3.safetensors")),
+                ),
+            ]
+        })
+        .filter(|(name, _)| name != "fc+tl")
+        .collect();
+    out.push((
+        "fc+tl".into(),
+        bundle.join(fc4dfs::bundle::model::FC_LSTM_FILE),
+    ));
+    out
+}
+
+fn load_generator(path: &Path) -> anyhow::Result<fc4dfs::nn::lstm_baselines::LandmarkGenerator> {
+    let model = LandmarkModel::load_files(
+        path,
+        &path.with_extension("json"),
+        &candle_core::Device::Cpu,
+    )
+    .with_context(|| format!("cannot load landmark generator {}", path.display()))?;
+    Ok(model.frozen()?)
+}
+
+fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let mut generators = Vec::new();
+    let mut missing = Vec::new();
+    let mut curves = Vec::new();
+    for (name, path) in lstm_files(&args.bundle) {
+        if !path.exists() {
+            tracing::warn!(variant = %name, path = %path.display(), "landmark generator missing: train it with `fc4dfs train lstm`");
+            missing.push(name);
+            continue;
+        }
+        generators.push(NamedGenerator {
+            name: name.clone(),
+            generator: load_generator(&path)?,
+        });
+        curves.push((name, path.with_extension("history.json")));
+    }
+    let training = fc4dfs::train::lstm::LstmTrainConfig::default();
+    let cfg = LstmEvalConfig {
+        lengths: args.lstm_lengths.clone(),
+        fps: 30.0,
+        train_lengths: (training.min_frames, training.max_frames),
+        batch: 128,
+    };
+    let rows = evaluate_lstm(
+        ds,
+        &bundle.normalizer,
+        bundle_mm(bundle)?,
+        &generators,
+        &cfg,
+    )?;
+    let unseen: Vec<usize> = cfg
+        .lengths
+        .iter()
+        .copied()
+        .filter(|n| !(cfg.train_lengths.0..=cfg.train_lengths.1).contains(n))
+        .collect();
+    write_json(
+        &args.out.join("lstm_ablation.json"),
+        &serde_json::json!({"metric": "E_lm", "unit": "mm", "rows": rows,
+            "train_lengths": [cfg.train_lengths.0, cfg.train_lengths.1], "missing": missing,
+            "seconds": started.elapsed().as_secs_f64()}),
+    )?;
+    let md = format!(
+        "# Landmark-generator ablation (paper Table 3 on ICT-4D)\n\nE_lm (mm, mean ± std over every landmark of every generated frame but frame 0) on all {} test sequences of `{}`, at {} fps. Training lengths were {}..={} frames; lengths marked `*` ({:?}) were never seen in training. `+tl`: trained with the temporal loss (weight 0.3). `label-mean`: each label-and-profile's mean training landmark-displacement trajectory added to the test neutral's landmarks. The last column is the mean relative change against label-mean over the lengths.{}\n\n{}![training curves](lstm_training.png)\n",
+        ds.split(Split::Test).len(),
+        args.data.display(),
+        cfg.fps,
+        cfg.train_lengths.0,
+        cfg.train_lengths.1,
+        unseen,
+        if missing.is_empty() {
+            String::new()
+        } else {
+            format!(" Missing (not trained): {missing:?}.")
+        },
+        lstm_markdown(&rows)
+    );
+    std::fs::write(args.out.join("lstm_ablation.md"), md)?;
+    write_training_curves(&curves, &args.out.join("lstm_training.png"))?;
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "lstm ablation written"
+    );
+    Ok(())
+}
+
+/// Train and validation loss per epoch of every landmark generator, one panel each.
+fn write_training_curves(curves: &[(String, PathBuf)], path: &Path) -> anyhow::Result<()> {
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    for (i, (name, history)) in curves.iter().enumerate() {
+        let Ok(text) = std::fs::read_to_string(history) else {
+            tracing::warn!(path = %history.display(), "no training history");
+            continue;
+        };
+        let json: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not JSON", history.display()))?;
+        let epochs = json["epochs"].as_array().cloned().unwrap_or_default();
+        let pick = |key: &str| -> Vec<(f64, f64)> {
+            epochs
+                .iter()
+                .filter_map(|e| Some((e["epoch"].as_f64()?, e[key].as_f64()?)))
+                .collect()
+        };
+        let color = PALETTE[i % PALETTE.len()];
+        train.push(Series {
+            name: name.clone(),
+            color,
+            points: pick("train_loss"),
+        });
+        val.push(Series {
+            name: name.clone(),
+            color,
+            points: pick("val_l1_lm"),
+        });
+    }
+    let spec = |title: &str, y: &str| PlotSpec {
+        title: title.into(),
+        x_label: "EPOCH".into(),
+        y_label: y.into(),
+        log_y: true,
+    };
+    let a = line_plot(
+        &spec("TRAINING LOSS", "L1 + W L1(M), NORMALISED"),
+        &train,
+        760,
+        360,
+    );
+    let b = line_plot(
+        &spec("VALIDATION L1 (IDS 68-74)", "L1(LM), NORMALISED"),
+        &val,
+        760,
+        360,
+    );
+    let mut img = image::RgbImage::new(a.width(), a.height() + b.height());
+    image::imageops::replace(&mut img, &a, 0, 0);
+    image::imageops::replace(&mut img, &b, 0, i64::from(a.height()));
+    save_png(&img, path)?;
+    Ok(())
+}
+
+/// Decoder ablations found in `<bundle>/ablations`: `(variant, fold, weights)`.
+fn decoder_files(bundle: &Path) -> Vec<(String, usize, PathBuf)> {
+    let mut out = Vec::new();
+    for variant in ["pca", "s2d", "s2d-lmn", "s2d-meshn", "miad"] {
+        for fold in 0..4 {
+            let path = bundle
+                .join("ablations")
+                .join(format!("dec_{variant}_fold{fold}.safetensors"));
+            if path.exists() {
+                out.push((variant.to_string(), fold, path));
+            }
+        }
+    }
+    out
+}
+
+fn load_ablation_decoder(
+    path: &Path,
+    bundle: &ModelBundle,
+) -> anyhow::Result<fc4dfs::bundle::model::Decoder> {
+    let spec_path = path.with_extension("json");
+    let text = std::fs::read_to_string(&spec_path)
+        .with_context(|| format!("cannot read {}", spec_path.display()))?;
+    let section: DecoderSection = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a decoder spec", spec_path.display()))?;
+    Ok(load_decoder_file(path, &section, &bundle.topology)?)
+}
+
+fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let mm = bundle_mm(bundle)?;
+    let files = decoder_files(&args.bundle);
+    anyhow::ensure!(
+        !files.is_empty(),
+        "no decoder ablations in {}/ablations (train them with `fc4dfs train decoder --variant V --fold K`)",
+        args.bundle.display()
+    );
+    let cfg = CvConfig {
+        frames: args.cv_frames,
+        stride: args.cv_stride,
+    };
+    let mut rows: Vec<CvRow> = Vec::new();
+    let mut pooled: Vec<(String, MeanStd, usize, usize, usize)> = Vec::new();
+    let heat_fold = 3;
+    let heat_seq = heatmap_sequence(ds, heat_fold, "high_smile")?;
+    let heat_n = 21;
+    let heat_frame = 10;
+    let mut panels = Vec::new();
+    for (variant, fold, path) in &files {
+        let decoder = load_ablation_decoder(path, bundle)?;
+        let t = std::time::Instant::now();
+        let (stats, sequences, frames) =
+            evaluate_fold(ds, &bundle.normalizer, mm, decoder.as_dyn(), *fold, &cfg)?;
+        tracing::info!(%variant, fold, mean = stats.mean(), seconds = t.elapsed().as_secs_f64(), "decoder fold evaluated");
+        rows.push(CvRow {
+            variant: variant.clone(),
+            fold: FoldId::Fold(*fold),
+            mean: stats.mean(),
+            std: stats.std(),
+            sequences,
+            frames,
+        });
+        match pooled.iter_mut().find(|p| &p.0 == variant) {
+            Some(p) => {
+                p.1.merge(&stats);
+                p.2 += sequences;
+                p.3 += frames;
+                p.4 += 1;
+            }
+            None => pooled.push((variant.clone(), stats, sequences, frames, 1)),
+        }
+        if *fold == heat_fold {
+            let (errors, mesh) = frame_errors(
+                ds,
+                &bundle.normalizer,
+                mm,
+                decoder.as_dyn(),
+                heat_seq,
+                heat_n,
+                heat_frame,
+            )?;
+            panels.push((variant.clone(), errors, mesh));
+        }
+    }
+    for (variant, stats, sequences, frames, folds) in pooled {
+        if folds == 4 {
+            rows.push(CvRow {
+                variant,
+                fold: FoldId::All(AllFolds),
+                mean: stats.mean(),
+                std: stats.std(),
+                sequences,
+                frames,
+            });
+        }
+    }
+    write_json(
+        &args.out.join("decoder_cv.json"),
+        &serde_json::json!({"metric": "E_mesh", "unit": "mm", "rows": rows,
+            "frames_per_sequence": cfg.frames, "sequence_stride": cfg.stride,
+            "landmarks": "ground truth", "seconds": started.elapsed().as_secs_f64()}),
+    )?;
+    let md = format!(
+        "# Decoder cross-validation (paper Table 2 on ICT-4D)\n\nE_mesh (mm, mean ± std over every vertex of every decoded frame) with ground-truth landmarks, on the test identities of each of the 4 identity folds of `{}` (fold k tests identities 25k..25k+24 and trains on the other 75). {} frames sampled per sequence (frame 0, the neutral, excluded), every {} test sequence(s). `all folds` pools the errors of the 4 folds (equal-size folds: the mean over folds).\n\n{}\n![per-vertex error heatmaps](decoder_heatmap.png)\n\nHeatmaps: fold {heat_fold}, sequence {heat_seq} (`high_smile`, `return`), frame {heat_frame} of {heat_n}; left the ground truth, right the decoder's mesh coloured by per-vertex error, blue 0 to red {:.1} mm.\n",
+        args.data.display(),
+        cfg.frames,
+        cfg.stride,
+        cv_markdown(&rows),
+        heat_max(&panels)
+    );
+    std::fs::write(args.out.join("decoder_cv.md"), md)?;
+    write_heatmaps(
+        ds,
+        &panels,
+        heat_seq,
+        heat_n,
+        heat_frame,
+        &args.out.join("decoder_heatmap.png"),
+    )?;
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "decoder table written"
+    );
+    Ok(())
+}
+
+/// A heatmap panel: variant, per-vertex errors (mm), the decoded mesh.
+type Panel = (String, Vec<f32>, Vec<[f32; 3]>);
+
+/// A sheet row: label, frames, per-frame vertex colours.
+type ColoredRow = (String, Vec<Vec<[f32; 3]>>, Vec<Vec<[u8; 3]>>);
+
+/// The colour scale's top: the 99th percentile of every panel's errors.
+fn heat_max(panels: &[Panel]) -> f32 {
+    let mut all: Vec<f32> = panels
+        .iter()
+        .flat_map(|p| p.1.iter().copied())
+        .filter(|e| e.is_finite())
+        .collect();
+    if all.is_empty() {
+        return 1.0;
+    }
+    all.sort_unstable_by(f32::total_cmp);
+    all[(all.len() * 99 / 100).min(all.len() - 1)].max(0.1)
+}
+
+fn write_heatmaps(
+    ds: &Dataset,
+    panels: &[Panel],
+    seq: usize,
+    n: usize,
+    frame: usize,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let max = heat_max(panels);
+    let gt = ds.sample(seq, n)?;
+    let truth = gt
+        .frames
+        .get(frame)
+        .cloned()
+        .context("heatmap frame out of range")?;
+    let grey = vec![[200u8, 200, 200]; truth.len()];
+    let owned: Vec<ColoredRow> = panels
+        .iter()
+        .map(|(variant, errors, mesh)| {
+            let mean =
+                errors.iter().map(|&e| f64::from(e)).sum::<f64>() / errors.len().max(1) as f64;
+            let colors = errors
+                .iter()
+                .map(|e| fc4dfs::render::heat_color(e / max))
+                .collect();
+            (
+                format!("{variant} {mean:.2}MM"),
+                vec![truth.clone(), mesh.clone()],
+                vec![grey.clone(), colors],
+            )
+        })
+        .collect();
+    let faces = &ds.template().faces;
+    let seqs: Vec<Sequence> = owned
+        .iter()
+        .map(|(label, frames, colors)| Sequence {
+            label: Some(label),
+            faces,
+            frames,
+            colors: Some(colors),
+        })
+        .collect();
+    save_png(&sheet_from_sequences(&seqs, 220, None)?, path)?;
+    Ok(())
+}
+
+fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let bundle = generator.bundle();
     let cfg = E2eConfig {
         lengths: args.lengths.clone(),
         mesh_identities: args.mesh_identities,
         fps: 30.0,
     };
-    let rows = evaluate_e2e(&ds, bundle, &cfg)?;
-    std::fs::create_dir_all(&args.out)?;
-    let json = serde_json::json!({"unit": "mm", "bundle": bundle.manifest.name, "rows": rows,
-        "seconds": started.elapsed().as_secs_f64(),
-        "note": format!("E_lm and CA over every test sequence; E_mesh over the sequences of the first {} test identities", args.mesh_identities)});
-    std::fs::write(
-        args.out.join("e2e.json"),
-        serde_json::to_string_pretty(&json)?,
+    let lstm_path = args
+        .bundle
+        .join("ablations")
+        .join("lm_lstm_tw0p3.safetensors");
+    let s2d_path = args
+        .bundle
+        .join("ablations")
+        .join("dec_s2d_fold3.safetensors");
+    let lstm = lstm_path
+        .exists()
+        .then(|| load_generator(&lstm_path))
+        .transpose()?;
+    let s2d = s2d_path
+        .exists()
+        .then(|| load_ablation_decoder(&s2d_path, bundle))
+        .transpose()?;
+    let mut pipelines = bundle_pipelines(bundle);
+    let main = pipelines.pop();
+    match &s2d {
+        Some(s2d) => {
+            let dec = Some(s2d.as_dyn() as &dyn MeshDecoder);
+            if let Some(l) = &lstm {
+                pipelines.push(E2ePipeline {
+                    name: "lstm+tl/s2d".into(),
+                    landmarks: LandmarkSource::Generator(l),
+                    decoder: dec,
+                });
+            } else {
+                tracing::warn!(path = %lstm_path.display(), "no lstm+tl generator: its Table 1 row is skipped");
+            }
+            pipelines.push(E2ePipeline {
+                name: "fc+tl/s2d".into(),
+                landmarks: LandmarkSource::Generator(&bundle.landmarks),
+                decoder: dec,
+            });
+        }
+        None => {
+            tracing::warn!(path = %s2d_path.display(), "no s2d decoder trained on the train split (fold 3): its Table 1 rows are skipped")
+        }
+    }
+    pipelines.extend(main);
+    let rows = evaluate_pipelines(ds, bundle, &cfg, &pipelines)?;
+    let note = format!(
+        "E_lm and CA over every test sequence; E_mesh over the sequences of the first {} test identities",
+        args.mesh_identities
+    );
+    write_json(
+        &args.out.join("e2e.json"),
+        &serde_json::json!({"unit": "mm", "bundle": bundle.manifest.name, "rows": rows,
+            "seconds": started.elapsed().as_secs_f64(), "note": note}),
     )?;
     let md = format!(
-        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. E_lm and CA over every test sequence; E_mesh over the sequences of the first {} test identities. Errors in mm.\n\n{}",
+        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. `lstm+tl/s2d` and `fc+tl/s2d` use the ablation models `ablations/lm_lstm_tw0p3` and `ablations/dec_s2d_fold3` (trained on the same training identities as the bundle).\n\n{}\n![ground truth above generated](e2e.png)\n",
         bundle.manifest.name,
         args.data.display(),
-        args.mesh_identities,
         e2e_markdown(&rows)
     );
     std::fs::write(args.out.join("e2e.md"), md)?;
-    write_sheet(&ds, &generator, &args.out.join("e2e.png"))?;
-    tracing::info!(out = %args.out.display(), seconds = started.elapsed().as_secs_f64(), "eval done");
+    write_sheet(ds, generator, &args.out.join("e2e.png"))?;
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "e2e table written"
+    );
     Ok(())
 }
 
 /// Ground truth above generated, for three test identities and three labels.
-fn write_sheet(
-    ds: &Dataset,
-    generator: &BundleGenerator,
-    path: &std::path::Path,
-) -> anyhow::Result<()> {
+fn write_sheet(ds: &Dataset, generator: &BundleGenerator, path: &Path) -> anyhow::Result<()> {
     let mut ids: Vec<usize> = ds
         .split(Split::Test)
         .iter()

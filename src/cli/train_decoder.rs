@@ -16,8 +16,8 @@ use fc4dfs::nn::fc_lstm::LandmarkNormalizer;
 use fc4dfs::nn::miadnet::{MiadConfig, MiadNet, Variant};
 use fc4dfs::nn::pca::PcaConfig;
 use fc4dfs::train::decoder::{
-    DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, fit_pca,
-    train_decoder, vertex_loss_weights,
+    DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, displacement_scales,
+    fit_pca, train_decoder, vertex_loss_weights,
 };
 
 /// Decoder variants on the command line.
@@ -67,8 +67,12 @@ pub struct TrainDecoderArgs {
     pub epochs: usize,
     #[arg(long, default_value_t = 100, env = "FC4DFS_DECODER_STEPS")]
     pub steps_per_epoch: usize,
+    /// Frames per optimisation step.
     #[arg(long, default_value_t = 16, env = "FC4DFS_DECODER_FRAMES")]
     pub frames_per_batch: usize,
+    /// Sequences (identity x expression) each step draws its frames from.
+    #[arg(long, default_value_t = 4, env = "FC4DFS_DECODER_SEQUENCES")]
+    pub sequences_per_batch: usize,
     #[arg(long, default_value_t = 1e-3, env = "FC4DFS_DECODER_LR")]
     pub lr: f64,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
@@ -167,11 +171,16 @@ impl FrameBatchSource for DatasetFrames {
     }
 }
 
-/// The output conv's initial weights are scaled by this, so that a fresh decoder predicts
-/// near-zero displacements: with the default Xavier init its first outputs are about 25x the
-/// data's typical displacement, and a short run spent most of its steps unlearning them
-/// (measured: 12 epochs left the decoder worse than predicting zero).
-const OUTPUT_INIT_SCALE: f64 = 0.01;
+/// The output conv's initial weights are scaled by this, so that a fresh decoder starts near
+/// zero displacement (the neutral). Before the output scale existed, the default Xavier init
+/// gave first outputs about 25x the data's typical displacement, and a short run spent most of
+/// its steps unlearning them.
+const OUTPUT_INIT_SCALE: f64 = 0.1;
+
+/// Batches drawn (before training, from their own seed) to measure the decoder's
+/// input and output scales.
+const SCALE_BATCHES: usize = 24;
+const SCALE_SEED: u64 = 0x5ca1e;
 
 fn shrink_output_layer(varmap: &candle_nn::VarMap, scale: f64) -> anyhow::Result<()> {
     let vars = varmap
@@ -248,7 +257,23 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             config: None,
         }
     } else {
-        let config = MiadConfig::for_variant(variant);
+        let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
+        let (input_scale, output_scale) = displacement_scales(
+            &mut source,
+            &mut scale_rng,
+            SCALE_BATCHES,
+            args.frames_per_batch,
+        )?;
+        tracing::info!(
+            input_scale,
+            output_scale,
+            "decoder displacement scales (normalised units)"
+        );
+        let config = MiadConfig {
+            input_scale,
+            output_scale,
+            ..MiadConfig::for_variant(variant)
+        };
         let hierarchy = bmodel::hierarchy_of(&topology).map_err(anyhow::Error::msg)?;
         let (model, mut varmap) = MiadNet::fresh(config.clone(), Arc::new(hierarchy))?;
         shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?;
@@ -260,6 +285,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             epochs: args.epochs,
             steps_per_epoch: args.steps_per_epoch,
             frames_per_batch: args.frames_per_batch,
+            sequences_per_batch: args.sequences_per_batch,
             learning_rate: args.lr,
             seed: args.seed,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),

@@ -7,6 +7,9 @@
 use super::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
 use crate::bundle::model::ModelBundle;
 use crate::data::{DataError, Dataset, Profile, Split};
+use crate::nn::fc_lstm::LandmarkNormalizer;
+use crate::nn::lstm_baselines::LandmarkGenerator;
+use crate::nn::miadnet::MeshDecoder;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -22,7 +25,7 @@ pub enum EvalError {
     Setup(String),
 }
 
-fn model_err(e: impl std::fmt::Display) -> EvalError {
+pub(crate) fn model_err(e: impl std::fmt::Display) -> EvalError {
     EvalError::Model(e.to_string())
 }
 
@@ -62,7 +65,7 @@ type Trajectory = Vec<Vec<[f32; 3]>>;
 type TrajectorySum = (Vec<Vec<[f64; 3]>>, usize);
 
 /// Mean training landmark-displacement trajectory per (label, profile) at `n` frames.
-fn label_means(
+pub(crate) fn label_means(
     ds: &Dataset,
     n: usize,
 ) -> Result<BTreeMap<(usize, Profile), Trajectory>, EvalError> {
@@ -122,16 +125,15 @@ impl Acc {
     }
 }
 
-/// Decode landmark trajectories (world units) for one neutral into meshes.
-fn decode_meshes(
-    bundle: &ModelBundle,
+/// Decode landmark trajectories (world units) for one neutral into meshes; frame 0 is the neutral.
+pub fn decode_meshes(
+    decoder: &dyn MeshDecoder,
+    norm: &LandmarkNormalizer,
     neutral: &[[f32; 3]],
     lms: &[Vec<[f32; 3]>],
 ) -> Result<Vec<Vec<[f32; 3]>>, EvalError> {
-    let norm = &bundle.normalizer;
     let dev = Device::Cpu;
     let flat = |pts: &[[f32; 3]]| norm.normalize_flat(pts);
-    let decoder = bundle.decoder.as_dyn();
     let m0 = Tensor::from_vec(flat(neutral), (1, neutral.len(), 3), &dev).map_err(model_err)?;
     let features = decoder.encode(&m0).map_err(model_err)?;
     let l = lms[0].len();
@@ -157,18 +159,17 @@ fn decode_meshes(
 }
 
 fn rollout(
-    bundle: &ModelBundle,
+    generator: &LandmarkGenerator,
+    norm: &LandmarkNormalizer,
     lm0: &[[f32; 3]],
     label: usize,
     profile: Profile,
     n: usize,
     fps: f32,
 ) -> Result<Vec<Vec<[f32; 3]>>, EvalError> {
-    let norm = &bundle.normalizer;
     let t = Tensor::from_vec(norm.normalize_flat(lm0), (1, lm0.len(), 3), &Device::Cpu)
         .map_err(model_err)?;
-    let out = bundle
-        .landmarks
+    let out = generator
         .rollout(&t, &[label as u32], &[profile.index() as u32], n, fps)
         .map_err(model_err)?
         .squeeze(0)
@@ -207,11 +208,64 @@ fn classify(bundle: &ModelBundle, lms: &[Vec<[f32; 3]>]) -> Result<Option<usize>
         .map(|&x| x as usize))
 }
 
-/// Run the evaluation: rows for every pipeline, profile and length.
+/// Where a pipeline's landmarks come from.
+#[derive(Clone, Copy)]
+pub enum LandmarkSource<'a> {
+    /// The ground-truth landmarks (the `gt` row: CA only).
+    GroundTruth,
+    /// Each label-and-profile's mean training trajectory added to the test `lm_0`.
+    LabelMean,
+    /// A landmark generator's rollout from the test `lm_0`.
+    Generator(&'a LandmarkGenerator),
+}
+
+/// One row group of Table 1: a landmark source and the decoder that turns it into meshes.
+pub struct E2ePipeline<'a> {
+    pub name: String,
+    pub landmarks: LandmarkSource<'a>,
+    /// `None` for the ground-truth row.
+    pub decoder: Option<&'a dyn MeshDecoder>,
+}
+
+/// The bundle's own pipelines: `gt`, `label-mean/<decoder>` and `fc+tl/<decoder>`.
+pub fn bundle_pipelines(bundle: &ModelBundle) -> Vec<E2ePipeline<'_>> {
+    let decoder_name = bundle.decoder_variant_name();
+    let decoder = Some(bundle.decoder.as_dyn() as &dyn MeshDecoder);
+    vec![
+        E2ePipeline {
+            name: "gt".into(),
+            landmarks: LandmarkSource::GroundTruth,
+            decoder: None,
+        },
+        E2ePipeline {
+            name: format!("label-mean/{decoder_name}"),
+            landmarks: LandmarkSource::LabelMean,
+            decoder,
+        },
+        E2ePipeline {
+            name: format!("fc+tl/{decoder_name}"),
+            landmarks: LandmarkSource::Generator(&bundle.landmarks),
+            decoder,
+        },
+    ]
+}
+
+/// Run the evaluation of the bundle's own pipelines ([`bundle_pipelines`]).
 pub fn evaluate_e2e(
     ds: &Dataset,
     bundle: &ModelBundle,
     cfg: &E2eConfig,
+) -> Result<Vec<E2eRow>, EvalError> {
+    evaluate_pipelines(ds, bundle, cfg, &bundle_pipelines(bundle))
+}
+
+/// Rows for every pipeline, profile and length. The bundle gives the units, labels,
+/// normaliser and the CA classifier.
+pub fn evaluate_pipelines(
+    ds: &Dataset,
+    bundle: &ModelBundle,
+    cfg: &E2eConfig,
+    pipelines: &[E2ePipeline<'_>],
 ) -> Result<Vec<E2eRow>, EvalError> {
     let mm = mm_per_unit(&bundle.manifest.units)
         .ok_or_else(|| EvalError::Setup(format!("unknown units {}", bundle.manifest.units)))?;
@@ -225,12 +279,6 @@ pub fn evaluate_e2e(
     mesh_ids.sort_unstable();
     mesh_ids.dedup();
     mesh_ids.truncate(cfg.mesh_identities);
-    let decoder_name = bundle.decoder_variant_name();
-    let pipelines = [
-        "gt".to_string(),
-        format!("label-mean/{decoder_name}"),
-        format!("fc+tl/{decoder_name}"),
-    ];
     let mut rows = Vec::new();
     for &n in &cfg.lengths {
         let means = label_means(ds, n)?;
@@ -257,21 +305,37 @@ pub fn evaluate_e2e(
                         .collect()
                 })
                 .collect();
-            let lm_fc = rollout(bundle, &gt_lms[0], info.label, info.profile, n, cfg.fps)?;
-            for (p, lms) in [(0usize, &gt_lms), (1, &lm_mean), (2, &lm_fc)] {
+            for (p, pipeline) in pipelines.iter().enumerate() {
+                let generated;
+                let lms = match pipeline.landmarks {
+                    LandmarkSource::GroundTruth => &gt_lms,
+                    LandmarkSource::LabelMean => &lm_mean,
+                    LandmarkSource::Generator(g) => {
+                        generated = rollout(
+                            g,
+                            &bundle.normalizer,
+                            &gt_lms[0],
+                            info.label,
+                            info.profile,
+                            n,
+                            cfg.fps,
+                        )?;
+                        &generated
+                    }
+                };
                 let a = acc.entry((p, info.profile)).or_insert_with(Acc::new);
                 if let Some(pred) = classify(bundle, lms)? {
                     a.total += 1;
                     a.correct += usize::from(pred == info.label);
                 }
-                if p == 0 {
+                if matches!(pipeline.landmarks, LandmarkSource::GroundTruth) {
                     continue;
                 }
                 for (g, t) in lms.iter().zip(&gt_lms).skip(1) {
                     accumulate_point_errors(&mut a.lm, g, t, mm);
                 }
-                if let Some(gt_m) = &gt_meshes {
-                    let meshes = decode_meshes(bundle, &neutral, lms)?;
+                if let (Some(gt_m), Some(decoder)) = (&gt_meshes, pipeline.decoder) {
+                    let meshes = decode_meshes(decoder, &bundle.normalizer, &neutral, lms)?;
                     for (g, t) in meshes.iter().zip(gt_m).skip(1) {
                         accumulate_point_errors(&mut a.mesh.stats, g, t, mm);
                     }
@@ -281,9 +345,9 @@ pub fn evaluate_e2e(
             ds.clear_cache(info.identity);
         }
         for ((p, profile), a) in acc {
-            let learned = p > 0;
+            let learned = !matches!(pipelines[p].landmarks, LandmarkSource::GroundTruth);
             rows.push(E2eRow {
-                pipeline: pipelines[p].clone(),
+                pipeline: pipelines[p].name.clone(),
                 profile: profile.as_str().into(),
                 frames: n,
                 e_lm: learned.then(|| a.lm.mean()),

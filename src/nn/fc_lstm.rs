@@ -26,7 +26,7 @@
 //! | `feat.l1_prev.weight` | `[feature_hidden, K]` | over `lm_{t-1} - lm_0` |
 //! | `feat.l1_cond.weight`, `.bias` | `[feature_hidden, K + label_dim + profile_dim]` | over `[lm_0, E_label, E_profile]` |
 //! | `feat.l2.weight`, `.bias` | `[X, feature_hidden]` | |
-//! | `freq_emb.weight`, `.bias` | `[F, 3P]` | `Emb` (fc only) |
+//! | `freq_emb.weight`, `.bias` | `[F, 3P]` | `Emb` (fc: into the gates; lstm: into layer 0's input, `cell0.w_hx` then has `H + X + F` columns) |
 //! | `cell{k}.w_hx.weight`, `.bias` | `[4H, H + X_k]` | rows `f, i, c, o` (`W_f..W_o` over `[h, x]`), columns `[h, x]` |
 //! | `cell{k}.w_freq.weight` | `[2H, F]` | rows `f, i`: the freq columns of `W_f`, `W_i` (fc only) |
 //! | `head.weight`, `.bias` | `[K, H]` | displacement from `lm_0` |
@@ -462,12 +462,20 @@ impl FeatureNet {
 }
 
 /// The recurrent landmark generator: FC-LSTM (`use_freq`) or the plain `lstm` baseline.
+///
+/// Both read the same positional embedding `freq_t = Emb(PE(p_{t-1}), PE(p_t), PE(p_{t+1}))`:
+/// FC-LSTM through its forget and input gates (equations 2 to 4), the `lstm` baseline as an
+/// ordinary input of a standard cell (layer 0 reads `[x_t, freq_t]` through all four gates).
+/// Without it a standard LSTM cannot know the sequence's length, so it cannot time the
+/// `return` to neutral (measured: 3.5x the label-mean error); with it the ablation isolates
+/// what the paper claims, frequency *control* of the gates, rather than having position or not.
 #[derive(Debug, Clone)]
 pub struct RecurrentGenerator {
     cfg: LandmarkGeneratorConfig,
     cond: Conditioning,
     feat: FeatureNet,
-    freq_emb: Option<FreqEmbedding>,
+    freq_emb: FreqEmbedding,
+    freq_in_gates: bool,
     cells: Vec<FcLstmCell>,
     head: Linear,
 }
@@ -482,18 +490,14 @@ impl RecurrentGenerator {
         cfg.validate()?;
         let cond = Conditioning::new(cfg, vb.pp("cond"))?;
         let feat = FeatureNet::new(cfg, vb.pp("feat"))?;
-        let freq_emb = if use_freq {
-            Some(FreqEmbedding::new(
-                cfg.encoding()?,
-                cfg.freq_dim,
-                vb.pp("freq_emb"),
-            )?)
-        } else {
-            None
-        };
+        let freq_emb = FreqEmbedding::new(cfg.encoding()?, cfg.freq_dim, vb.pp("freq_emb"))?;
         let mut cells = Vec::with_capacity(cfg.layers);
         for k in 0..cfg.layers {
-            let input = if k == 0 { cfg.input_dim } else { cfg.hidden };
+            let input = match (k, use_freq) {
+                (0, true) => cfg.input_dim,
+                (0, false) => cfg.input_dim + cfg.freq_dim,
+                _ => cfg.hidden,
+            };
             let cvb = vb.pp(format!("cell{k}"));
             cells.push(if use_freq {
                 FcLstmCell::new(input, cfg.hidden, cfg.freq_dim, cvb)?
@@ -507,6 +511,7 @@ impl RecurrentGenerator {
             cond,
             feat,
             freq_emb,
+            freq_in_gates: use_freq,
             cells,
             head,
         })
@@ -519,7 +524,7 @@ impl RecurrentGenerator {
 
     /// Whether this is the FC-LSTM (frequency-controlled) model.
     pub fn uses_freq(&self) -> bool {
-        self.freq_emb.is_some()
+        self.freq_in_gates
     }
 
     /// The stacked cells (layer 0 first).
@@ -542,7 +547,8 @@ impl RecurrentGenerator {
             .cond
             .joined(&input.lm0, &input.labels, &input.profiles)?;
         let cond_term = self.feat.l1_cond.forward(&joined)?;
-        let freq_tables = self.freq_tables(n, fps, &device)?;
+        let freq = self.freq_emb.steps(n, fps, &device)?;
+        let freq_tables = self.freq_tables(&freq)?;
         let mut states = (0..self.cells.len())
             .map(|_| CellState::zeros(input.batch, self.cfg.hidden, &device))
             .collect::<Result<Vec<_>, _>>()?;
@@ -551,6 +557,12 @@ impl RecurrentGenerator {
         frames.push(input.lm0.clone());
         for t in 1..n {
             let mut x = self.feat.forward(&prev_disp, &cond_term)?;
+            if !self.freq_in_gates {
+                let f = freq
+                    .narrow(0, t - 1, 1)?
+                    .broadcast_as((input.batch, self.cfg.freq_dim))?;
+                x = Tensor::cat(&[&x, &f], 1)?;
+            }
             for (k, cell) in self.cells.iter().enumerate() {
                 let fg = match &freq_tables[k] {
                     Some(table) => Some(table.narrow(0, t - 1, 1)?),
@@ -569,17 +581,11 @@ impl RecurrentGenerator {
     }
 
     /// Per layer, the frequency gate terms for every step, `[n - 1, 4H]` (None for plain cells).
-    fn freq_tables(
-        &self,
-        n: usize,
-        fps: f32,
-        device: &Device,
-    ) -> Result<Vec<Option<Tensor>>, LandmarkError> {
-        let Some(emb) = &self.freq_emb else {
+    fn freq_tables(&self, freq: &Tensor) -> Result<Vec<Option<Tensor>>, LandmarkError> {
+        if !self.freq_in_gates {
             return Ok(vec![None; self.cells.len()]);
-        };
-        let freq = emb.steps(n, fps, device)?;
-        self.cells.iter().map(|c| c.freq_gates(&freq)).collect()
+        }
+        self.cells.iter().map(|c| c.freq_gates(freq)).collect()
     }
 }
 

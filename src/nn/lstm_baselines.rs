@@ -2,7 +2,8 @@
 //! `fc | lstm | mlp` alike: [`LandmarkGenerator`], plus [`LandmarkModel`] (weights + save/load).
 //!
 //! * `lstm`: the same model as FC-LSTM ([`RecurrentGenerator`]) with a standard LSTM cell: no
-//!   `freq_t`, no `freq_emb.*` and no `cell{k}.w_freq.*` tensors.
+//!   frequency term in the gates (no `cell{k}.w_freq.*` tensors); the same `freq_t` embedding
+//!   (`freq_emb.*`) is an ordinary input of layer 0 instead (see [`RecurrentGenerator`]).
 //! * `mlp`: per-frame regression `lm_t = lm_0 + MLP(lm_0, E_label, E_profile, p~_t, PE(p~_t))`,
 //!   all frames at once, no recurrence. Tensor names: `cond.label_emb.weight`,
 //!   `cond.profile_emb.weight`, `mlp.l1_cond.weight/.bias` `[mlp_hidden, K + label_dim +
@@ -655,9 +656,10 @@ mod tests {
             );
         }
         let lstm = names(Variant::Lstm);
-        assert!(lstm.iter().all(|n| !n.contains("freq")), "{lstm:?}");
-        // fc = lstm + freq_emb.{weight,bias} + one w_freq.weight per layer (2 layers).
-        assert_eq!(lstm.len() + 4, fc.len());
+        assert!(lstm.iter().all(|n| !n.contains("w_freq")), "{lstm:?}");
+        assert!(lstm.contains(&"freq_emb.weight".to_string()), "{lstm:?}");
+        // fc = lstm + one w_freq.weight per layer (2 layers).
+        assert_eq!(lstm.len() + 2, fc.len());
         let mlp = names(Variant::Mlp);
         assert!(mlp.contains(&"mlp.l1_pos.weight".to_string()), "{mlp:?}");
         let shape = |v, name: &str| {
@@ -672,6 +674,9 @@ mod tests {
         assert_eq!(shape(Variant::Fc, "cell1.w_hx.weight"), vec![28, 14]);
         assert_eq!(shape(Variant::Fc, "cell0.w_freq.weight"), vec![14, 3]);
         assert_eq!(shape(Variant::Fc, "freq_emb.weight"), vec![3, 12]);
+        // the lstm's layer 0 reads [h, x, freq]: 3 more columns than fc's
+        assert_eq!(shape(Variant::Lstm, "cell0.w_hx.weight"), vec![28, 16]);
+        assert_eq!(shape(Variant::Lstm, "cell1.w_hx.weight"), vec![28, 14]);
     }
 
     #[test]
@@ -799,9 +804,10 @@ mod tests {
     }
 
     #[test]
-    fn fc_rollout_depends_on_the_sequence_length() {
-        // The same relative time in sequences of different lengths: only FC-LSTM and the MLP
-        // see the frame step; the plain LSTM's first step is the same whatever n is.
+    fn every_rollout_depends_on_the_sequence_length() {
+        // Every variant sees the relative position: the first step of a 5- and a 50-frame
+        // rollout differ. (A standard LSTM without the positional input gave the same first
+        // step whatever n was, so it could not time a `return`: 3.5x the label-mean error.)
         let first_step = |variant, n| {
             model(variant, 4)
                 .rollout(&lm0(1), &[0], &[0], n, 30.0)
@@ -815,6 +821,6 @@ mod tests {
         };
         assert_ne!(first_step(Variant::Fc, 5), first_step(Variant::Fc, 50));
         assert_ne!(first_step(Variant::Mlp, 5), first_step(Variant::Mlp, 50));
-        assert_eq!(first_step(Variant::Lstm, 5), first_step(Variant::Lstm, 50));
+        assert_ne!(first_step(Variant::Lstm, 5), first_step(Variant::Lstm, 50));
     }
 }

@@ -137,6 +137,12 @@ pub struct MiadConfig {
     pub attention_max_vertices: usize,
     /// Initial value of the learnable `lambda`.
     pub lambda_init: f64,
+    /// `delta lm_t` is divided by this before `MLP_m` (the training set's RMS landmark
+    /// displacement, so the network sees unit-scale inputs; 1 = no scaling).
+    pub input_scale: f32,
+    /// The last conv's output is multiplied by this to give `D_t` (the training set's RMS
+    /// vertex displacement, so the network predicts unit-scale values; 1 = no scaling).
+    pub output_scale: f32,
 }
 
 impl Default for MiadConfig {
@@ -149,6 +155,8 @@ impl Default for MiadConfig {
             mlp_hidden: 256,
             attention_max_vertices: 512,
             lambda_init: 0.5,
+            input_scale: 1.0,
+            output_scale: 1.0,
         }
     }
 }
@@ -185,6 +193,13 @@ impl MiadConfig {
         let all = self.decoder_filters.iter().chain(&self.encoder_filters);
         if all.copied().any(|c| c == 0) || self.mlp_hidden == 0 || self.landmark_count == 0 {
             return bad("every width must be positive".into());
+        }
+        let positive = |x: f32| x.is_finite() && x > 0.0;
+        if !positive(self.input_scale) || !positive(self.output_scale) {
+            return bad(format!(
+                "input_scale {} and output_scale {} must be finite and positive",
+                self.input_scale, self.output_scale
+            ));
         }
         Ok(())
     }
@@ -432,6 +447,7 @@ impl MiadNet {
             )));
         }
         let frames = delta.dim(0)?;
+        let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
         let mut z = self.mlp_m.forward(&delta)?;
         if let (Some(mlp_n), Some(lambda)) = (&self.mlp_n, &self.lambda) {
             z = z.broadcast_add(&mlp_n.forward(&lm0)?.broadcast_mul(lambda)?)?;
@@ -443,7 +459,10 @@ impl MiadNet {
             x = self.generator_level(level, &x, level < top, features)?;
             trace[level] = Some(x.clone());
         }
-        let out = self.output.forward(&x)?;
+        let out = scaled(
+            self.output.forward(&x)?,
+            f64::from(self.config.output_scale),
+        )?;
         Ok((out, trace.into_iter().flatten().collect()))
     }
 
@@ -582,6 +601,15 @@ impl MeshDecoder for MiadNet {
     }
 }
 
+/// `x * factor`, skipping the op when the factor is 1 (old bundles, tests).
+fn scaled(x: Tensor, factor: f64) -> CandleResult<Tensor> {
+    if factor == 1.0 {
+        Ok(x)
+    } else {
+        x.affine(factor, 0.0)
+    }
+}
+
 /// Identity channels per level: level 0 is the first conv's output, level i >= 1 the map after down-sampling i-1.
 fn encoder_channels(filters: &[usize]) -> Vec<usize> {
     (0..filters.len())
@@ -608,6 +636,7 @@ mod tests {
             mlp_hidden: 16,
             attention_max_vertices: 50,
             lambda_init: 0.5,
+            ..MiadConfig::default()
         }
     }
 
@@ -794,6 +823,45 @@ mod tests {
             .decode(&other.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
         assert!(diff(&a, &c) > 1e-5);
+    }
+
+    #[test]
+    fn input_and_output_scales_rescale_the_same_network() {
+        let (h, pos) = hierarchy();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("miadnet.safetensors");
+        let (unit, vars) = MiadNet::fresh(small_config(Variant::Miad), h.clone()).unwrap();
+        MiadNet::save(&vars, &path).unwrap();
+        let scaled_cfg = MiadConfig {
+            input_scale: 0.25,
+            output_scale: 3.0,
+            ..small_config(Variant::Miad)
+        };
+        let (scaled, _) = MiadNet::load(scaled_cfg, h, &path).unwrap();
+        let (neutral, lm0, delta) = inputs(3, &pos);
+        let got = scaled
+            .decode(&scaled.encode(&neutral).unwrap(), &delta, &lm0)
+            .unwrap();
+        let want = (unit
+            .decode(
+                &unit.encode(&neutral).unwrap(),
+                &(&delta * 4.0).unwrap(),
+                &lm0,
+            )
+            .unwrap()
+            * 3.0)
+            .unwrap();
+        assert!(diff(&got, &want) < 1e-5, "{}", diff(&got, &want));
+        let plain = unit
+            .decode(&unit.encode(&neutral).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert!(diff(&got, &plain) > 1e-4);
+        let bad = MiadConfig {
+            output_scale: 0.0,
+            ..small_config(Variant::Miad)
+        };
+        let (h2, _) = hierarchy();
+        assert!(MiadNet::fresh(bad, h2).is_err());
     }
 
     #[test]

@@ -322,8 +322,12 @@ impl DecoderLoss {
 pub struct DecoderTrainConfig {
     pub epochs: usize,
     pub steps_per_epoch: usize,
-    /// Frames per batch (all from one sequence).
+    /// Frames per optimisation step, split evenly over `sequences_per_batch` sequences.
     pub frames_per_batch: usize,
+    /// Sequences a step draws its frames from. Frames of one sequence share one identity
+    /// and one expression; a step over a single sequence (the first design) made every
+    /// gradient chase one expression, and 200 steps left the decoder worse than zero.
+    pub sequences_per_batch: usize,
     pub learning_rate: f64,
     /// Multiplies the learning rate after every epoch.
     pub lr_decay: f64,
@@ -339,6 +343,7 @@ impl Default for DecoderTrainConfig {
             epochs: 50,
             steps_per_epoch: 200,
             frames_per_batch: 16,
+            sequences_per_batch: 4,
             learning_rate: 1e-3,
             lr_decay: 0.99,
             seed: 0,
@@ -390,12 +395,63 @@ pub fn train_step(
     loss: &DecoderLoss,
     batch: &FrameBatch,
 ) -> Result<LossParts> {
-    let features = model.encode(&batch.neutral)?;
-    let pred = model.decode(&features, &batch.delta_lm, &batch.lm0)?;
-    let (total, parts) = loss.parts(&pred, &batch.target_disp)?;
-    let grads = total.backward()?;
-    optimizer.step(&grads, 1.0)?;
+    train_step_groups(model, optimizer, loss, std::slice::from_ref(batch))
+}
+
+/// One optimisation step on several groups of frames (each group one sequence, so one
+/// identity encoding): the loss is the frame-weighted mean of the groups' losses.
+pub fn train_step_groups(
+    model: &MiadNet,
+    optimizer: &mut Adam,
+    loss: &DecoderLoss,
+    groups: &[FrameBatch],
+) -> Result<LossParts> {
+    let frames: usize = groups.iter().map(FrameBatch::frames).sum();
+    if frames == 0 {
+        return Err(DecoderTrainError::Batch(
+            "a step needs at least one frame".into(),
+        ));
+    }
+    let mut total: Option<Tensor> = None;
+    let mut parts = LossParts {
+        total: 0.0,
+        weighted_vertex: 0.0,
+        displacement: 0.0,
+    };
+    for batch in groups {
+        let share = batch.frames() as f64 / frames as f64;
+        let features = model.encode(&batch.neutral)?;
+        let pred = model.decode(&features, &batch.delta_lm, &batch.lm0)?;
+        let (group_total, group_parts) = loss.parts(&pred, &batch.target_disp)?;
+        let weighted = (group_total * share)?;
+        total = Some(match total {
+            Some(t) => (t + weighted)?,
+            None => weighted,
+        });
+        parts.total += group_parts.total * share as f32;
+        parts.weighted_vertex += group_parts.weighted_vertex * share as f32;
+        parts.displacement += group_parts.displacement * share as f32;
+    }
+    if let Some(total) = total {
+        optimizer.step(&total.backward()?, 1.0)?;
+    }
     Ok(parts)
+}
+
+/// A step's groups: `sequences_per_batch` draws, the frames split as evenly as possible.
+fn draw_groups(
+    source: &mut dyn FrameBatchSource,
+    rng: &mut dyn RngCore,
+    config: &DecoderTrainConfig,
+) -> Result<Vec<FrameBatch>> {
+    let groups = config.sequences_per_batch.min(config.frames_per_batch);
+    (0..groups)
+        .map(|g| {
+            let frames = config.frames_per_batch / groups
+                + usize::from(g < config.frames_per_batch % groups);
+            source.batch(rng, frames)
+        })
+        .collect()
 }
 
 /// The loss of any decoder on a batch, without gradients.
@@ -425,6 +481,7 @@ pub fn train_decoder(
 ) -> Result<TrainReport> {
     if config.steps_per_epoch == 0
         || config.frames_per_batch == 0
+        || config.sequences_per_batch == 0
         || !config.learning_rate.is_finite()
         || config.learning_rate <= 0.0
     {
@@ -469,16 +526,18 @@ pub fn train_decoder(
         );
         let (mut sum, mut sum_w, mut sum_d, mut frames) = (0f64, 0f64, 0f64, 0usize);
         for step in 0..config.steps_per_epoch {
-            let batch = source.batch(&mut rng, config.frames_per_batch)?;
-            batch.check(vertices, landmarks)?;
-            let parts = train_step(model, &mut optimizer, loss, &batch)?;
+            let groups = draw_groups(source, &mut rng, config)?;
+            for g in &groups {
+                g.check(vertices, landmarks)?;
+            }
+            let parts = train_step_groups(model, &mut optimizer, loss, &groups)?;
             if !parts.total.is_finite() {
                 return Err(DecoderTrainError::NonFinite { epoch, step });
             }
             sum += parts.total as f64;
             sum_w += parts.weighted_vertex as f64;
             sum_d += parts.displacement as f64;
-            frames += batch.frames();
+            frames += groups.iter().map(FrameBatch::frames).sum::<usize>();
             bar.set_message(format!(
                 "epoch {}/{} loss {:.5}",
                 epoch + 1,
@@ -518,6 +577,36 @@ pub fn train_decoder(
         resumed_from_epoch,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// RMS of the landmark displacements and of the vertex displacements over `batches` batches
+/// of `frames` frames from `source`: the decoder's
+/// [`input_scale`](crate::nn::miadnet::MiadConfig::input_scale) and
+/// [`output_scale`](crate::nn::miadnet::MiadConfig::output_scale).
+pub fn displacement_scales(
+    source: &mut dyn FrameBatchSource,
+    rng: &mut dyn RngCore,
+    batches: usize,
+    frames: usize,
+) -> Result<(f32, f32)> {
+    let (mut lm_sq, mut lm_n, mut disp_sq, mut disp_n) = (0f64, 0usize, 0f64, 0usize);
+    for _ in 0..batches {
+        let b = source.batch(rng, frames)?;
+        let sq =
+            |t: &Tensor| -> Result<f64> { Ok(f64::from(t.sqr()?.sum_all()?.to_scalar::<f32>()?)) };
+        lm_sq += sq(&b.delta_lm)?;
+        lm_n += b.delta_lm.elem_count();
+        disp_sq += sq(&b.target_disp)?;
+        disp_n += b.target_disp.elem_count();
+    }
+    let rms = |sq: f64, n: usize| (sq / n.max(1) as f64).sqrt() as f32;
+    let (input, output) = (rms(lm_sq, lm_n), rms(disp_sq, disp_n));
+    if !(input.is_finite() && input > 0.0 && output.is_finite() && output > 0.0) {
+        return Err(DecoderTrainError::Source(format!(
+            "the training frames do not move (RMS landmark displacement {input}, vertex {output})"
+        )));
+    }
+    Ok((input, output))
 }
 
 /// Fits the PCA baseline on `batches` batches of `frames` frames drawn from `source`.
@@ -647,6 +736,7 @@ mod tests {
             mlp_hidden: 16,
             attention_max_vertices: 40,
             lambda_init: 0.5,
+            ..MiadConfig::default()
         }
     }
 
@@ -681,6 +771,27 @@ mod tests {
             })
             .collect();
         InMemorySource::new(seqs)
+    }
+
+    #[test]
+    fn displacement_scales_are_the_rms_and_refuse_still_data() {
+        let neutral = vec![[0.0f32; 3]; 4];
+        let lm0 = vec![[0.0f32; 3]; 2];
+        let frame = |d: f32, l: f32| {
+            FrameBatch::from_meshes(
+                &neutral,
+                &lm0,
+                &[vec![[d, -d, d]; 4]],
+                &[vec![[l, l, -l]; 2]],
+            )
+            .unwrap()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut src = InMemorySource::new(vec![frame(3.0, 2.0)]);
+        let (input, output) = displacement_scales(&mut src, &mut rng, 3, 1).unwrap();
+        assert!((input - 2.0).abs() < 1e-6 && (output - 3.0).abs() < 1e-6);
+        let mut still = InMemorySource::new(vec![frame(0.0, 0.0)]);
+        assert!(displacement_scales(&mut still, &mut rng, 2, 1).is_err());
     }
 
     #[test]
