@@ -371,6 +371,10 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         heat_max(&panels)
     );
     std::fs::write(args.out.join("decoder_cv.md"), md)?;
+    if panels.is_empty() {
+        tracing::warn!("no decoder trained on fold {heat_fold}: no heatmap written");
+        return Ok(());
+    }
     write_heatmaps(
         ds,
         &panels,

@@ -1,0 +1,175 @@
+//! `fc4dfs eval --tables lstm,decoder` end to end on a tiny ICT-4D (8 identities) with a random
+//! bundle and two quickly trained ablations: the reports exist, have DESIGN's JSON shape, and
+//! the label-mean baseline and the trained models each get their rows. Needs the face model
+//! (skipped with a message without it; a failure when `FC4DFS_REQUIRE_FACE_MODEL=1`).
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use fc4dfs::bundle::model::write_random_bundle;
+use serde_json::Value;
+
+const TOPOLOGY: &str = "models/default/topology.safetensors";
+
+fn fc4dfs(args: &[&str]) -> Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+        .args(args)
+        .env("FC4DFS_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "fc4dfs {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn eval_writes_the_lstm_and_decoder_tables() {
+    let face_model = fc4dfs::face_model_path();
+    if !face_model.exists() {
+        assert!(
+            std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
+            "face model required but missing at {}",
+            face_model.display()
+        );
+        eprintln!(
+            "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
+            face_model.display()
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (data, bundle, reports) = (
+        dir.path().join("data"),
+        dir.path().join("bundle"),
+        dir.path().join("reports"),
+    );
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    fc4dfs(&[
+        "data",
+        "synth",
+        "--face-model",
+        &s(&face_model),
+        "--out",
+        &s(&data),
+        "--identities",
+        "8",
+        "--no-stats",
+    ]);
+    let labels: Vec<String> = read_json(&data.join("dataset.json"))["labels"]
+        .as_array()
+        .expect("dataset.json lists its labels")
+        .iter()
+        .map(|l| l.as_str().unwrap().to_string())
+        .collect();
+    write_random_bundle(&bundle, Path::new(TOPOLOGY), &labels, 1).unwrap();
+    fc4dfs(&[
+        "train",
+        "lstm",
+        "--data",
+        &s(&data),
+        "--bundle",
+        &s(&bundle),
+        "--variant",
+        "mlp",
+        "--temporal-weight",
+        "0",
+        "--epochs",
+        "1",
+    ]);
+    fc4dfs(&[
+        "train",
+        "decoder",
+        "--data",
+        &s(&data),
+        "--bundle",
+        &s(&bundle),
+        "--variant",
+        "pca",
+        "--fold",
+        "0",
+        "--steps-per-epoch",
+        "4",
+    ]);
+    fc4dfs(&[
+        "eval",
+        "--data",
+        &s(&data),
+        "--bundle",
+        &s(&bundle),
+        "--out",
+        &s(&reports),
+        "--tables",
+        "lstm,decoder",
+        "--lstm-lengths",
+        "6,20",
+        "--cv-frames",
+        "4",
+        "--cv-stride",
+        "7",
+    ]);
+
+    let lstm = read_json(&reports.join("lstm_ablation.json"));
+    assert_eq!(lstm["metric"], "E_lm");
+    assert_eq!(lstm["unit"], "mm");
+    let rows = lstm["rows"].as_array().unwrap();
+    for variant in ["label-mean", "mlp", "fc+tl"] {
+        for profile in ["return", "hold"] {
+            for length in [6, 20] {
+                let row = rows
+                    .iter()
+                    .find(|r| {
+                        r["variant"] == variant && r["profile"] == profile && r["length"] == length
+                    })
+                    .unwrap_or_else(|| panic!("no row {variant} {profile} {length}"));
+                let mean = row["mean"].as_f64().unwrap();
+                assert!(mean.is_finite() && mean > 0.0, "{row}");
+                assert!(row["std"].as_f64().unwrap() >= 0.0);
+            }
+        }
+    }
+    let seen =
+        |n: u64| rows.iter().find(|r| r["length"] == n).unwrap()["seen_in_training"].as_bool();
+    assert_eq!((seen(6), seen(20)), (Some(false), Some(true)));
+    // the random bundle's fc+tl is untrained: the label-mean baseline must beat it
+    let at = |v: &str| {
+        rows.iter()
+            .find(|r| r["variant"] == v && r["length"] == 20)
+            .unwrap()["mean"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        at("label-mean") < at("fc+tl"),
+        "{} vs {}",
+        at("label-mean"),
+        at("fc+tl")
+    );
+    assert!(
+        std::fs::read_to_string(reports.join("lstm_ablation.md"))
+            .unwrap()
+            .contains("| mlp |")
+    );
+    assert!(
+        std::fs::metadata(reports.join("lstm_training.png"))
+            .unwrap()
+            .len()
+            > 1000
+    );
+
+    let cv = read_json(&reports.join("decoder_cv.json"));
+    assert_eq!(cv["metric"], "E_mesh");
+    let cv_rows = cv["rows"].as_array().unwrap();
+    assert_eq!(cv_rows.len(), 1, "one decoder, one fold: {cv_rows:?}");
+    assert_eq!(
+        (cv_rows[0]["variant"].as_str(), cv_rows[0]["fold"].as_u64()),
+        (Some("pca"), Some(0))
+    );
+    assert!(cv_rows[0]["mean"].as_f64().unwrap() > 0.0);
+}
