@@ -357,6 +357,7 @@ impl Generator for BundleGenerator {
         let mut start = 1;
         while start < params.frames {
             let len = DECODE_CHUNK.min(params.frames - start);
+            metrics::histogram!(crate::server::metrics::DECODE_BATCH_SIZE).record(len as f64);
             let lm_chunk = rolled.narrow(0, start, len).map_err(internal)?;
             let delta = lm_chunk.broadcast_sub(&lm0_flat).map_err(internal)?;
             let disp_n = decoder

@@ -67,6 +67,17 @@ fn exact_frame_count_and_frame_zero_is_the_neutral() {
 }
 
 #[test]
+fn every_decode_call_records_its_batch_size() {
+    // 30 frames: frame 0 is the neutral, 29 decoded in chunks of 8, 8, 8 and 5.
+    let recorder = metrics_exporter_prometheus::PrometheusBuilder::new().build_recorder();
+    let handle = recorder.handle();
+    metrics::with_local_recorder(&recorder, || generator().generate_all(&params(30)).unwrap());
+    let text = handle.render();
+    assert!(text.contains("fc4dfs_decode_batch_size_count 4"), "{text}");
+    assert!(text.contains("fc4dfs_decode_batch_size_sum 29"), "{text}");
+}
+
+#[test]
 fn same_request_same_bits() {
     let g = generator();
     let a = g.generate_all(&params(12)).unwrap();
