@@ -182,7 +182,7 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
             "seconds": started.elapsed().as_secs_f64()}),
     )?;
     let md = format!(
-        "# Landmark-generator ablation (paper Table 3 on ICT-4D)\n\nE_lm (mm, mean ± std over every landmark of every generated frame but frame 0) on all {} test sequences of `{}`, at {} fps. Training lengths were {}..={} frames; lengths marked `*` ({:?}) were never seen in training. `+tl`: trained with the temporal loss (weight 0.3). `label-mean`: each label-and-profile's mean training landmark-displacement trajectory added to the test neutral's landmarks. The last column is the mean relative change against label-mean over the lengths.{}\n\n{}![training curves](lstm_training.png)\n",
+        "# Landmark-generator ablation (paper Table 3 on ICT-4D)\n\nE_lm (mm, mean ± std over every landmark of every generated frame but frame 0) on all {} test sequences of `{}`, at {} fps. Training lengths were {}..={} frames; lengths marked `*` ({:?}) were never seen in training. `+tl`: trained with the temporal loss (weight 0.3). `label-mean`: each label-and-profile's mean training landmark-displacement trajectory added to the test neutral's landmarks. The last two columns are the mean relative change against label-mean over the seen and over the unseen lengths.{}\n\n{}![training curves](lstm_training.png)\n",
         ds.split(Split::Test).len(),
         args.data.display(),
         cfg.fps,

@@ -205,9 +205,20 @@ pub fn evaluate_lstm(
     Ok(rows)
 }
 
+/// The mean of relative changes as a signed percentage, `-` for none.
+fn mean_change(changes: &[f64]) -> String {
+    if changes.is_empty() {
+        return "-".into();
+    }
+    format!(
+        "{:+.1}%",
+        100.0 * changes.iter().sum::<f64>() / changes.len() as f64
+    )
+}
+
 /// `reports/lstm_ablation.md`'s tables: per profile, variants down, lengths across (mean ± std,
 /// lengths outside the training range marked `*`), and each variant's change against the
-/// label-mean baseline averaged over the lengths.
+/// label-mean baseline averaged over the seen and over the unseen lengths.
 pub fn lstm_markdown(rows: &[LstmRow]) -> String {
     let mut variants: Vec<&str> = Vec::new();
     let mut lengths: Vec<(usize, bool)> = Vec::new();
@@ -234,32 +245,33 @@ pub fn lstm_markdown(rows: &[LstmRow]) -> String {
         for (n, seen) in &lengths {
             s.push_str(&format!(" {n}{} |", if *seen { "" } else { "*" }));
         }
-        s.push_str(" vs label-mean |\n|---|");
-        s.push_str(&"---|".repeat(lengths.len() + 1));
+        s.push_str(" vs label-mean, seen | unseen |\n|---|");
+        s.push_str(&"---|".repeat(lengths.len() + 2));
         s.push('\n');
         for v in &variants {
             s.push_str(&format!("| {v} |"));
-            let mut ratios = Vec::new();
-            for (n, _) in &lengths {
+            let (mut seen, mut unseen) = (Vec::new(), Vec::new());
+            for (n, in_range) in &lengths {
                 match find(v, p, *n) {
                     Some(r) => {
                         s.push_str(&format!(" {:.4} ± {:.3} |", r.mean, r.std));
                         if let Some(base) = find(LABEL_MEAN, p, *n) {
-                            ratios.push(r.mean / base.mean - 1.0);
+                            let change = r.mean / base.mean - 1.0;
+                            if *in_range {
+                                seen.push(change)
+                            } else {
+                                unseen.push(change)
+                            }
                         }
                     }
                     None => s.push_str(" - |"),
                 }
             }
-            let change = if ratios.is_empty() {
-                "-".to_string()
-            } else {
-                format!(
-                    "{:+.1}%",
-                    100.0 * ratios.iter().sum::<f64>() / ratios.len() as f64
-                )
-            };
-            s.push_str(&format!(" {change} |\n"));
+            s.push_str(&format!(
+                " {} | {} |\n",
+                mean_change(&seen),
+                mean_change(&unseen)
+            ));
         }
         s.push('\n');
     }
@@ -292,13 +304,13 @@ mod tests {
         ];
         let md = lstm_markdown(&rows);
         assert!(md.contains("| 30 | 90* |"), "{md}");
-        // fc+tl: -20% at 30 and -10% at 90 -> -15.0% on average
+        // fc+tl: -20% at 30 (seen), -10% at 90 (unseen)
         assert!(
-            md.contains("| fc+tl | 0.4000 ± 0.100 | 0.9000 ± 0.100 | -15.0% |"),
+            md.contains("| fc+tl | 0.4000 ± 0.100 | 0.9000 ± 0.100 | -20.0% | -10.0% |"),
             "{md}"
         );
         assert!(
-            md.contains("| label-mean | 0.5000 ± 0.100 | 1.0000 ± 0.100 | +0.0% |"),
+            md.contains("| label-mean | 0.5000 ± 0.100 | 1.0000 ± 0.100 | +0.0% | +0.0% |"),
             "{md}"
         );
     }
