@@ -75,6 +75,9 @@ pub struct TrainDecoderArgs {
     pub sequences_per_batch: usize,
     #[arg(long, default_value_t = 1e-3, env = "FC4DFS_DECODER_LR")]
     pub lr: f64,
+    /// The learning rate is multiplied by this after every epoch.
+    #[arg(long, default_value_t = 0.99, env = "FC4DFS_DECODER_LR_DECAY")]
+    pub lr_decay: f64,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
     /// Output weights; default `<bundle>/miadnet.safetensors` for `miad` on the train split,
@@ -287,6 +290,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             frames_per_batch: args.frames_per_batch,
             sequences_per_batch: args.sequences_per_batch,
             learning_rate: args.lr,
+            lr_decay: args.lr_decay,
             seed: args.seed,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             ..DecoderTrainConfig::default()

@@ -482,11 +482,13 @@ pub fn train_decoder(
     if config.steps_per_epoch == 0
         || config.frames_per_batch == 0
         || config.sequences_per_batch == 0
+        || !(config.lr_decay.is_finite() && config.lr_decay > 0.0)
         || !config.learning_rate.is_finite()
         || config.learning_rate <= 0.0
     {
         return Err(DecoderTrainError::Config(
-            "steps, frames per batch and learning rate must be positive".into(),
+            "steps, frames and sequences per batch, learning rate and its decay must be positive"
+                .into(),
         ));
     }
     let started = Instant::now();
