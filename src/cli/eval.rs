@@ -169,6 +169,10 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         &generators,
         &cfg,
     )?;
+    let models: Vec<serde_json::Value> = curves
+        .iter()
+        .map(|(name, h)| training_summary(name, h))
+        .collect();
     let unseen: Vec<usize> = cfg
         .lengths
         .iter()
@@ -178,7 +182,7 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
     write_json(
         &args.out.join("lstm_ablation.json"),
         &serde_json::json!({"metric": "E_lm", "unit": "mm", "rows": rows,
-            "train_lengths": [cfg.train_lengths.0, cfg.train_lengths.1], "missing": missing,
+            "train_lengths": [cfg.train_lengths.0, cfg.train_lengths.1], "missing": missing, "models": models,
             "seconds": started.elapsed().as_secs_f64()}),
     )?;
     let md = format!(
@@ -194,7 +198,7 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         } else {
             format!(" Missing (not trained): {missing:?}.")
         },
-        lstm_markdown(&rows)
+        models_markdown(&models) + &lstm_markdown(&rows)
     );
     std::fs::write(args.out.join("lstm_ablation.md"), md)?;
     write_training_curves(&curves, &args.out.join("lstm_training.png"))?;
@@ -203,6 +207,42 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         "lstm ablation written"
     );
     Ok(())
+}
+
+/// Epochs, summed epoch wall time and last validation L1 of a generator, from its history file.
+fn training_summary(name: &str, history: &Path) -> serde_json::Value {
+    let json: serde_json::Value = std::fs::read_to_string(history)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let epochs = json["epochs"].as_array().cloned().unwrap_or_default();
+    let seconds: f64 = epochs.iter().filter_map(|e| e["seconds"].as_f64()).sum();
+    serde_json::json!({
+        "variant": name,
+        "epochs": epochs.len(),
+        "train_seconds": seconds,
+        "final_val_l1_lm": epochs.last().and_then(|e| e["val_l1_lm"].as_f64()),
+    })
+}
+
+/// The table of trained models above the results.
+fn models_markdown(models: &[serde_json::Value]) -> String {
+    let mut s = String::from(
+        "### Models\n\n| variant | epochs | training s (sum of epochs) | final validation L1 (normalised) |\n|---|---|---|---|\n",
+    );
+    for m in models {
+        s.push_str(&format!(
+            "| {} | {} | {:.0} | {} |\n",
+            m["variant"].as_str().unwrap_or("?"),
+            m["epochs"],
+            m["train_seconds"].as_f64().unwrap_or(0.0),
+            m["final_val_l1_lm"]
+                .as_f64()
+                .map_or("-".into(), |v| format!("{v:.5}"))
+        ));
+    }
+    s.push('\n');
+    s
 }
 
 /// Train and validation loss per epoch of every landmark generator, one panel each.
