@@ -508,10 +508,17 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
         .bundle
         .join("ablations")
         .join("lm_lstm_tw0p3.safetensors");
-    let s2d_path = args
-        .bundle
-        .join("ablations")
-        .join("dec_s2d_fold3.safetensors");
+    // Prefer an s2d trained like the bundle's decoder (`train decoder --variant s2d` without
+    // --fold), else fold 3's (the same identities, the CV's shorter schedule).
+    let s2d_path = ["dec_s2d_train.safetensors", "dec_s2d_fold3.safetensors"]
+        .iter()
+        .map(|f| args.bundle.join("ablations").join(f))
+        .find(|p| p.exists())
+        .unwrap_or_else(|| {
+            args.bundle
+                .join("ablations")
+                .join("dec_s2d_train.safetensors")
+        });
     let lstm = lstm_path
         .exists()
         .then(|| load_generator(&lstm_path))
@@ -525,6 +532,11 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
     match &s2d {
         Some(s2d) => {
             let dec = Some(s2d.as_dyn() as &dyn MeshDecoder);
+            pipelines.push(E2ePipeline {
+                name: "label-mean/s2d".into(),
+                landmarks: LandmarkSource::LabelMean,
+                decoder: dec,
+            });
             if let Some(l) = &lstm {
                 pipelines.push(E2ePipeline {
                     name: "lstm+tl/s2d".into(),
@@ -541,7 +553,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
             });
         }
         None => {
-            tracing::warn!(path = %s2d_path.display(), "no s2d decoder trained on the train split (fold 3): its Table 1 rows are skipped")
+            tracing::warn!(path = %s2d_path.display(), "no s2d decoder trained on the train split: its Table 1 rows are skipped")
         }
     }
     pipelines.extend(main);
@@ -556,9 +568,13 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
             "seconds": started.elapsed().as_secs_f64(), "note": note}),
     )?;
     let md = format!(
-        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. `lstm+tl/s2d` and `fc+tl/s2d` use the ablation models `ablations/lm_lstm_tw0p3` and `ablations/dec_s2d_fold3` (trained on the same training identities as the bundle).\n\n{}\n![ground truth above generated](e2e.png)\n",
+        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. The `*/s2d` rows use the ablation models `ablations/lm_lstm_tw0p3` and `{}` (trained on the same identities as the bundle); compare each pipeline with the label-mean row of its decoder.\n\n{}\n![ground truth above generated](e2e.png)\n",
         bundle.manifest.name,
         args.data.display(),
+        s2d_path
+            .strip_prefix(&args.bundle)
+            .unwrap_or(&s2d_path)
+            .display(),
         e2e_markdown(&rows)
     );
     std::fs::write(args.out.join("e2e.md"), md)?;
