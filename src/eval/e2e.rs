@@ -101,6 +101,19 @@ pub(crate) fn label_means(
         .collect())
 }
 
+/// A displacement trajectory added to starting points `lm0`: the label-mean prediction.
+pub(crate) fn offset_trajectory(displacements: &[Vec<[f32; 3]>], lm0: &[[f32; 3]]) -> Trajectory {
+    displacements
+        .iter()
+        .map(|f| {
+            f.iter()
+                .zip(lm0)
+                .map(|(d, p)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]])
+                .collect()
+        })
+        .collect()
+}
+
 struct Acc {
     lm: MeanStd,
     mesh: MeshAcc,
@@ -296,15 +309,7 @@ pub fn evaluate_pipelines(
             let mean = means.get(&(info.label, info.profile)).ok_or_else(|| {
                 EvalError::Setup(format!("no training sequence for label {}", info.label))
             })?;
-            let lm_mean: Vec<Vec<[f32; 3]>> = mean
-                .iter()
-                .map(|f| {
-                    f.iter()
-                        .zip(&gt_lms[0])
-                        .map(|(d, p)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]])
-                        .collect()
-                })
-                .collect();
+            let lm_mean = offset_trajectory(mean, &gt_lms[0]);
             for (p, pipeline) in pipelines.iter().enumerate() {
                 let generated;
                 let lms = match pipeline.landmarks {

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
-use super::e2e::{EvalError, label_means, model_err};
+use super::e2e::{EvalError, label_means, model_err, offset_trajectory};
 use super::metrics::{MeanStd, accumulate_point_errors};
 use crate::data::{Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
@@ -130,15 +130,7 @@ fn label_mean_predictions(
                     profile.as_str()
                 ))
             })?;
-            Ok(mean
-                .iter()
-                .map(|f| {
-                    f.iter()
-                        .zip(&gt[0])
-                        .map(|(d, p)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]])
-                        .collect()
-                })
-                .collect())
+            Ok(offset_trajectory(mean, &gt[0]))
         })
         .collect()
 }
