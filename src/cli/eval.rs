@@ -8,7 +8,8 @@ use clap::{Args, ValueEnum};
 use fc4dfs::bundle::model::{DecoderSection, ModelBundle, load_decoder_file};
 use fc4dfs::data::{Dataset, Profile, Split};
 use fc4dfs::eval::decoder_cv::{
-    AllFolds, CvConfig, CvRow, FoldId, cv_markdown, evaluate_fold, frame_errors, heatmap_sequence,
+    AllFolds, CvConfig, CvRow, FoldId, cv_markdown, error_colors, evaluate_fold, frame_errors,
+    heatmap_sequence,
 };
 use fc4dfs::eval::e2e::{
     E2eConfig, E2ePipeline, LandmarkSource, bundle_pipelines, e2e_markdown, evaluate_pipelines,
@@ -471,10 +472,7 @@ fn write_heatmaps(
         .map(|(variant, errors, mesh)| {
             let mean =
                 errors.iter().map(|&e| f64::from(e)).sum::<f64>() / errors.len().max(1) as f64;
-            let colors = errors
-                .iter()
-                .map(|e| fc4dfs::render::heat_color(e / max))
-                .collect();
+            let colors = error_colors(errors, max);
             (
                 format!("{variant} {mean:.2}MM"),
                 vec![truth.clone(), mesh.clone()],

@@ -5,10 +5,9 @@ use serde::Serialize;
 use super::e2e::{EvalError, decode_meshes};
 use super::metrics::MeanStd;
 use crate::data::{Dataset, Profile, Split};
-use crate::mesh::{Mesh, gather_points};
 use crate::nn::fc_lstm::LandmarkNormalizer;
 use crate::nn::miadnet::MeshDecoder;
-use crate::render::{RenderError, heat_color, render_colored};
+use crate::render::heat_color;
 
 /// A fold index or `"all"` (every fold's errors pooled).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -87,8 +86,8 @@ pub fn evaluate_fold(
     Ok((stats, sequences, frames))
 }
 
-/// The test sequence and frame every heatmap shows: the first test identity of `fold`,
-/// `label` with the `return` profile, at the apex frame of an `n`-frame sampling.
+/// The test sequence every heatmap shows: the first `return` sequence of `label` among the
+/// test identities of `fold`.
 pub fn heatmap_sequence(ds: &Dataset, fold: usize, label: &str) -> Result<usize, EvalError> {
     let li = ds
         .labels()
@@ -133,25 +132,12 @@ pub fn frame_errors(
     Ok((errors, meshes[1].clone()))
 }
 
-/// A heatmap panel: the mesh coloured by per-vertex error on `[0, max_mm]` (blue low, red high).
-pub fn heatmap_image(
-    vertices: &[[f32; 3]],
-    faces: &[[u32; 3]],
-    errors_mm: &[f32],
-    max_mm: f32,
-    size: u32,
-) -> Result<image::RgbImage, RenderError> {
-    let colors: Vec<[u8; 3]> = errors_mm
+/// Per-vertex colours of errors on `[0, max_mm]`: blue low, red high (the heatmaps).
+pub fn error_colors(errors_mm: &[f32], max_mm: f32) -> Vec<[u8; 3]> {
+    errors_mm
         .iter()
         .map(|e| heat_color(e / max_mm.max(1e-6)))
-        .collect();
-    let mesh = Mesh::new(vertices.to_vec(), faces.to_vec());
-    render_colored(&mesh, &colors, size, size)
-}
-
-/// Landmarks of a mesh in template order.
-pub fn landmarks_of(ds: &Dataset, mesh: &[[f32; 3]]) -> Vec<[f32; 3]> {
-    gather_points(mesh, ds.landmark_ids())
+        .collect()
 }
 
 /// `reports/decoder_cv.md`'s table: variants down, folds across, then the pooled mean.
@@ -183,6 +169,14 @@ pub fn cv_markdown(rows: &[CvRow]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn error_colors_run_from_blue_to_red_and_clamp() {
+        let c = error_colors(&[0.0, 2.0, 9.0], 2.0);
+        assert!(c[0][2] > 100 && c[0][0] == 0, "low is blue: {:?}", c[0]);
+        assert!(c[1][0] > 100 && c[1][2] == 0, "max is red: {:?}", c[1]);
+        assert_eq!(c[1], c[2], "above max clamps");
+    }
 
     #[test]
     fn fold_ids_serialise_as_numbers_and_all() {
