@@ -2,6 +2,7 @@
 
 pub mod decimate;
 pub mod io;
+pub mod laplacian;
 pub mod obj;
 pub mod ply;
 pub mod sampling;
