@@ -66,16 +66,21 @@ pub enum Variant {
     S2dMeshn,
     /// Both: the full MIADNet.
     Miad,
+    /// The full MIADNet learning the residual over a linear prior: a closed-form linear map
+    /// from landmark displacements to vertex displacements (the `pca` decoder fitted on the
+    /// same training frames, frozen), so `D_t = prior(delta lm_t) + MIADNet(...)`.
+    MiadLp,
     /// Linear PCA model with ridge-fitted coefficients ([`super::pca::PcaDecoder`]).
     Pca,
 }
 
 impl Variant {
-    pub const ALL: [Variant; 5] = [
+    pub const ALL: [Variant; 6] = [
         Variant::S2d,
         Variant::S2dLmn,
         Variant::S2dMeshn,
         Variant::Miad,
+        Variant::MiadLp,
         Variant::Pca,
     ];
 
@@ -85,6 +90,7 @@ impl Variant {
             Variant::S2dLmn => "s2d-lmn",
             Variant::S2dMeshn => "s2d-meshn",
             Variant::Miad => "miad",
+            Variant::MiadLp => "miad-lp",
             Variant::Pca => "pca",
         }
     }
@@ -95,12 +101,17 @@ impl Variant {
 
     /// Whether `lm_0` enters through the landmark decomposition embedding.
     pub fn uses_landmark_decomposition(self) -> bool {
-        matches!(self, Variant::S2dLmn | Variant::Miad)
+        matches!(self, Variant::S2dLmn | Variant::Miad | Variant::MiadLp)
     }
 
     /// Whether the neutral mesh enters through the identity extractor.
     pub fn uses_identity(self) -> bool {
-        matches!(self, Variant::S2dMeshn | Variant::Miad)
+        matches!(self, Variant::S2dMeshn | Variant::Miad | Variant::MiadLp)
+    }
+
+    /// Whether the network learns a residual over a frozen linear prior.
+    pub fn uses_linear_prior(self) -> bool {
+        self == Variant::MiadLp
     }
 }
 
@@ -115,7 +126,7 @@ impl std::str::FromStr for Variant {
     fn from_str(s: &str) -> Result<Self> {
         Self::parse(s).ok_or_else(|| {
             MiadError::Config(format!(
-                "unknown decoder variant {s:?} (expected s2d, s2d-lmn, s2d-meshn, miad or pca)"
+                "unknown decoder variant {s:?} (expected s2d, s2d-lmn, s2d-meshn, miad, miad-lp or pca)"
             ))
         })
     }
@@ -141,8 +152,11 @@ pub struct MiadConfig {
     /// displacement, so the network sees unit-scale inputs; 1 = no scaling).
     pub input_scale: f32,
     /// The last conv's output is multiplied by this to give `D_t` (the training set's RMS
-    /// vertex displacement, so the network predicts unit-scale values; 1 = no scaling).
+    /// vertex displacement, or of the residual over the linear prior, so the network
+    /// predicts unit-scale values; 1 = no scaling).
     pub output_scale: f32,
+    /// Components of the linear prior (`miad-lp` only; 0 = no prior).
+    pub prior_components: usize,
 }
 
 impl Default for MiadConfig {
@@ -157,6 +171,7 @@ impl Default for MiadConfig {
             lambda_init: 0.5,
             input_scale: 1.0,
             output_scale: 1.0,
+            prior_components: 0,
         }
     }
 }
@@ -193,6 +208,16 @@ impl MiadConfig {
         let all = self.decoder_filters.iter().chain(&self.encoder_filters);
         if all.copied().any(|c| c == 0) || self.mlp_hidden == 0 || self.landmark_count == 0 {
             return bad("every width must be positive".into());
+        }
+        match (self.variant.uses_linear_prior(), self.prior_components) {
+            (true, 0) => return bad("the miad-lp variant needs prior_components > 0".into()),
+            (false, k) if k > 0 => {
+                return bad(format!(
+                    "prior_components {k} given to the {} variant, which has no linear prior",
+                    self.variant
+                ));
+            }
+            _ => {}
         }
         let positive = |x: f32| x.is_finite() && x > 0.0;
         if !positive(self.input_scale) || !positive(self.output_scale) {
@@ -286,6 +311,49 @@ pub struct MiadNet {
     decoder: Vec<SpiralConv>,
     joins: Vec<Join>,
     output: SpiralConv,
+    prior: Option<LinearPrior>,
+}
+
+/// The frozen linear prior of `miad-lp`: `D = ((delta - mu_L) C) B + mu_M`, the `pca`
+/// decoder's map in factored form (`C` `[3L, K]` the ridge solve, `B` `[K, 3V]` the mesh
+/// block of the basis), stored beside the network's weights under `prior.*`.
+#[derive(Debug, Clone)]
+pub struct LinearPrior {
+    lm_mean: Tensor,
+    coef: Tensor,
+    basis: Tensor,
+    mesh_mean: Tensor,
+}
+
+/// The variable names of the prior in a decoder's weights file.
+pub const PRIOR_VARS: [&str; 4] = [
+    "prior.lm_mean",
+    "prior.coef",
+    "prior.basis",
+    "prior.mesh_mean",
+];
+
+impl LinearPrior {
+    fn new(vb: &VarBuilder, landmarks: usize, vertices: usize, k: usize) -> Result<Self> {
+        let zero = candle_nn::Init::Const(0.0);
+        let (nl, nv) = (3 * landmarks, 3 * vertices);
+        Ok(Self {
+            lm_mean: vb.get_with_hints((1, nl), "prior.lm_mean", zero)?,
+            coef: vb.get_with_hints((nl, k), "prior.coef", zero)?,
+            basis: vb.get_with_hints((k, nv), "prior.basis", zero)?,
+            mesh_mean: vb.get_with_hints((1, nv), "prior.mesh_mean", zero)?,
+        })
+    }
+
+    /// `[T, 3L]` landmark displacements (normalised units) -> `[T, 3V]` vertex displacements.
+    /// The prior is frozen: its tensors are detached, so no gradient reaches them.
+    fn forward(&self, delta: &Tensor) -> CandleResult<Tensor> {
+        delta
+            .broadcast_sub(&self.lm_mean.detach())?
+            .matmul(&self.coef.detach())?
+            .matmul(&self.basis.detach())?
+            .broadcast_add(&self.mesh_mean.detach())
+    }
 }
 
 impl MiadNet {
@@ -356,6 +424,15 @@ impl MiadNet {
         }
         let last = config.decoder_filters[top];
         let output = SpiralConv::new(vb.pp("out"), hierarchy.level(0).clone(), last, 3, false)?;
+        let prior = match config.prior_components {
+            0 => None,
+            k => Some(LinearPrior::new(
+                &vb,
+                config.landmark_count,
+                hierarchy.level(0).vertex_count(),
+                k,
+            )?),
+        };
         Ok(Self {
             config,
             hierarchy,
@@ -366,6 +443,7 @@ impl MiadNet {
             decoder,
             joins,
             output,
+            prior,
         })
     }
 
@@ -425,7 +503,17 @@ impl MiadNet {
             * self.config.decoder_filters[0];
         let mlps = 2 * (lm_dim * self.config.mlp_hidden + self.config.mlp_hidden * z_dim);
         let mlps = if self.mlp_n.is_some() { mlps } else { mlps / 2 };
-        convs + attention + mlps
+        let prior = self.config.prior_components
+            * 2
+            * (lm_dim + 3 * self.hierarchy.level(0).vertex_count());
+        convs + attention + mlps + prior
+    }
+
+    /// The linear prior alone as a decoder (`miad-lp` only): what the network improves on.
+    pub fn prior_only(&self) -> Option<PriorOnly<'_>> {
+        self.prior
+            .as_ref()
+            .map(|prior| PriorOnly { model: self, prior })
     }
 
     /// Decodes and also returns the generator's feature map at every level (index = level,
@@ -447,6 +535,10 @@ impl MiadNet {
             )));
         }
         let frames = delta.dim(0)?;
+        let prior = match &self.prior {
+            Some(p) => Some(p.forward(&delta)?),
+            None => None,
+        };
         let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
         let mut z = self.mlp_m.forward(&delta)?;
         if let (Some(mlp_n), Some(lambda)) = (&self.mlp_n, &self.lambda) {
@@ -459,10 +551,14 @@ impl MiadNet {
             x = self.generator_level(level, &x, level < top, features)?;
             trace[level] = Some(x.clone());
         }
-        let out = scaled(
+        let mut out = scaled(
             self.output.forward(&x)?,
             f64::from(self.config.output_scale),
         )?;
+        if let Some(prior) = prior {
+            let v = self.hierarchy.level(0).vertex_count();
+            out = (out + prior.reshape((frames, v, 3))?)?;
+        }
         Ok((out, trace.into_iter().flatten().collect()))
     }
 
@@ -599,6 +695,61 @@ impl MeshDecoder for MiadNet {
     ) -> Result<Tensor> {
         Ok(self.decode_with_levels(features, delta_lm, lm0)?.0)
     }
+}
+
+/// The linear prior of a `miad-lp` model as a decoder of its own.
+pub struct PriorOnly<'a> {
+    model: &'a MiadNet,
+    prior: &'a LinearPrior,
+}
+
+impl MeshDecoder for PriorOnly<'_> {
+    fn vertex_count(&self) -> usize {
+        self.model.vertex_count()
+    }
+
+    fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures> {
+        Ok(IdentityFeatures {
+            neutral: self.model.neutral_tensor(neutral)?,
+            levels: Vec::new(),
+            skip_parts: Vec::new(),
+        })
+    }
+
+    fn decode(
+        &self,
+        _features: &IdentityFeatures,
+        delta_lm: &Tensor,
+        lm0: &Tensor,
+    ) -> Result<Tensor> {
+        let (delta, _) = self.model.flatten_landmarks(delta_lm, lm0)?;
+        let frames = delta.dim(0)?;
+        let v = self.model.vertex_count();
+        Ok(self.prior.forward(&delta)?.reshape((frames, v, 3))?)
+    }
+}
+
+/// Writes the parts of a fitted linear map into a `miad-lp` model's `prior.*` variables
+/// (`parts` in [`PRIOR_VARS`] order; shapes must match the model's).
+pub fn install_prior(varmap: &VarMap, parts: [&Tensor; 4]) -> Result<()> {
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| MiadError::Config("decoder variables are poisoned".into()))?;
+    for (name, value) in PRIOR_VARS.iter().zip(parts) {
+        let var = vars.get(*name).ok_or_else(|| {
+            MiadError::Config(format!("the decoder has no {name} (not miad-lp?)"))
+        })?;
+        if var.dims() != value.dims() {
+            return Err(MiadError::Config(format!(
+                "{name} is {:?}, the fitted prior gives {:?}",
+                var.dims(),
+                value.dims()
+            )));
+        }
+        var.set(&value.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
 }
 
 /// `x * factor`, skipping the op when the factor is 1 (old bundles, tests).
@@ -823,6 +974,88 @@ mod tests {
             .decode(&other.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
         assert!(diff(&a, &c) > 1e-5);
+    }
+
+    #[test]
+    fn miad_lp_adds_a_frozen_linear_prior() {
+        let (h, pos) = hierarchy();
+        let cfg = MiadConfig {
+            prior_components: 2,
+            ..small_config(Variant::MiadLp)
+        };
+        let (model, vars) = MiadNet::fresh(cfg.clone(), h.clone()).unwrap();
+        let dev = Device::Cpu;
+        let (nl, nv) = (15, 168 * 3);
+        let mu_l = Tensor::randn(0f32, 0.1, (1, nl), &dev).unwrap();
+        let coef = Tensor::randn(0f32, 1.0, (nl, 2), &dev).unwrap();
+        let basis = Tensor::randn(0f32, 1.0, (2, nv), &dev).unwrap();
+        let mu_m = Tensor::randn(0f32, 0.1, (1, nv), &dev).unwrap();
+        install_prior(&vars, [&mu_l, &coef, &basis, &mu_m]).unwrap();
+        let wrong = Tensor::zeros((nl, 3), DType::F32, &dev).unwrap();
+        assert!(install_prior(&vars, [&mu_l, &wrong, &basis, &mu_m]).is_err());
+        let (neutral, lm0, delta) = inputs(3, &pos);
+        let feats = model.encode(&neutral).unwrap();
+        let full = model.decode(&feats, &delta, &lm0).unwrap();
+        let prior = model.prior_only().unwrap();
+        let lin = prior
+            .decode(&prior.encode(&neutral).unwrap(), &delta, &lm0)
+            .unwrap();
+        let want = delta
+            .reshape((3, nl))
+            .unwrap()
+            .broadcast_sub(&mu_l)
+            .unwrap()
+            .matmul(&coef)
+            .unwrap()
+            .matmul(&basis)
+            .unwrap()
+            .broadcast_add(&mu_m)
+            .unwrap()
+            .reshape((3, 168, 3))
+            .unwrap();
+        assert!(diff(&lin, &want) < 1e-4, "{}", diff(&lin, &want));
+        assert!(diff(&full, &lin) > 1e-5, "the network adds a residual");
+        // the prior is frozen: no gradient reaches it, every other parameter gets one
+        let target = Tensor::randn(0f32, 1.0, full.dims(), &dev).unwrap();
+        let grads = (&full - target)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        {
+            let data = vars.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                let frozen = PRIOR_VARS.contains(&name.as_str());
+                assert_eq!(grads.get(var).is_none(), frozen, "{name}");
+            }
+        }
+        // save and reload give the same outputs, prior included
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("miad_lp.safetensors");
+        MiadNet::save(&vars, &path).unwrap();
+        let (loaded, _) = MiadNet::load(cfg, h.clone(), &path).unwrap();
+        let again = loaded
+            .decode(&loaded.encode(&neutral).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert_eq!(diff(&full, &again), 0.0);
+        // with the output conv zeroed (the training start), the model is the prior exactly
+        for (name, var) in vars.data().lock().unwrap().iter() {
+            if name.starts_with("out.") {
+                var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
+            }
+        }
+        let zeroed = model.decode(&feats, &delta, &lm0).unwrap();
+        assert!(diff(&zeroed, &lin) < 1e-6);
+        // a prior needs the miad-lp variant and the variant needs a prior
+        assert!(MiadNet::fresh(small_config(Variant::MiadLp), h.clone()).is_err());
+        let lp_miad = MiadConfig {
+            prior_components: 2,
+            ..small_config(Variant::Miad)
+        };
+        assert!(MiadNet::fresh(lp_miad, h).is_err());
     }
 
     #[test]

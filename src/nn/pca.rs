@@ -215,6 +215,9 @@ pub struct PcaDecoder {
     mean_lm: Tensor,
     /// `(B_M^T (B_L B_L^T + alpha I)^-1 B_L)^T`: `[3L, 3V]`.
     regressor_t: Tensor,
+    /// The same map in factored form: `B_L^T (B_L B_L^T + alpha I)^-1` `[3L, K]` and `B_M` `[K, 3V]`.
+    coef: Tensor,
+    basis_mesh: Tensor,
 }
 
 impl PcaDecoder {
@@ -273,11 +276,10 @@ impl PcaDecoder {
             .sum();
         let alpha = config.ridge * trace / k as f64;
         let inverse = ridge_inverse(&a, alpha)?;
-        let regressor_t = b_lm
-            .t()?
-            .matmul(&inverse)?
-            .matmul(&b_mesh)?
-            .to_dtype(DType::F32)?;
+        let coef = b_lm.t()?.matmul(&inverse)?;
+        let regressor_t = coef.matmul(&b_mesh)?.to_dtype(DType::F32)?;
+        let coef = coef.to_dtype(DType::F32)?;
+        let basis_mesh = b_mesh.to_dtype(DType::F32)?;
         let mean_mesh = mean.narrow(0, 0, nv)?.reshape((1, nv))?;
         let mean_lm = mean.narrow(0, nv, nl)?.reshape((1, nl))?;
         Ok(Self {
@@ -290,7 +292,27 @@ impl PcaDecoder {
             mean_mesh,
             mean_lm,
             regressor_t,
+            coef,
+            basis_mesh,
         })
+    }
+
+    /// The displacement map in factored form, for a linear prior:
+    /// `D = ((delta - mu_L) C) B_M + mu_M` as `[mu_L [1, 3L], C [3L, K], B_M [K, 3V], mu_M [1, 3V]]`.
+    /// Only a [`PcaTarget::Displacement`] model is a map of the displacements alone.
+    pub fn linear_parts(&self) -> Result<[Tensor; 4], PcaError> {
+        if self.config.target != PcaTarget::Displacement {
+            return Err(PcaError::File {
+                path: "(fitted model)".into(),
+                message: "only a displacement PCA is a linear prior".into(),
+            });
+        }
+        Ok([
+            self.mean_lm.clone(),
+            self.coef.clone(),
+            self.basis_mesh.contiguous()?,
+            self.mean_mesh.clone(),
+        ])
     }
 
     pub fn config(&self) -> &PcaConfig {
@@ -598,6 +620,39 @@ mod tests {
                 assert!(err < 1e-3, "{target:?}: unseen error {err}");
             }
         }
+    }
+
+    #[test]
+    fn linear_parts_give_the_same_map() {
+        let (frames, _) = low_rank_frames(3, 30, 3);
+        let model = fit(PcaTarget::Displacement, &frames);
+        let [mu_l, c, b, mu_m] = model.linear_parts().unwrap();
+        assert_eq!(c.dims(), [3 * L, 3]);
+        assert_eq!(b.dims(), [3, 3 * V]);
+        for frame in &frames[..3] {
+            let dlm = Tensor::from_slice(&frame[2], (1, 3 * L), &Device::Cpu).unwrap();
+            let got: Vec<f32> = dlm
+                .broadcast_sub(&mu_l)
+                .unwrap()
+                .matmul(&c)
+                .unwrap()
+                .matmul(&b)
+                .unwrap()
+                .broadcast_add(&mu_m)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let want = decode(&model, frame);
+            let err = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(err < 1e-4, "factored vs full map: {err}");
+        }
+        assert!(fit(PcaTarget::Mesh, &frames).linear_parts().is_err());
     }
 
     #[test]
