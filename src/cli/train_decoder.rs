@@ -11,13 +11,14 @@ use rand::{Rng, RngCore};
 use fc4dfs::bundle::Topology;
 use fc4dfs::bundle::model::{self as bmodel, DecoderSection};
 use fc4dfs::data::{Dataset, Split};
+use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
 use fc4dfs::nn::fc_lstm::LandmarkNormalizer;
-use fc4dfs::nn::miadnet::{MiadConfig, MiadNet, Variant};
-use fc4dfs::nn::pca::PcaConfig;
+use fc4dfs::nn::miadnet::{MeshDecoder, MiadConfig, MiadNet, Variant, install_prior};
+use fc4dfs::nn::pca::{PcaConfig, PcaDecoder};
 use fc4dfs::train::decoder::{
-    DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, displacement_scales,
-    fit_pca, train_decoder, vertex_loss_weights,
+    DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, LrSchedule,
+    displacement_scales, fit_pca, train_decoder, vertex_loss_weights,
 };
 
 /// Decoder variants on the command line.
@@ -29,7 +30,19 @@ pub enum DecoderVariantArg {
     S2dLmn,
     #[value(name = "s2d-meshn")]
     S2dMeshn,
+    /// MIADNet over a frozen linear prior (the default bundle's decoder).
+    #[value(name = "miad-lp")]
+    MiadLp,
     Pca,
+}
+
+/// Learning-rate schedules on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LrScheduleArg {
+    /// Multiplied by `--lr-decay` after every epoch (the paper).
+    Exponential,
+    /// Per-step cosine from `--lr` to `--lr-min-ratio` of it.
+    Cosine,
 }
 
 impl From<DecoderVariantArg> for Variant {
@@ -39,6 +52,7 @@ impl From<DecoderVariantArg> for Variant {
             DecoderVariantArg::S2d => Variant::S2d,
             DecoderVariantArg::S2dLmn => Variant::S2dLmn,
             DecoderVariantArg::S2dMeshn => Variant::S2dMeshn,
+            DecoderVariantArg::MiadLp => Variant::MiadLp,
             DecoderVariantArg::Pca => Variant::Pca,
         }
     }
@@ -56,7 +70,7 @@ pub struct TrainDecoderArgs {
     #[arg(
         long,
         value_enum,
-        default_value = "miad",
+        default_value = "miad-lp",
         env = "FC4DFS_DECODER_VARIANT"
     )]
     pub variant: DecoderVariantArg,
@@ -75,13 +89,37 @@ pub struct TrainDecoderArgs {
     pub sequences_per_batch: usize,
     #[arg(long, default_value_t = 1e-3, env = "FC4DFS_DECODER_LR")]
     pub lr: f64,
-    /// The learning rate is multiplied by this after every epoch.
+    /// The learning rate is multiplied by this after every epoch (`--lr-schedule exponential`).
     #[arg(long, default_value_t = 0.99, env = "FC4DFS_DECODER_LR_DECAY")]
     pub lr_decay: f64,
+    #[arg(
+        long,
+        value_enum,
+        default_value = "exponential",
+        env = "FC4DFS_DECODER_LR_SCHEDULE"
+    )]
+    pub lr_schedule: LrScheduleArg,
+    /// Where the cosine schedule ends, as a share of `--lr`.
+    #[arg(long, default_value_t = 0.02, env = "FC4DFS_DECODER_LR_MIN_RATIO")]
+    pub lr_min_ratio: f64,
+    /// Weight of the smoothness term (L1 on the uniform Laplacian of the displacement error);
+    /// 0 is the paper's loss.
+    #[arg(long, default_value_t = 0.0, env = "FC4DFS_DECODER_LAPLACIAN_WEIGHT")]
+    pub laplacian_weight: f32,
+    /// `pca`, and `miad-lp`'s linear prior: principal components kept.
+    #[arg(long, default_value_t = PcaConfig::default().components, env = "FC4DFS_DECODER_PRIOR_COMPONENTS")]
+    pub prior_components: usize,
+    /// `pca` and `miad-lp`: ridge strength of the landmark fit, relative to the mean diagonal.
+    #[arg(long, default_value_t = PcaConfig::default().ridge, env = "FC4DFS_DECODER_PRIOR_RIDGE")]
+    pub prior_ridge: f64,
+    /// `miad-lp`: batches of `--frames-per-batch` frames the prior is fitted on (with the
+    /// run's seed: the same fit as `--variant pca --steps-per-epoch` this many).
+    #[arg(long, default_value_t = 100, env = "FC4DFS_DECODER_PRIOR_BATCHES")]
+    pub prior_batches: usize,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
-    /// Output weights; default `<bundle>/miadnet.safetensors` for `miad` on the train split,
-    /// else `<bundle>/ablations/dec_<variant>_fold<K>.safetensors`.
+    /// Output weights; default `<bundle>/miadnet.safetensors` for `miad-lp` on the train split,
+    /// else `<bundle>/ablations/dec_<variant>_<train|foldK>.safetensors`.
     #[arg(long, env = "FC4DFS_DECODER_OUT")]
     pub out: Option<PathBuf>,
     /// Start over instead of resuming from the checkpoint.
@@ -185,6 +223,7 @@ const OUTPUT_INIT_SCALE: f64 = 0.1;
 const SCALE_BATCHES: usize = 24;
 const SCALE_SEED: u64 = 0x5ca1e;
 
+/// Scales the output conv's initial weights (0: the conv and its bias start at zero).
 fn shrink_output_layer(varmap: &candle_nn::VarMap, scale: f64) -> anyhow::Result<()> {
     let vars = varmap
         .data()
@@ -194,7 +233,56 @@ fn shrink_output_layer(varmap: &candle_nn::VarMap, scale: f64) -> anyhow::Result
         .get("out.weight")
         .ok_or_else(|| anyhow::anyhow!("decoder has no `out.weight`"))?;
     weight.set(&(weight.as_tensor() * scale)?)?;
+    if scale == 0.0 {
+        if let Some(bias) = vars.get("out.bias") {
+            bias.set(&bias.as_tensor().zeros_like()?)?;
+        }
+    }
     Ok(())
+}
+
+/// The PCA settings of `--variant pca` and of `miad-lp`'s prior.
+fn pca_config(args: &TrainDecoderArgs) -> anyhow::Result<PcaConfig> {
+    anyhow::ensure!(
+        args.prior_components > 0,
+        "--prior-components must be positive"
+    );
+    anyhow::ensure!(
+        args.prior_ridge.is_finite() && args.prior_ridge >= 0.0,
+        "--prior-ridge must be finite and non-negative"
+    );
+    Ok(PcaConfig {
+        components: args.prior_components,
+        ridge: args.prior_ridge,
+        ..PcaConfig::default()
+    })
+}
+
+/// The `miad-lp` linear prior: the displacement PCA fitted on `--prior-batches` batches of
+/// the run's training frames, drawn with the run's seed.
+fn fit_prior(
+    args: &TrainDecoderArgs,
+    source: &mut dyn FrameBatchSource,
+    topology: &Topology,
+) -> anyhow::Result<PcaDecoder> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let config = pca_config(args)?;
+    let started = std::time::Instant::now();
+    let prior = fit_pca(
+        source,
+        &mut rng,
+        config,
+        topology.template.vertices.len(),
+        topology.landmarks.len(),
+        args.prior_batches,
+        args.frames_per_batch,
+    )?;
+    tracing::info!(
+        components = prior.components(),
+        seconds = started.elapsed().as_secs_f64(),
+        "linear prior fitted"
+    );
+    Ok(prior)
 }
 
 fn decoder_output(args: &TrainDecoderArgs, variant: Variant) -> PathBuf {
@@ -202,7 +290,7 @@ fn decoder_output(args: &TrainDecoderArgs, variant: Variant) -> PathBuf {
         return out.clone();
     }
     match (variant, args.fold) {
-        (Variant::Miad, None) => args.bundle.join(bmodel::MIADNET_FILE),
+        (Variant::MiadLp, None) => args.bundle.join(bmodel::MIADNET_FILE),
         (v, fold) => args.bundle.join("ablations").join(format!(
             "dec_{}_{}.safetensors",
             v.as_str(),
@@ -248,7 +336,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         let pca = fit_pca(
             &mut source,
             &mut rng,
-            PcaConfig::default(),
+            pca_config(&args)?,
             topology.template.vertices.len(),
             topology.landmarks.len(),
             args.steps_per_epoch,
@@ -260,30 +348,53 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             config: None,
         }
     } else {
+        let prior = if variant.uses_linear_prior() {
+            Some(fit_prior(&args, &mut source, &topology)?)
+        } else {
+            None
+        };
         let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
         let (input_scale, output_scale) = displacement_scales(
             &mut source,
             &mut scale_rng,
             SCALE_BATCHES,
             args.frames_per_batch,
+            prior.as_ref().map(|p| p as &dyn MeshDecoder),
         )?;
         tracing::info!(
             input_scale,
             output_scale,
-            "decoder displacement scales (normalised units)"
+            "decoder displacement scales (normalised units; output: of the residual over the prior, if any)"
         );
         let config = MiadConfig {
             input_scale,
             output_scale,
+            prior_components: prior.as_ref().map_or(0, PcaDecoder::components),
             ..MiadConfig::for_variant(variant)
         };
         let hierarchy = bmodel::hierarchy_of(&topology).map_err(anyhow::Error::msg)?;
         let (model, mut varmap) = MiadNet::fresh(config.clone(), Arc::new(hierarchy))?;
-        shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?;
+        match &prior {
+            // the residual starts at exactly zero: a fresh miad-lp is its linear prior
+            Some(p) => {
+                let [a, b, c, d] = p.linear_parts()?;
+                install_prior(&varmap, [&a, &b, &c, &d])?;
+                shrink_output_layer(&varmap, 0.0)?;
+            }
+            None => shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?,
+        }
         let template_n = source.norm_all(&topology.template.vertices);
         let lm_n = source.landmarks(&template_n);
-        let weights = vertex_loss_weights(&template_n, &lm_n, LossConfig::default().weight_floor);
-        let loss = DecoderLoss::new(&weights, LossConfig::default())?;
+        let loss_cfg = LossConfig {
+            laplacian_weight: args.laplacian_weight,
+            ..LossConfig::default()
+        };
+        let weights = vertex_loss_weights(&template_n, &lm_n, loss_cfg.weight_floor);
+        let mut loss = DecoderLoss::new(&weights, loss_cfg)?;
+        if args.laplacian_weight > 0.0 {
+            let lap = UniformLaplacian::new(template_n.len(), &topology.template.faces);
+            loss = loss.with_laplacian(&lap)?;
+        }
         let train_cfg = DecoderTrainConfig {
             epochs: args.epochs,
             steps_per_epoch: args.steps_per_epoch,
@@ -291,6 +402,12 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             sequences_per_batch: args.sequences_per_batch,
             learning_rate: args.lr,
             lr_decay: args.lr_decay,
+            lr_schedule: match args.lr_schedule {
+                LrScheduleArg::Exponential => LrSchedule::Exponential,
+                LrScheduleArg::Cosine => LrSchedule::Cosine,
+            },
+            lr_min_ratio: args.lr_min_ratio,
+            loss: loss_cfg,
             seed: args.seed,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             ..DecoderTrainConfig::default()
@@ -313,7 +430,13 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         )?;
         MiadNet::save(&varmap, &out)?;
         let history = out.with_extension("history.json");
-        std::fs::write(&history, serde_json::to_string_pretty(&report)?)?;
+        let record = serde_json::json!({
+            "history": report.history,
+            "resumed_from_epoch": report.resumed_from_epoch,
+            "seconds": report.seconds,
+            "train": train_cfg,
+        });
+        std::fs::write(&history, serde_json::to_string_pretty(&record)?)?;
         DecoderSection {
             variant,
             config: Some(config),

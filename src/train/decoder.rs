@@ -5,15 +5,21 @@
 //!
 //! `L = mean_{t,v,xyz}(w_v |D^_t,v - D_t,v|) + displacement_weight * mean_{t,v,xyz}(|D^_t,v - D_t,v|)`
 //!
+//! `+ laplacian_weight * mean_{t,v,xyz}(|(L D^_t)_v - (L D_t)_v|)`
+//!
 //! where, since `M^_t = M_0 + D^_t`, the vertex error equals the displacement error; `w_v`
 //! (see [`vertex_loss_weights`]) is S2D's landmark-proximity weight
 //! `floor + (1 - floor)(1 - d_v / d_max)`, `d_v` the distance from template vertex `v` to the
 //! nearest inner landmark (17..67: not the jaw line), normalised to mean 1. The floor
 //! (default 0.1) keeps far vertices (forehead, neck) in the loss; the small unweighted
-//! displacement term (default weight 0.1) does too, uniformly.
+//! displacement term (default weight 0.1) does too, uniformly. The optional smoothness term
+//! (`L` the template's uniform graph Laplacian, default weight 0: the paper's loss) asks the
+//! prediction to be exactly as smooth as the data: per-vertex noise that a vertex L1 barely
+//! sees is the whole of the Laplacian difference.
 //!
 //! Optimiser: Adam ([`crate::train::adam::Adam`], weight decay 0), lr `1e-3` decayed by
-//! `0.99` per epoch. Checkpoints are written after every epoch: `checkpoint.safetensors`
+//! `0.99` per epoch (the paper), or a per-step cosine from the lr down to `lr_min_ratio`
+//! of it. The `prior.*` variables of a `miad-lp` model are frozen (not given to Adam). Checkpoints are written after every epoch: `checkpoint.safetensors`
 //! (weights), `checkpoint.adam.safetensors` (Adam moments and step) and `checkpoint.json`
 //! (epochs done, next lr, loss history, written last); a run given the same directory resumes
 //! from them on the same trajectory. `loss_history.json` has one record per epoch.
@@ -28,7 +34,8 @@ use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::nn::miadnet::{MeshDecoder, MiadError, MiadNet};
+use crate::mesh::laplacian::UniformLaplacian;
+use crate::nn::miadnet::{MeshDecoder, MiadError, MiadNet, PRIOR_VARS};
 use crate::nn::pca::{PcaConfig, PcaDecoder, PcaError, PcaFitData};
 use crate::train::adam::{Adam, AdamError, AdamParams};
 
@@ -195,13 +202,15 @@ impl FrameBatchSource for InMemorySource {
 }
 
 /// Loss hyper-parameters.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LossConfig {
     /// Minimum landmark-proximity weight (before normalising to mean 1).
     pub weight_floor: f32,
     /// Weight of the unweighted L1 displacement term.
     pub displacement_weight: f32,
+    /// Weight of the L1 term on the Laplacian of the displacement (0: the paper's loss).
+    pub laplacian_weight: f32,
 }
 
 impl Default for LossConfig {
@@ -209,6 +218,7 @@ impl Default for LossConfig {
         Self {
             weight_floor: 0.1,
             displacement_weight: 0.1,
+            laplacian_weight: 0.0,
         }
     }
 }
@@ -264,6 +274,53 @@ pub fn vertex_loss_weights(vertices: &[[f32; 3]], landmarks: &[[f32; 3]], floor:
 pub struct DecoderLoss {
     weights: Tensor,
     config: LossConfig,
+    laplacian: Option<LaplacianOp>,
+}
+
+/// The uniform Laplacian as tensors: `L x = x - sum_k w[v, k] x[nb[v, k]]`, neighbours padded
+/// to the largest degree with weight 0.
+#[derive(Debug, Clone)]
+struct LaplacianOp {
+    /// `[V * K]` neighbour ids.
+    ids: Tensor,
+    /// `[1, V, K, 1]`: `1 / deg(v)` or 0 for padding.
+    weights: Tensor,
+    degree: usize,
+}
+
+impl LaplacianOp {
+    fn new(lap: &UniformLaplacian) -> Result<Self> {
+        let (v, k) = (lap.vertex_count(), lap.max_degree().max(1));
+        let mut ids = Vec::with_capacity(v * k);
+        let mut weights = Vec::with_capacity(v * k);
+        for (i, nb) in lap.neighbours().iter().enumerate() {
+            let w = if nb.is_empty() {
+                0.0
+            } else {
+                1.0 / nb.len() as f32
+            };
+            for slot in 0..k {
+                ids.push(nb.get(slot).copied().unwrap_or(i as u32));
+                weights.push(if slot < nb.len() { w } else { 0.0 });
+            }
+        }
+        let dev = Device::Cpu;
+        Ok(Self {
+            ids: Tensor::from_vec(ids, v * k, &dev)?,
+            weights: Tensor::from_vec(weights, (1, v, k, 1), &dev)?,
+            degree: k,
+        })
+    }
+
+    /// `L x` for `x` `[T, V, 3]`.
+    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let (t, v, c) = x.dims3()?;
+        let gathered = x
+            .index_select(&self.ids, 1)?
+            .reshape((t, v, self.degree, c))?;
+        let mean = gathered.broadcast_mul(&self.weights)?.sum(2)?;
+        Ok((x - mean)?)
+    }
 }
 
 /// The parts of one loss evaluation.
@@ -272,6 +329,9 @@ pub struct LossParts {
     pub total: f32,
     pub weighted_vertex: f32,
     pub displacement: f32,
+    /// The unweighted Laplacian term (0 without one).
+    #[serde(default)]
+    pub laplacian: f32,
 }
 
 impl DecoderLoss {
@@ -282,14 +342,45 @@ impl DecoderLoss {
                 "vertex weights must be finite and non-negative".into(),
             ));
         }
+        if !(config.laplacian_weight.is_finite() && config.laplacian_weight >= 0.0) {
+            return Err(DecoderTrainError::Config(format!(
+                "laplacian_weight must be finite and non-negative, got {}",
+                config.laplacian_weight
+            )));
+        }
         Ok(Self {
             weights: Tensor::from_slice(weights, (1, weights.len(), 1), &Device::Cpu)?,
             config,
+            laplacian: None,
         })
+    }
+
+    /// Adds the smoothness term over the template's uniform Laplacian `lap` (its weight is
+    /// the config's `laplacian_weight`).
+    pub fn with_laplacian(mut self, lap: &UniformLaplacian) -> Result<Self> {
+        if Some(&lap.vertex_count()) != self.weights.dims().get(1) {
+            return Err(DecoderTrainError::Config(format!(
+                "the Laplacian has {} vertices, the loss weights {}",
+                lap.vertex_count(),
+                self.weights.dims()[1]
+            )));
+        }
+        self.laplacian = Some(LaplacianOp::new(lap)?);
+        Ok(self)
     }
 
     /// The loss tensor (scalar) for predicted and target displacements `[T, V, 3]`.
     pub fn compute(&self, pred: &Tensor, target: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (total, weighted, plain, _) = self.compute_all(pred, target)?;
+        Ok((total, weighted, plain))
+    }
+
+    /// [`Self::compute`] and the Laplacian term (`None` without one).
+    fn compute_all(
+        &self,
+        pred: &Tensor,
+        target: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor, Option<Tensor>)> {
         if pred.dims() != target.dims() || pred.dims().get(1) != self.weights.dims().get(1) {
             return Err(DecoderTrainError::Batch(format!(
                 "prediction {:?} vs target {:?} vs {} weights",
@@ -298,19 +389,33 @@ impl DecoderLoss {
                 self.weights.dims()[1]
             )));
         }
-        let abs = (pred - target)?.abs()?;
+        let diff = (pred - target)?;
+        let abs = diff.abs()?;
         let weighted = abs.broadcast_mul(&self.weights)?.mean_all()?;
         let plain = abs.mean_all()?;
-        let total = (&weighted + (&plain * self.config.displacement_weight as f64)?)?;
-        Ok((total, weighted, plain))
+        let mut total = (&weighted + (&plain * self.config.displacement_weight as f64)?)?;
+        let lap = match &self.laplacian {
+            Some(op) if self.config.laplacian_weight > 0.0 => {
+                // L is linear: L pred - L target = L (pred - target)
+                let term = op.apply(&diff)?.abs()?.mean_all()?;
+                total = (total + (&term * f64::from(self.config.laplacian_weight))?)?;
+                Some(term)
+            }
+            _ => None,
+        };
+        Ok((total, weighted, plain, lap))
     }
 
     fn parts(&self, pred: &Tensor, target: &Tensor) -> Result<(Tensor, LossParts)> {
-        let (total, weighted, plain) = self.compute(pred, target)?;
+        let (total, weighted, plain, lap) = self.compute_all(pred, target)?;
         let parts = LossParts {
             total: total.to_scalar()?,
             weighted_vertex: weighted.to_scalar()?,
             displacement: plain.to_scalar()?,
+            laplacian: match lap {
+                Some(t) => t.to_scalar()?,
+                None => 0.0,
+            },
         };
         Ok((total, parts))
     }
@@ -329,8 +434,11 @@ pub struct DecoderTrainConfig {
     /// gradient chase one expression, and 200 steps left the decoder worse than zero.
     pub sequences_per_batch: usize,
     pub learning_rate: f64,
-    /// Multiplies the learning rate after every epoch.
+    /// Multiplies the learning rate after every epoch (the exponential schedule).
     pub lr_decay: f64,
+    pub lr_schedule: LrSchedule,
+    /// The cosine schedule ends at this share of the learning rate.
+    pub lr_min_ratio: f64,
     pub seed: u64,
     pub loss: LossConfig,
     /// Draw a progress bar on a terminal.
@@ -346,10 +454,33 @@ impl Default for DecoderTrainConfig {
             sequences_per_batch: 4,
             learning_rate: 1e-3,
             lr_decay: 0.99,
+            lr_schedule: LrSchedule::Exponential,
+            lr_min_ratio: 0.02,
             seed: 0,
             loss: LossConfig::default(),
             progress: true,
         }
+    }
+}
+
+/// How the learning rate moves during training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// Multiplied by `lr_decay` after every epoch (the paper).
+    #[default]
+    Exponential,
+    /// Per step, `lr_min + (lr - lr_min)(1 + cos(pi s / S)) / 2` over all `S` steps.
+    Cosine,
+}
+
+impl DecoderTrainConfig {
+    /// The cosine schedule's learning rate at global step `step`.
+    pub fn cosine_lr(&self, step: usize) -> f64 {
+        let total = (self.epochs * self.steps_per_epoch).max(1) as f64;
+        let min = self.learning_rate * self.lr_min_ratio;
+        let phase = (step as f64 / total).min(1.0);
+        min + (self.learning_rate - min) * 0.5 * (1.0 + (std::f64::consts::PI * phase).cos())
     }
 }
 
@@ -361,6 +492,8 @@ pub struct EpochRecord {
     pub mean_loss: f32,
     pub mean_weighted_vertex: f32,
     pub mean_displacement: f32,
+    #[serde(default)]
+    pub mean_laplacian: f32,
     pub seconds: f64,
     pub frames: usize,
 }
@@ -417,6 +550,7 @@ pub fn train_step_groups(
         total: 0.0,
         weighted_vertex: 0.0,
         displacement: 0.0,
+        laplacian: 0.0,
     };
     for batch in groups {
         let share = batch.frames() as f64 / frames as f64;
@@ -431,6 +565,7 @@ pub fn train_step_groups(
         parts.total += group_parts.total * share as f32;
         parts.weighted_vertex += group_parts.weighted_vertex * share as f32;
         parts.displacement += group_parts.displacement * share as f32;
+        parts.laplacian += group_parts.laplacian * share as f32;
     }
     if let Some(total) = total {
         optimizer.step(&total.backward()?, 1.0)?;
@@ -485,6 +620,7 @@ pub fn train_decoder(
         || !(config.lr_decay.is_finite() && config.lr_decay > 0.0)
         || !config.learning_rate.is_finite()
         || config.learning_rate <= 0.0
+        || !(0.0..=1.0).contains(&config.lr_min_ratio)
     {
         return Err(DecoderTrainError::Config(
             "steps, frames and sequences per batch, learning rate and its decay must be positive"
@@ -526,8 +662,12 @@ pub fn train_decoder(
         let mut rng = ChaCha8Rng::seed_from_u64(
             config.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
         );
-        let (mut sum, mut sum_w, mut sum_d, mut frames) = (0f64, 0f64, 0f64, 0usize);
+        let (mut sum, mut sum_w, mut sum_d, mut sum_l, mut frames) =
+            (0f64, 0f64, 0f64, 0f64, 0usize);
         for step in 0..config.steps_per_epoch {
+            if config.lr_schedule == LrSchedule::Cosine {
+                optimizer.set_lr(config.cosine_lr(epoch * config.steps_per_epoch + step));
+            }
             let groups = draw_groups(source, &mut rng, config)?;
             for g in &groups {
                 g.check(vertices, landmarks)?;
@@ -539,6 +679,7 @@ pub fn train_decoder(
             sum += parts.total as f64;
             sum_w += parts.weighted_vertex as f64;
             sum_d += parts.displacement as f64;
+            sum_l += parts.laplacian as f64;
             frames += groups.iter().map(FrameBatch::frames).sum::<usize>();
             bar.set_message(format!(
                 "epoch {}/{} loss {:.5}",
@@ -555,6 +696,7 @@ pub fn train_decoder(
             mean_loss: (sum / steps) as f32,
             mean_weighted_vertex: (sum_w / steps) as f32,
             mean_displacement: (sum_d / steps) as f32,
+            mean_laplacian: (sum_l / steps) as f32,
             seconds: epoch_start.elapsed().as_secs_f64(),
             frames,
         };
@@ -567,7 +709,10 @@ pub fn train_decoder(
         );
         state.history.push(record);
         state.epochs_done = epoch + 1;
-        state.learning_rate = optimizer.lr() * config.lr_decay;
+        state.learning_rate = match config.lr_schedule {
+            LrSchedule::Exponential => optimizer.lr() * config.lr_decay,
+            LrSchedule::Cosine => config.cosine_lr((epoch + 1) * config.steps_per_epoch),
+        };
         optimizer.set_lr(state.learning_rate);
         if let Some(dir) = checkpoint_dir {
             save_checkpoint(dir, varmap, &optimizer, &state)?;
@@ -584,12 +729,15 @@ pub fn train_decoder(
 /// RMS of the landmark displacements and of the vertex displacements over `batches` batches
 /// of `frames` frames from `source`: the decoder's
 /// [`input_scale`](crate::nn::miadnet::MiadConfig::input_scale) and
-/// [`output_scale`](crate::nn::miadnet::MiadConfig::output_scale).
+/// [`output_scale`](crate::nn::miadnet::MiadConfig::output_scale). With a `baseline` (the
+/// linear prior of `miad-lp`), the vertex RMS is that of the residual the network learns,
+/// `D_t - baseline(delta lm_t)`.
 pub fn displacement_scales(
     source: &mut dyn FrameBatchSource,
     rng: &mut dyn RngCore,
     batches: usize,
     frames: usize,
+    baseline: Option<&dyn MeshDecoder>,
 ) -> Result<(f32, f32)> {
     let (mut lm_sq, mut lm_n, mut disp_sq, mut disp_n) = (0f64, 0usize, 0f64, 0usize);
     for _ in 0..batches {
@@ -598,8 +746,15 @@ pub fn displacement_scales(
             |t: &Tensor| -> Result<f64> { Ok(f64::from(t.sqr()?.sum_all()?.to_scalar::<f32>()?)) };
         lm_sq += sq(&b.delta_lm)?;
         lm_n += b.delta_lm.elem_count();
-        disp_sq += sq(&b.target_disp)?;
-        disp_n += b.target_disp.elem_count();
+        let target = match baseline {
+            Some(model) => {
+                let features = model.encode(&b.neutral)?;
+                (&b.target_disp - model.decode(&features, &b.delta_lm, &b.lm0)?)?
+            }
+            None => b.target_disp.clone(),
+        };
+        disp_sq += sq(&target)?;
+        disp_n += target.elem_count();
     }
     let rms = |sq: f64, n: usize| (sq / n.max(1) as f64).sqrt() as f32;
     let (input, output) = (rms(lm_sq, lm_n), rms(disp_sq, disp_n));
@@ -654,7 +809,12 @@ fn checkpoint_error(path: &Path, e: impl std::fmt::Display) -> DecoderTrainError
 /// Adam (weight decay 0) over the variables of `varmap`, named as in the varmap.
 pub fn new_adam(varmap: &VarMap, lr: f64) -> Result<Adam> {
     let mut vars: Vec<(String, candle_core::Var)> = match varmap.data().lock() {
-        Ok(data) => data.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+        // a miad-lp model's linear prior is fitted in closed form and stays frozen
+        Ok(data) => data
+            .iter()
+            .filter(|(k, _)| !PRIOR_VARS.contains(&k.as_str()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect(),
         Err(_) => {
             return Err(DecoderTrainError::Config(
                 "variable map lock poisoned".into(),
@@ -790,10 +950,10 @@ mod tests {
         };
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let mut src = InMemorySource::new(vec![frame(3.0, 2.0)]);
-        let (input, output) = displacement_scales(&mut src, &mut rng, 3, 1).unwrap();
+        let (input, output) = displacement_scales(&mut src, &mut rng, 3, 1, None).unwrap();
         assert!((input - 2.0).abs() < 1e-6 && (output - 3.0).abs() < 1e-6);
         let mut still = InMemorySource::new(vec![frame(0.0, 0.0)]);
-        assert!(displacement_scales(&mut still, &mut rng, 2, 1).is_err());
+        assert!(displacement_scales(&mut still, &mut rng, 2, 1, None).is_err());
     }
 
     #[test]
@@ -817,6 +977,7 @@ mod tests {
             LossConfig {
                 weight_floor: 0.1,
                 displacement_weight: 0.5,
+                laplacian_weight: 0.0,
             },
         )
         .unwrap();
@@ -831,6 +992,67 @@ mod tests {
         assert!((p.to_scalar::<f32>().unwrap() - 1.0 / 6.0).abs() < 1e-6);
         assert!((l.to_scalar::<f32>().unwrap() - (2.0 / 6.0 + 0.5 / 6.0)).abs() < 1e-6);
         assert!(DecoderLoss::new(&[f32::NAN], LossConfig::default()).is_err());
+    }
+
+    #[test]
+    fn the_laplacian_term_sees_noise_and_not_smooth_offsets() {
+        // a path 0 - 1 - 2: (L x)_0 = x0 - x1, (L x)_1 = x1 - (x0 + x2)/2, (L x)_2 = x2 - x1
+        let lap = UniformLaplacian::new(3, &[[0, 1, 1], [1, 2, 2]]);
+        let config = LossConfig {
+            weight_floor: 0.1,
+            displacement_weight: 0.0,
+            laplacian_weight: 2.0,
+        };
+        let loss = DecoderLoss::new(&[1.0; 3], config)
+            .unwrap()
+            .with_laplacian(&lap)
+            .unwrap();
+        let dev = Device::Cpu;
+        let target = Tensor::zeros((1, 3, 3), DType::F32, &dev).unwrap();
+        // a constant offset: vertex term 1, Laplacian term 0
+        let offset = Tensor::ones((1, 3, 3), DType::F32, &dev).unwrap();
+        let (_, parts) = loss.parts(&offset, &target).unwrap();
+        assert!((parts.weighted_vertex - 1.0).abs() < 1e-6);
+        assert!(parts.laplacian.abs() < 1e-6);
+        // a spike of 1 in x on the middle vertex: |L| = (1 + 1 + 1) / 9 values
+        let spike =
+            Tensor::from_slice(&[0f32, 0., 0., 1., 0., 0., 0., 0., 0.], (1, 3, 3), &dev).unwrap();
+        let (total, parts) = loss.parts(&spike, &target).unwrap();
+        assert!((parts.laplacian - 3.0 / 9.0).abs() < 1e-6, "{parts:?}");
+        let total: f32 = total.to_scalar().unwrap();
+        assert!((total - (1.0 / 9.0 + 2.0 * 3.0 / 9.0)).abs() < 1e-6);
+        // the term's gradient reaches the prediction
+        let var = candle_core::Var::from_tensor(&spike).unwrap();
+        let (t, _, _) = loss.compute(var.as_tensor(), &target).unwrap();
+        assert!(t.backward().unwrap().get(var.as_tensor()).is_some());
+        let wrong = UniformLaplacian::new(4, &[[0, 1, 2]]);
+        assert!(
+            DecoderLoss::new(&[1.0; 3], config)
+                .unwrap()
+                .with_laplacian(&wrong)
+                .is_err()
+        );
+        let negative = LossConfig {
+            laplacian_weight: -1.0,
+            ..config
+        };
+        assert!(DecoderLoss::new(&[1.0; 3], negative).is_err());
+    }
+
+    #[test]
+    fn the_cosine_schedule_runs_from_the_lr_to_its_floor() {
+        let cfg = DecoderTrainConfig {
+            epochs: 4,
+            steps_per_epoch: 25,
+            learning_rate: 1e-3,
+            lr_min_ratio: 0.1,
+            lr_schedule: LrSchedule::Cosine,
+            ..DecoderTrainConfig::default()
+        };
+        assert!((cfg.cosine_lr(0) - 1e-3).abs() < 1e-12);
+        assert!((cfg.cosine_lr(50) - 0.55e-3).abs() < 1e-12);
+        assert!((cfg.cosine_lr(100) - 1e-4).abs() < 1e-12);
+        assert!(cfg.cosine_lr(30) < cfg.cosine_lr(29));
     }
 
     #[test]
