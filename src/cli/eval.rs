@@ -8,8 +8,8 @@ use clap::{Args, ValueEnum};
 use fc4dfs::bundle::model::{DecoderSection, ModelBundle, load_decoder_file};
 use fc4dfs::data::{Dataset, Profile, Split};
 use fc4dfs::eval::decoder_cv::{
-    AllFolds, CvConfig, CvRow, FoldId, cv_markdown, error_colors, evaluate_fold, frame_errors,
-    heatmap_sequence,
+    AllFolds, CvConfig, CvRow, FoldId, cv_markdown, cv_quality_markdown, error_colors,
+    evaluate_fold, frame_errors, heatmap_sequence,
 };
 use fc4dfs::eval::e2e::{
     E2eConfig, E2ePipeline, LandmarkSource, bundle_pipelines, e2e_markdown, evaluate_pipelines,
@@ -17,6 +17,7 @@ use fc4dfs::eval::e2e::{
 use fc4dfs::eval::lstm_ablation::{LstmEvalConfig, NamedGenerator, evaluate_lstm, lstm_markdown};
 use fc4dfs::eval::metrics::{MeanStd, mm_per_unit};
 use fc4dfs::eval::plot::{PALETTE, PlotSpec, Series, line_plot};
+use fc4dfs::eval::quality::QualityAcc;
 use fc4dfs::nn::lstm_baselines::LandmarkModel;
 use fc4dfs::nn::miadnet::MeshDecoder;
 use fc4dfs::pipeline::{BundleGenerator, GenerateParams, OutputKind};
@@ -67,9 +68,17 @@ pub struct EvalArgs {
         env = "FC4DFS_EVAL_LSTM_LENGTHS"
     )]
     pub lstm_lengths: Vec<usize>,
-    /// Table 1's E_mesh is measured on the sequences of this many test identities.
-    #[arg(long, default_value_t = 6, env = "FC4DFS_EVAL_MESH_IDENTITIES")]
+    /// Table 1's E_mesh and quality are measured on the sequences of this many test identities.
+    #[arg(long, default_value_t = 25, env = "FC4DFS_EVAL_MESH_IDENTITIES")]
     pub mesh_identities: usize,
+    /// ... at these of the Table 1 lengths (decoding is the cost; empty: every length).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "30",
+        env = "FC4DFS_EVAL_MESH_LENGTHS"
+    )]
+    pub mesh_lengths: Vec<usize>,
     /// Table 2: frames sampled per test sequence.
     #[arg(long, default_value_t = 10, env = "FC4DFS_EVAL_CV_FRAMES")]
     pub cv_frames: usize,
@@ -99,6 +108,45 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(value)? + "\n")
         .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// What produced a report: the git commit, the bundle's manifest and the dataset.
+fn provenance(args: &EvalArgs, ds: &Dataset) -> serde_json::Value {
+    let git = |what: &[&str]| {
+        std::process::Command::new("git")
+            .args(what)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let commit = git(&["rev-parse", "HEAD"]);
+    let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).map(|s| !s.is_empty());
+    let sha = |path: &Path| {
+        std::fs::read(path)
+            .ok()
+            .map(|b| fc4dfs::bundle::manifest::sha256_hex(&b))
+    };
+    let data_manifest: Option<serde_json::Value> =
+        std::fs::read_to_string(args.data.join("manifest.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+    let seed = data_manifest.as_ref().and_then(|m| m.get("seed").cloned());
+    serde_json::json!({
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "bundle": args.bundle.display().to_string(),
+        "bundle_manifest_sha256": sha(&args.bundle.join("manifest.json")),
+        "dataset": {
+            "dir": args.data.display().to_string(),
+            "manifest_sha256": sha(&args.data.join("manifest.json")),
+            "seed": seed,
+            "identities": ds.identity_count(),
+            "sequences": ds.sequences().len(),
+            "labels": ds.labels().len(),
+            "test_sequences": ds.split(Split::Test).len(),
+        },
+    })
 }
 
 fn bundle_mm(bundle: &ModelBundle) -> anyhow::Result<f32> {
@@ -156,11 +204,10 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         });
         curves.push((name, path.with_extension("history.json")));
     }
-    let training = fc4dfs::train::lstm::LstmTrainConfig::default();
     let cfg = LstmEvalConfig {
         lengths: args.lstm_lengths.clone(),
         fps: 30.0,
-        train_lengths: (training.min_frames, training.max_frames),
+        train_lengths: bundle_train_lengths(&args.bundle),
         batch: 128,
     };
     let rows = evaluate_lstm(
@@ -184,7 +231,7 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         &args.out.join("lstm_ablation.json"),
         &serde_json::json!({"metric": "E_lm", "unit": "mm", "rows": rows,
             "train_lengths": [cfg.train_lengths.0, cfg.train_lengths.1], "missing": missing, "models": models,
-            "seconds": started.elapsed().as_secs_f64()}),
+            "seconds": started.elapsed().as_secs_f64(), "provenance": provenance(args, ds)}),
     )?;
     let md = format!(
         "# Landmark-generator ablation (paper Table 3 on ICT-4D)\n\nE_lm (mm, mean ± std over every landmark of every generated frame but frame 0) on all {} test sequences of `{}`, at {} fps. Training lengths were {}..={} frames; lengths marked `*` ({:?}) were never seen in training. `+tl`: trained with the temporal loss (weight 0.3). `label-mean`: each label-and-profile's mean training landmark-displacement trajectory added to the test neutral's landmarks. The last two columns are the mean relative change against label-mean over the seen and over the unseen lengths.{}\n\n{}![training curves](lstm_training.png)\n",
@@ -208,6 +255,26 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         "lstm ablation written"
     );
     Ok(())
+}
+
+/// The sequence lengths the bundle's FC-LSTM trained on (its `fc_lstm.training.json`), else
+/// the training default.
+fn bundle_train_lengths(bundle: &Path) -> (usize, usize) {
+    let default = fc4dfs::train::lstm::LstmTrainConfig::default();
+    let record: Option<serde_json::Value> =
+        std::fs::read_to_string(bundle.join("fc_lstm.training.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+    let get = |key: &str, fallback: usize| {
+        record
+            .as_ref()
+            .and_then(|r| r.get("config")?.get(key)?.as_u64())
+            .map_or(fallback, |v| v as usize)
+    };
+    (
+        get("min_frames", default.min_frames),
+        get("max_frames", default.max_frames),
+    )
 }
 
 /// Epochs, summed epoch wall time and last validation L1 of a generator, from its history file.
@@ -301,19 +368,25 @@ fn write_training_curves(curves: &[(String, PathBuf)], path: &Path) -> anyhow::R
     Ok(())
 }
 
-/// Decoder ablations found in `<bundle>/ablations`: `(variant, fold, weights)`.
+/// Decoder ablations found in `<bundle>/ablations`: `(name, fold, weights)` for every
+/// `dec_<name>_fold<K>.safetensors`, the paper's variants first, then the other names
+/// (ideas tried beyond the paper) in alphabetical order.
 fn decoder_files(bundle: &Path) -> Vec<(String, usize, PathBuf)> {
-    let mut out = Vec::new();
-    for variant in ["pca", "s2d", "s2d-lmn", "s2d-meshn", "miad"] {
-        for fold in 0..4 {
-            let path = bundle
-                .join("ablations")
-                .join(format!("dec_{variant}_fold{fold}.safetensors"));
-            if path.exists() {
-                out.push((variant.to_string(), fold, path));
-            }
-        }
-    }
+    const ORDER: [&str; 6] = ["pca", "s2d", "s2d-lmn", "s2d-meshn", "miad", "miad-lp"];
+    let mut out: Vec<(String, usize, PathBuf)> = std::fs::read_dir(bundle.join("ablations"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|entry| {
+            let file = entry.file_name().to_string_lossy().to_string();
+            let stem = file.strip_prefix("dec_")?.strip_suffix(".safetensors")?;
+            let (name, fold) = stem.rsplit_once("_fold")?;
+            let fold: usize = fold.parse().ok().filter(|k| *k < 4)?;
+            Some((name.to_string(), fold, entry.path()))
+        })
+        .collect();
+    let rank = |name: &str| ORDER.iter().position(|v| *v == name).unwrap_or(ORDER.len());
+    out.sort_by(|a, b| (rank(&a.0), &a.0, a.1).cmp(&(rank(&b.0), &b.0, b.1)));
     out
 }
 
@@ -343,7 +416,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         stride: args.cv_stride,
     };
     let mut rows: Vec<CvRow> = Vec::new();
-    let mut pooled: Vec<(String, MeanStd, usize, usize, usize)> = Vec::new();
+    let mut pooled: Vec<(String, MeanStd, QualityAcc, usize, usize, usize)> = Vec::new();
     let heat_fold = 3;
     let heat_seq = heatmap_sequence(ds, heat_fold, "high_smile")?;
     let heat_n = 21;
@@ -352,25 +425,33 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
     for (variant, fold, path) in &files {
         let decoder = load_ablation_decoder(path, bundle)?;
         let t = std::time::Instant::now();
-        let (stats, sequences, frames) =
-            evaluate_fold(ds, &bundle.normalizer, mm, decoder.as_dyn(), *fold, &cfg)?;
-        tracing::info!(%variant, fold, mean = stats.mean(), seconds = t.elapsed().as_secs_f64(), "decoder fold evaluated");
+        let result = evaluate_fold(ds, &bundle.normalizer, mm, decoder.as_dyn(), *fold, &cfg)?;
+        tracing::info!(%variant, fold, mean = result.stats.mean(), seconds = t.elapsed().as_secs_f64(), "decoder fold evaluated");
         rows.push(CvRow {
             variant: variant.clone(),
             fold: FoldId::Fold(*fold),
-            mean: stats.mean(),
-            std: stats.std(),
-            sequences,
-            frames,
+            mean: result.stats.mean(),
+            std: result.stats.std(),
+            sequences: result.sequences,
+            frames: result.frames,
+            quality: Some(result.quality.summary(ds.labels())),
         });
         match pooled.iter_mut().find(|p| &p.0 == variant) {
             Some(p) => {
-                p.1.merge(&stats);
-                p.2 += sequences;
-                p.3 += frames;
-                p.4 += 1;
+                p.1.merge(&result.stats);
+                p.2.merge(&result.quality);
+                p.3 += result.sequences;
+                p.4 += result.frames;
+                p.5 += 1;
             }
-            None => pooled.push((variant.clone(), stats, sequences, frames, 1)),
+            None => pooled.push((
+                variant.clone(),
+                result.stats,
+                result.quality,
+                result.sequences,
+                result.frames,
+                1,
+            )),
         }
         if *fold == heat_fold {
             let (errors, mesh) = frame_errors(
@@ -385,7 +466,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
             panels.push((variant.clone(), errors, mesh));
         }
     }
-    for (variant, stats, sequences, frames, folds) in pooled {
+    for (variant, stats, quality, sequences, frames, folds) in pooled {
         if folds == 4 {
             rows.push(CvRow {
                 variant,
@@ -394,6 +475,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
                 std: stats.std(),
                 sequences,
                 frames,
+                quality: Some(quality.summary(ds.labels())),
             });
         }
     }
@@ -401,14 +483,17 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         &args.out.join("decoder_cv.json"),
         &serde_json::json!({"metric": "E_mesh", "unit": "mm", "rows": rows,
             "frames_per_sequence": cfg.frames, "sequence_stride": cfg.stride,
-            "landmarks": "ground truth", "seconds": started.elapsed().as_secs_f64()}),
+            "landmarks": "ground truth", "seconds": started.elapsed().as_secs_f64(),
+            "provenance": provenance(args, ds)}),
     )?;
     let md = format!(
         "# Decoder cross-validation (paper Table 2 on ICT-4D)\n\nE_mesh (mm, mean ± std over every vertex of every decoded frame) with ground-truth landmarks, on the test identities of each of the 4 identity folds of `{}` (fold k tests identities 25k..25k+24 and trains on the other 75). {} frames sampled per sequence (frame 0, the neutral, excluded), every {} test sequence(s). `all folds` pools the errors of the 4 folds (equal-size folds: the mean over folds).\n\n{}\n![per-vertex error heatmaps](decoder_heatmap.png)\n\nHeatmaps: fold {heat_fold}, sequence {heat_seq} (`high_smile`, `return`), frame {heat_frame} of {heat_n}; left the ground truth, right the decoder's mesh coloured by per-vertex error, blue 0 to red {:.1} mm.\n",
         args.data.display(),
         cfg.frames,
         cfg.stride,
-        cv_markdown(&rows),
+        cv_markdown(&rows)
+            + "\nSurface and motion quality (docs/metrics.md) on the same frames:\n\n"
+            + &cv_quality_markdown(&rows),
         heat_max(&panels)
     );
     std::fs::write(args.out.join("decoder_cv.md"), md)?;
@@ -500,6 +585,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
     let cfg = E2eConfig {
         lengths: args.lengths.clone(),
         mesh_identities: args.mesh_identities,
+        mesh_lengths: args.mesh_lengths.clone(),
         fps: 30.0,
     };
     let lstm_path = args
@@ -554,19 +640,44 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
             tracing::warn!(path = %s2d_path.display(), "no s2d decoder trained on the train split: its Table 1 rows are skipped")
         }
     }
+    let prior = match &bundle.decoder {
+        fc4dfs::bundle::model::Decoder::Miad(m) => m.prior_only(),
+        _ => None,
+    };
+    if let Some(prior) = &prior {
+        pipelines.push(E2ePipeline {
+            name: "fc+tl/lp".into(),
+            landmarks: LandmarkSource::Generator(&bundle.landmarks),
+            decoder: Some(prior as &dyn MeshDecoder),
+        });
+    }
     pipelines.extend(main);
     let rows = evaluate_pipelines(ds, bundle, &cfg, &pipelines)?;
+    let mut test_ids: Vec<usize> = ds
+        .split(Split::Test)
+        .iter()
+        .map(|&s| ds.sequences()[s].identity)
+        .collect();
+    test_ids.sort_unstable();
+    test_ids.dedup();
+    let identities = test_ids.len().min(args.mesh_identities);
     let note = format!(
-        "E_lm and CA over every test sequence; E_mesh over the sequences of the first {} test identities",
-        args.mesh_identities
+        "E_lm and CA over every test sequence at every length; E_mesh and the quality measures over the sequences of the first {identities} test identities at {} frames",
+        if cfg.mesh_lengths.is_empty() {
+            "every length".to_string()
+        } else {
+            format!("{:?}", cfg.mesh_lengths)
+        }
     );
     write_json(
         &args.out.join("e2e.json"),
-        &serde_json::json!({"unit": "mm", "bundle": bundle.manifest.name, "rows": rows,
-            "seconds": started.elapsed().as_secs_f64(), "note": note}),
+        &serde_json::json!({"unit": "mm", "bundle": bundle.manifest.name, "identities": identities,
+            "mesh_lengths": cfg.mesh_lengths, "rows": rows,
+            "seconds": started.elapsed().as_secs_f64(), "note": note,
+            "provenance": provenance(args, ds)}),
     )?;
     let md = format!(
-        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. The `*/s2d` rows use the ablation models `ablations/lm_lstm_tw0p3` and `{}` (trained on the same identities as the bundle); compare each pipeline with the label-mean row of its decoder.\n\n{}\n![ground truth above generated](e2e.png)\n",
+        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. The `*/s2d` rows use the ablation models `ablations/lm_lstm_tw0p3` and `{}` (trained on the same identities as the bundle); `fc+tl/lp` decodes with the linear prior of the bundle's `miad-lp` decoder alone (what its network improves on); compare each pipeline with the label-mean row of its decoder. Quality (docs/metrics.md): noise ratio `r(gen)/r(gt)` at the apex frame, per label, its median and worst label (1 = as smooth as the data); extra flipped triangles, worst frame, generated minus ground truth, worst label; LVE, the largest lip-vertex error per frame; jerk ratio, generated over ground truth.\n\n{}\n![ground truth above generated](e2e.png)\n",
         bundle.manifest.name,
         args.data.display(),
         s2d_path

@@ -4,6 +4,7 @@ use serde::Serialize;
 
 use super::e2e::{EvalError, decode_meshes};
 use super::metrics::MeanStd;
+use super::quality::{QualityAcc, QualityContext, QualitySummary};
 use crate::data::{Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
 use crate::nn::miadnet::MeshDecoder;
@@ -37,6 +38,18 @@ pub struct CvRow {
     /// Test sequences and decoded frames the row averages over.
     pub sequences: usize,
     pub frames: usize,
+    /// Surface and motion quality against the ground truth.
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<QualitySummary>,
+}
+
+/// What [`evaluate_fold`] measured.
+#[derive(Debug, Clone, Default)]
+pub struct FoldResult {
+    pub stats: MeanStd,
+    pub quality: QualityAcc,
+    pub sequences: usize,
+    pub frames: usize,
 }
 
 /// Settings of [`evaluate_fold`].
@@ -48,7 +61,8 @@ pub struct CvConfig {
     pub stride: usize,
 }
 
-/// E_mesh of `decoder` on the test identities of `fold`, ground-truth landmarks in.
+/// E_mesh and the quality measures of `decoder` on the test identities of `fold`,
+/// ground-truth landmarks in.
 pub fn evaluate_fold(
     ds: &Dataset,
     norm: &LandmarkNormalizer,
@@ -56,7 +70,7 @@ pub fn evaluate_fold(
     decoder: &dyn MeshDecoder,
     fold: usize,
     cfg: &CvConfig,
-) -> Result<(MeanStd, usize, usize), EvalError> {
+) -> Result<FoldResult, EvalError> {
     let seqs = ds.split(Split::FoldTest(fold));
     if seqs.is_empty() {
         return Err(EvalError::Setup(format!(
@@ -68,22 +82,26 @@ pub fn evaluate_fold(
             "the CV needs at least 2 frames per sequence".into(),
         ));
     }
-    let (mut stats, mut sequences, mut frames) = (MeanStd::default(), 0usize, 0usize);
+    let template = ds.template();
+    let quality = QualityContext::new(&template.vertices, &template.faces, ds.landmark_ids());
+    let mut out = FoldResult::default();
     let mut last_identity = None;
     for &seq in seqs.iter().step_by(cfg.stride.max(1)) {
         let s = ds.sample(seq, cfg.frames)?;
         let meshes = decode_meshes(decoder, norm, &s.neutral, &s.landmarks)?;
         for (g, t) in meshes.iter().zip(&s.frames).skip(1) {
-            super::metrics::accumulate_point_errors(&mut stats, g, t, mm);
-            frames += 1;
+            super::metrics::accumulate_point_errors(&mut out.stats, g, t, mm);
+            out.frames += 1;
         }
-        sequences += 1;
+        out.quality
+            .push(s.info.label, &quality.sequence(&meshes, &s.frames, mm));
+        out.sequences += 1;
         if let Some(id) = last_identity.filter(|&id| id != s.info.identity) {
             ds.clear_cache(id);
         }
         last_identity = Some(s.info.identity);
     }
-    Ok((stats, sequences, frames))
+    Ok(out)
 }
 
 /// The test sequence every heatmap shows: the first `return` sequence of `label` among the
@@ -166,6 +184,46 @@ pub fn cv_markdown(rows: &[CvRow]) -> String {
     s
 }
 
+/// The quality table of `reports/decoder_cv.md`: one line per variant, from its all-folds
+/// row when it has one, else one line per fold.
+pub fn cv_quality_markdown(rows: &[CvRow]) -> String {
+    let f = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |v| format!("{v:.d$}"));
+    let pooled: Vec<&str> = rows
+        .iter()
+        .filter(|r| matches!(r.fold, FoldId::All(_)))
+        .map(|r| r.variant.as_str())
+        .collect();
+    let mut s = String::from(
+        "| variant | fold | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio |\n|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let shown = match r.fold {
+            FoldId::All(_) => true,
+            FoldId::Fold(_) => !pooled.contains(&r.variant.as_str()),
+        };
+        let Some(q) = r.quality.as_ref().filter(|_| shown) else {
+            continue;
+        };
+        let fold = match r.fold {
+            FoldId::All(_) => "all".to_string(),
+            FoldId::Fold(k) => k.to_string(),
+        };
+        s.push_str(&format!(
+            "| {} | {fold} | {:.3} | {} / {} ({}) | {} ({}) | {} | {} |\n",
+            r.variant,
+            r.mean,
+            f(q.noise_ratio_median, 2),
+            f(q.noise_ratio_max, 2),
+            q.noise_ratio_max_label.as_deref().unwrap_or("-"),
+            f(q.extra_flips_pp_max, 3),
+            q.extra_flips_max_label.as_deref().unwrap_or("-"),
+            f(q.lve_mm, 3),
+            f(q.jerk_ratio, 2),
+        ));
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,6 +251,7 @@ mod tests {
             std: 0.5,
             sequences: 1,
             frames: 1,
+            quality: None,
         };
         let md = cv_markdown(&[
             row("miad", FoldId::Fold(0), 1.0),

@@ -3,8 +3,11 @@
 //! Pipelines: `gt` (CA of the classifier on ground truth), `label-mean/<decoder>` (each
 //! label-and-profile's mean training landmark trajectory added to the test neutral's
 //! landmarks, then decoded) and `fc+tl/<decoder>` (the bundle's FC-LSTM rollout, decoded).
+//! Beside E_mesh, every decoded row reports the surface and motion quality of
+//! [`super::quality`] (noise ratio, extra flipped triangles, LVE, jerk ratio).
 
 use super::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
+use super::quality::{QualityAcc, QualityContext, QualitySummary};
 use crate::bundle::model::ModelBundle;
 use crate::data::{DataError, Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
@@ -47,6 +50,9 @@ pub struct E2eRow {
     pub ca: Option<f64>,
     pub sequences: usize,
     pub mesh_sequences: usize,
+    /// Surface and motion quality of the decoded meshes (rows with E_mesh only).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub quality: Option<QualitySummary>,
 }
 
 /// Settings of [`evaluate_e2e`].
@@ -55,7 +61,15 @@ pub struct E2eConfig {
     pub lengths: Vec<usize>,
     /// E_mesh is measured on the sequences of this many test identities (decoding is the cost).
     pub mesh_identities: usize,
+    /// ... and at these of `lengths` only (empty: all of them).
+    pub mesh_lengths: Vec<usize>,
     pub fps: f32,
+}
+
+impl E2eConfig {
+    fn meshes_at(&self, n: usize) -> bool {
+        self.mesh_lengths.is_empty() || self.mesh_lengths.contains(&n)
+    }
 }
 
 /// Per-frame point sets of one sequence.
@@ -117,6 +131,7 @@ pub(crate) fn offset_trajectory(displacements: &[Vec<[f32; 3]>], lm0: &[[f32; 3]
 struct Acc {
     lm: MeanStd,
     mesh: MeshAcc,
+    quality: QualityAcc,
     correct: usize,
     total: usize,
 }
@@ -132,6 +147,7 @@ impl Acc {
         Self {
             lm: MeanStd::default(),
             mesh: MeshAcc::default(),
+            quality: QualityAcc::default(),
             correct: 0,
             total: 0,
         }
@@ -292,13 +308,15 @@ pub fn evaluate_pipelines(
     mesh_ids.sort_unstable();
     mesh_ids.dedup();
     mesh_ids.truncate(cfg.mesh_identities);
+    let template = ds.template();
+    let quality = QualityContext::new(&template.vertices, &template.faces, ds.landmark_ids());
     let mut rows = Vec::new();
     for &n in &cfg.lengths {
         let means = label_means(ds, n)?;
         let mut acc: BTreeMap<(usize, Profile), Acc> = BTreeMap::new();
         for &seq in &test {
             let info = ds.sequences()[seq];
-            let with_mesh = mesh_ids.binary_search(&info.identity).is_ok();
+            let with_mesh = cfg.meshes_at(n) && mesh_ids.binary_search(&info.identity).is_ok();
             let gt_lms = ds.sample_landmarks(seq, n)?;
             let gt_meshes = if with_mesh {
                 Some(ds.sample(seq, n)?.frames)
@@ -344,6 +362,8 @@ pub fn evaluate_pipelines(
                     for (g, t) in meshes.iter().zip(gt_m).skip(1) {
                         accumulate_point_errors(&mut a.mesh.stats, g, t, mm);
                     }
+                    a.quality
+                        .push(info.label, &quality.sequence(&meshes, gt_m, mm));
                     a.mesh.sequences += 1;
                 }
             }
@@ -362,6 +382,7 @@ pub fn evaluate_pipelines(
                 ca: (a.total > 0).then(|| a.correct as f64 / a.total as f64),
                 sequences: a.total.max(if learned { 1 } else { 0 }),
                 mesh_sequences: a.mesh.sequences,
+                quality: (learned && a.mesh.sequences > 0).then(|| a.quality.summary(ds.labels())),
             });
         }
         tracing::info!(frames = n, "e2e length done");
@@ -373,16 +394,30 @@ pub fn evaluate_pipelines(
 pub fn e2e_markdown(rows: &[E2eRow]) -> String {
     let f = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |v| format!("{v:.d$}"));
     let mut s = String::from(
-        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | CA |\n|---|---|---|---|---|---|\n",
+        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio | CA |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
+        let q = r.quality.as_ref();
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.pipeline,
             r.profile,
             r.frames,
             f(r.e_lm, 3),
             f(r.e_mesh, 3),
+            q.map_or("-".into(), |q| format!(
+                "{} / {} ({})",
+                f(q.noise_ratio_median, 2),
+                f(q.noise_ratio_max, 2),
+                q.noise_ratio_max_label.as_deref().unwrap_or("-")
+            )),
+            q.map_or("-".into(), |q| format!(
+                "{} ({})",
+                f(q.extra_flips_pp_max, 3),
+                q.extra_flips_max_label.as_deref().unwrap_or("-")
+            )),
+            f(q.and_then(|q| q.lve_mm), 3),
+            f(q.and_then(|q| q.jerk_ratio), 2),
             r.ca.map_or("-".into(), |c| format!("{:.1}%", c * 100.0))
         ));
     }
