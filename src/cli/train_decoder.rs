@@ -14,8 +14,9 @@ use fc4dfs::data::{Dataset, Split};
 use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
 use fc4dfs::nn::fc_lstm::LandmarkNormalizer;
+use fc4dfs::nn::linear_map::LinearMapFit;
 use fc4dfs::nn::miadnet::{MeshDecoder, MiadConfig, MiadNet, Variant, install_prior};
-use fc4dfs::nn::pca::{PcaConfig, PcaDecoder};
+use fc4dfs::nn::pca::PcaConfig;
 use fc4dfs::train::decoder::{
     DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, LrSchedule,
     displacement_scales, fit_pca, train_decoder, vertex_loss_weights,
@@ -33,6 +34,15 @@ pub enum DecoderVariantArg {
     /// MIADNet over a frozen linear prior (the default bundle's decoder).
     #[value(name = "miad-lp")]
     MiadLp,
+    Pca,
+}
+
+/// How `miad-lp`'s linear prior is fitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PriorArg {
+    /// Reduced-rank ridge regression of vertex on landmark displacements (`nn::linear_map`).
+    Regression,
+    /// The `pca` baseline's map (a joint PCA read off from the landmarks).
     Pca,
 }
 
@@ -113,9 +123,18 @@ pub struct TrainDecoderArgs {
     #[arg(long, default_value_t = PcaConfig::default().ridge, env = "FC4DFS_DECODER_PRIOR_RIDGE")]
     pub prior_ridge: f64,
     /// `miad-lp`: batches of `--frames-per-batch` frames the prior is fitted on (with the
-    /// run's seed: the same fit as `--variant pca --steps-per-epoch` this many).
-    #[arg(long, default_value_t = 100, env = "FC4DFS_DECODER_PRIOR_BATCHES")]
+    /// run's seed; `--prior pca` with this many is the same fit as `--variant pca
+    /// --steps-per-epoch` this many).
+    #[arg(long, default_value_t = 1000, env = "FC4DFS_DECODER_PRIOR_BATCHES")]
     pub prior_batches: usize,
+    /// `miad-lp`: how the linear prior is fitted.
+    #[arg(
+        long,
+        value_enum,
+        default_value = "regression",
+        env = "FC4DFS_DECODER_PRIOR"
+    )]
+    pub prior: PriorArg,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
     /// Output weights; default `<bundle>/miadnet.safetensors` for `miad-lp` on the train split,
@@ -258,31 +277,45 @@ fn pca_config(args: &TrainDecoderArgs) -> anyhow::Result<PcaConfig> {
     })
 }
 
-/// The `miad-lp` linear prior: the displacement PCA fitted on `--prior-batches` batches of
-/// the run's training frames, drawn with the run's seed.
+/// The `miad-lp` linear prior, fitted on `--prior-batches` batches of the run's training
+/// frames drawn with the run's seed, as `[mu_L, C, B, mu_M]` (see `nn::linear_map`).
 fn fit_prior(
     args: &TrainDecoderArgs,
     source: &mut dyn FrameBatchSource,
     topology: &Topology,
-) -> anyhow::Result<PcaDecoder> {
+) -> anyhow::Result<[candle_core::Tensor; 4]> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let config = pca_config(args)?;
     let started = std::time::Instant::now();
-    let prior = fit_pca(
-        source,
-        &mut rng,
-        config,
-        topology.template.vertices.len(),
-        topology.landmarks.len(),
-        args.prior_batches,
-        args.frames_per_batch,
-    )?;
+    let (vertices, landmarks) = (topology.template.vertices.len(), topology.landmarks.len());
+    let parts = match args.prior {
+        PriorArg::Pca => fit_pca(
+            source,
+            &mut rng,
+            config,
+            vertices,
+            landmarks,
+            args.prior_batches,
+            args.frames_per_batch,
+        )?
+        .linear_parts()?,
+        PriorArg::Regression => {
+            let mut fit = LinearMapFit::new(3 * landmarks, 3 * vertices)?;
+            for _ in 0..args.prior_batches {
+                let b = source.batch(&mut rng, args.frames_per_batch)?;
+                b.check(vertices, landmarks)?;
+                fit.push(&b.delta_lm, &b.target_disp)?;
+            }
+            fit.fit(config.components, config.ridge)?
+        }
+    };
     tracing::info!(
-        components = prior.components(),
+        prior = ?args.prior,
+        components = parts[1].dims().get(1).copied().unwrap_or(0),
         seconds = started.elapsed().as_secs_f64(),
         "linear prior fitted"
     );
-    Ok(prior)
+    Ok(parts)
 }
 
 fn decoder_output(args: &TrainDecoderArgs, variant: Variant) -> PathBuf {
@@ -353,32 +386,45 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         } else {
             None
         };
-        let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
-        let (input_scale, output_scale) = displacement_scales(
-            &mut source,
-            &mut scale_rng,
-            SCALE_BATCHES,
-            args.frames_per_batch,
-            prior.as_ref().map(|p| p as &dyn MeshDecoder),
-        )?;
+        let hierarchy = Arc::new(bmodel::hierarchy_of(&topology).map_err(anyhow::Error::msg)?);
+        let mut config = MiadConfig {
+            prior_components: prior
+                .as_ref()
+                .map_or(0, |p| p[1].dims().get(1).copied().unwrap_or(0)),
+            ..MiadConfig::for_variant(variant)
+        };
+        let scales = |source: &mut DatasetFrames, baseline: Option<&dyn MeshDecoder>| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
+            displacement_scales(
+                source,
+                &mut rng,
+                SCALE_BATCHES,
+                args.frames_per_batch,
+                baseline,
+            )
+        };
+        let (input_scale, mut output_scale) = scales(&mut source, None)?;
+        if let Some([a, b, c, d]) = &prior {
+            // the network's output scale is the RMS of the residual over the prior
+            let (probe, probe_vars) = MiadNet::fresh(config.clone(), hierarchy.clone())?;
+            install_prior(&probe_vars, [a, b, c, d])?;
+            let prior_only = probe
+                .prior_only()
+                .ok_or_else(|| anyhow::anyhow!("miad-lp model without a prior"))?;
+            output_scale = scales(&mut source, Some(&prior_only))?.1;
+        }
         tracing::info!(
             input_scale,
             output_scale,
             "decoder displacement scales (normalised units; output: of the residual over the prior, if any)"
         );
-        let config = MiadConfig {
-            input_scale,
-            output_scale,
-            prior_components: prior.as_ref().map_or(0, PcaDecoder::components),
-            ..MiadConfig::for_variant(variant)
-        };
-        let hierarchy = bmodel::hierarchy_of(&topology).map_err(anyhow::Error::msg)?;
-        let (model, mut varmap) = MiadNet::fresh(config.clone(), Arc::new(hierarchy))?;
+        config.input_scale = input_scale;
+        config.output_scale = output_scale;
+        let (model, mut varmap) = MiadNet::fresh(config.clone(), hierarchy)?;
         match &prior {
             // the residual starts at exactly zero: a fresh miad-lp is its linear prior
-            Some(p) => {
-                let [a, b, c, d] = p.linear_parts()?;
-                install_prior(&varmap, [&a, &b, &c, &d])?;
+            Some([a, b, c, d]) => {
+                install_prior(&varmap, [a, b, c, d])?;
                 shrink_output_layer(&varmap, 0.0)?;
             }
             None => shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?,

@@ -3,6 +3,7 @@
 pub mod classifier;
 pub mod fc_lstm;
 pub mod gather_op;
+pub mod linear_map;
 pub mod lstm_baselines;
 pub mod miadnet;
 pub mod pca;

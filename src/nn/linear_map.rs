@@ -1,0 +1,273 @@
+//! The linear prior of `miad-lp`: a reduced-rank ridge regression from landmark displacements to vertex displacements, fitted in closed form.
+//!
+//! Over training frames `(x, y)` (`x = delta lm` `[3L]`, `y = D` `[3V]`, normalised units),
+//! with means `mu_x`, `mu_y` and covariances `C_xx`, `C_xy`, the ridge map is
+//! `W = (C_xx + alpha I)^-1 C_xy` (`alpha = ridge * trace(C_xx) / 3L`), the linear predictor
+//! with the least expected squared vertex error. Its fitted values `(x - mu_x) W` span at most
+//! `3L` directions of the `3V`-dimensional output; keeping the `K` strongest (reduced-rank
+//! regression: the top right singular vectors `V_K` of `C_xx^{1/2} W`) gives the factored map
+//! `D = ((x - mu_x) C) B + mu_y` with `C = W V_K` `[3L, K]` and `B = V_K^T` `[K, 3V]`, the
+//! form [`crate::nn::miadnet::LinearPrior`] stores. Unlike the `pca` baseline, which fits
+//! a joint PCA to the landmarks and reads the mesh off it, this map minimises the vertex
+//! error directly, and its sufficient statistics stream (no frame-count limit).
+
+use candle_core::{DType, Device, Tensor};
+use faer::{Mat, Side};
+
+/// Errors of fitting the linear map.
+#[derive(Debug, thiserror::Error)]
+pub enum LinearMapError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("the linear map needs at least 2 frames, got {0}")]
+    TooFewFrames(usize),
+    #[error("frame batch: {0}")]
+    Shape(String),
+    #[error("the landmark displacements have no variance")]
+    NoVariance,
+    #[error("eigen-decomposition failed: {0}")]
+    Eigen(String),
+}
+
+type Result<T> = std::result::Result<T, LinearMapError>;
+
+/// Streaming sums of the training frames.
+#[derive(Debug, Clone)]
+pub struct LinearMapFit {
+    inputs: usize,
+    outputs: usize,
+    count: usize,
+    sum_x: Tensor,
+    sum_y: Tensor,
+    sxx: Tensor,
+    sxy: Tensor,
+}
+
+impl LinearMapFit {
+    /// For inputs of `inputs` values and outputs of `outputs` values per frame.
+    pub fn new(inputs: usize, outputs: usize) -> Result<Self> {
+        let dev = Device::Cpu;
+        let z = |shape: (usize, usize)| Tensor::zeros(shape, DType::F64, &dev);
+        Ok(Self {
+            inputs,
+            outputs,
+            count: 0,
+            sum_x: z((1, inputs))?,
+            sum_y: z((1, outputs))?,
+            sxx: z((inputs, inputs))?,
+            sxy: z((inputs, outputs))?,
+        })
+    }
+
+    pub fn frames(&self) -> usize {
+        self.count
+    }
+
+    /// Adds `x` `[T, inputs]` and `y` `[T, outputs]` (any float dtype; other shapes are
+    /// flattened per frame).
+    pub fn push(&mut self, x: &Tensor, y: &Tensor) -> Result<()> {
+        let t = x.dims().first().copied().unwrap_or(0);
+        if t == 0
+            || x.elem_count() != t * self.inputs
+            || y.elem_count() != t * self.outputs
+            || y.dims().first() != Some(&t)
+        {
+            return Err(LinearMapError::Shape(format!(
+                "inputs {:?} and outputs {:?} for {} and {} values per frame",
+                x.dims(),
+                y.dims(),
+                self.inputs,
+                self.outputs
+            )));
+        }
+        let x = x.reshape((t, self.inputs))?.to_dtype(DType::F64)?;
+        let y = y.reshape((t, self.outputs))?.to_dtype(DType::F64)?;
+        self.sum_x = (&self.sum_x + x.sum_keepdim(0)?)?;
+        self.sum_y = (&self.sum_y + y.sum_keepdim(0)?)?;
+        let xt = x.t()?;
+        self.sxx = (&self.sxx + xt.matmul(&x)?)?;
+        self.sxy = (&self.sxy + xt.matmul(&y)?)?;
+        self.count += t;
+        Ok(())
+    }
+
+    /// The factored map `[mu_x [1, in], C [in, K], B [K, out], mu_y [1, out]]` (f32), keeping
+    /// at most `rank` directions (fewer when the fitted values have lower rank).
+    pub fn fit(&self, rank: usize, ridge: f64) -> Result<[Tensor; 4]> {
+        let n = self.count;
+        if n < 2 {
+            return Err(LinearMapError::TooFewFrames(n));
+        }
+        let nf = n as f64;
+        let mu_x = (&self.sum_x / nf)?;
+        let mu_y = (&self.sum_y / nf)?;
+        let cxx = ((&self.sxx / nf)? - mu_x.t()?.matmul(&mu_x)?)?;
+        let cxy = ((&self.sxy / nf)? - mu_x.t()?.matmul(&mu_y)?)?;
+        let cxx_rows = cxx.to_vec2::<f64>()?;
+        let trace: f64 = (0..self.inputs).map(|i| cxx_rows[i][i]).sum();
+        if !(trace.is_finite() && trace > 0.0) {
+            return Err(LinearMapError::NoVariance);
+        }
+        let alpha = ridge.max(0.0) * trace / self.inputs as f64 + trace * 1e-12;
+        let (values, vectors) = eigen(&cxx_rows)?;
+        // (C_xx + alpha I)^-1 and C_xx^{1/2} from the one eigen-decomposition
+        let inverse = from_eigen(&values, &vectors, |l| 1.0 / (l.max(0.0) + alpha))?;
+        let root = from_eigen(&values, &vectors, |l| l.max(0.0).sqrt())?;
+        let w = inverse.matmul(&cxy)?; // [in, out]
+        let a = root.matmul(&w)?; // [in, out]
+        let m = a.matmul(&a.t()?)?.to_vec2::<f64>()?; // [in, in]
+        let (sv2, u) = eigen(&m)?;
+        let largest = sv2.first().copied().unwrap_or(0.0);
+        let keep: Vec<usize> = (0..sv2.len())
+            .filter(|&k| sv2[k] > largest * 1e-12)
+            .take(rank.max(1))
+            .collect();
+        if keep.is_empty() {
+            return Err(LinearMapError::NoVariance);
+        }
+        let dev = Device::Cpu;
+        let k = keep.len();
+        // right singular vectors V_K = A^T U_K / sigma_k, [out, K]
+        let mut uk = Vec::with_capacity(self.inputs * k);
+        for row in u.iter() {
+            for &j in &keep {
+                uk.push(row[j] / sv2[j].sqrt());
+            }
+        }
+        let uk = Tensor::from_vec(uk, (self.inputs, k), &dev)?;
+        let vk = a.t()?.matmul(&uk)?; // [out, K]
+        let coef = w.matmul(&vk)?; // [in, K]
+        let basis = vk.t()?.contiguous()?; // [K, out]
+        let f32s = |t: Tensor| t.to_dtype(DType::F32);
+        Ok([f32s(mu_x)?, f32s(coef)?, f32s(basis)?, f32s(mu_y)?])
+    }
+}
+
+/// Eigenvalues (descending) and eigenvectors (row `i`, column `k` = component `i` of vector
+/// `k`) of a symmetric matrix.
+fn eigen(rows: &[Vec<f64>]) -> Result<(Vec<f64>, Vec<Vec<f64>>)> {
+    let n = rows.len();
+    let mat = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (rows[i][j] + rows[j][i]));
+    let eig = mat
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|e| LinearMapError::Eigen(format!("{e:?}")))?;
+    let s = eig.S().column_vector();
+    let u = eig.U();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
+    let values = order.iter().map(|&k| s[k]).collect();
+    let vectors = (0..n)
+        .map(|i| order.iter().map(|&k| u[(i, k)]).collect())
+        .collect();
+    Ok((values, vectors))
+}
+
+/// `U f(Lambda) U^T` as an f64 tensor.
+fn from_eigen(values: &[f64], vectors: &[Vec<f64>], f: impl Fn(f64) -> f64) -> Result<Tensor> {
+    let n = values.len();
+    let scaled: Vec<f64> = vectors
+        .iter()
+        .flat_map(|row| row.iter().zip(values).map(|(u, &l)| u * f(l)))
+        .collect();
+    let plain: Vec<f64> = vectors.iter().flatten().copied().collect();
+    let dev = Device::Cpu;
+    let us = Tensor::from_vec(scaled, (n, n), &dev)?;
+    let u = Tensor::from_vec(plain, (n, n), &dev)?;
+    Ok(us.matmul(&u.t()?)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn apply(parts: &[Tensor; 4], x: &Tensor) -> Tensor {
+        x.broadcast_sub(&parts[0])
+            .unwrap()
+            .matmul(&parts[1])
+            .unwrap()
+            .matmul(&parts[2])
+            .unwrap()
+            .broadcast_add(&parts[3])
+            .unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    #[test]
+    fn recovers_a_known_linear_map() {
+        let dev = Device::Cpu;
+        let (inputs, outputs, t) = (6, 40, 200);
+        let w = Tensor::randn(0f32, 1.0, (inputs, outputs), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, (1, outputs), &dev).unwrap();
+        let mut fit = LinearMapFit::new(inputs, outputs).unwrap();
+        for _ in 0..3 {
+            let x = Tensor::randn(0.3f32, 2.0, (t, inputs), &dev).unwrap();
+            let y = x.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+            fit.push(&x, &y).unwrap();
+        }
+        assert_eq!(fit.frames(), 3 * t);
+        let parts = fit.fit(inputs, 0.0).unwrap();
+        assert_eq!(parts[1].dims(), [inputs, inputs]);
+        assert_eq!(parts[2].dims(), [inputs, outputs]);
+        let x = Tensor::randn(0f32, 1.0, (5, inputs), &dev).unwrap();
+        let want = x.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+        let err = max_diff(&apply(&parts, &x), &want);
+        assert!(err < 1e-3, "full-rank fit: {err}");
+    }
+
+    #[test]
+    fn a_low_rank_map_is_exact_at_its_rank_and_truncation_keeps_the_strongest_directions() {
+        let dev = Device::Cpu;
+        let (inputs, outputs, t) = (8, 30, 400);
+        // rank-2 map with one strong and one weak direction
+        let u = Tensor::randn(0f32, 1.0, (inputs, 2), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (2, outputs), &dev).unwrap();
+        let scale = Tensor::from_slice(&[10f32, 0.1], (2, 1), &dev).unwrap();
+        let w = u.matmul(&v.broadcast_mul(&scale).unwrap()).unwrap();
+        let mut fit = LinearMapFit::new(inputs, outputs).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (t, inputs), &dev).unwrap();
+        fit.push(&x, &x.matmul(&w).unwrap()).unwrap();
+        let exact = fit.fit(2, 0.0).unwrap();
+        assert_eq!(exact[1].dims()[1], 2);
+        let probe = Tensor::randn(0f32, 1.0, (7, inputs), &dev).unwrap();
+        let want = probe.matmul(&w).unwrap();
+        assert!(max_diff(&apply(&exact, &probe), &want) < 1e-2);
+        // more components than the fitted values' rank: still 2
+        assert_eq!(fit.fit(8, 0.0).unwrap()[1].dims()[1], 2);
+        // rank 1 keeps the strong direction: the error is the weak one's size
+        let one = fit.fit(1, 0.0).unwrap();
+        let weak = u
+            .narrow(1, 1, 1)
+            .unwrap()
+            .matmul(&(v.narrow(0, 1, 1).unwrap() * 0.1).unwrap())
+            .unwrap();
+        let err = max_diff(&apply(&one, &probe), &want);
+        let weak_size = max_diff(&probe.matmul(&weak).unwrap(), &probe.zeros_like().unwrap());
+        assert!(err < 1.5 * weak_size + 1e-3, "{err} vs {weak_size}");
+    }
+
+    #[test]
+    fn bad_data_is_an_error() {
+        let dev = Device::Cpu;
+        let mut fit = LinearMapFit::new(3, 4).unwrap();
+        assert!(matches!(
+            fit.fit(2, 0.0),
+            Err(LinearMapError::TooFewFrames(0))
+        ));
+        let x = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
+        let bad = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+        assert!(matches!(fit.push(&x, &bad), Err(LinearMapError::Shape(_))));
+        let y = Tensor::zeros((2, 4), DType::F32, &dev).unwrap();
+        fit.push(&x, &y).unwrap();
+        assert!(matches!(fit.fit(2, 0.0), Err(LinearMapError::NoVariance)));
+    }
+}
