@@ -97,6 +97,14 @@ fn eval_writes_the_lstm_and_decoder_tables() {
         "--steps-per-epoch",
         "4",
     ]);
+    // an earlier report's row for a variant with no model here is carried over, marked
+    std::fs::create_dir_all(&reports).unwrap();
+    std::fs::write(
+        reports.join("decoder_cv.json"),
+        r#"{"rows": [{"variant": "s2d", "fold": 0, "mean": 0.4, "std": 0.1, "sequences": 3, "frames": 9},
+                     {"variant": "pca", "fold": 0, "mean": 9.0, "std": 0.1, "sequences": 3, "frames": 9}]}"#,
+    )
+    .unwrap();
     fc4dfs(&[
         "eval",
         "--data",
@@ -106,9 +114,15 @@ fn eval_writes_the_lstm_and_decoder_tables() {
         "--out",
         &s(&reports),
         "--tables",
-        "lstm,decoder",
+        "lstm,decoder,e2e",
         "--lstm-lengths",
-        "6,20",
+        "90,20",
+        "--lengths",
+        "6",
+        "--mesh-identities",
+        "1",
+        "--mesh-lengths",
+        "6",
         "--cv-frames",
         "4",
         "--cv-stride",
@@ -121,7 +135,7 @@ fn eval_writes_the_lstm_and_decoder_tables() {
     let rows = lstm["rows"].as_array().unwrap();
     for variant in ["label-mean", "mlp", "fc+tl"] {
         for profile in ["return", "hold"] {
-            for length in [6, 20] {
+            for length in [90, 20] {
                 let row = rows
                     .iter()
                     .find(|r| {
@@ -136,7 +150,8 @@ fn eval_writes_the_lstm_and_decoder_tables() {
     }
     let seen =
         |n: u64| rows.iter().find(|r| r["length"] == n).unwrap()["seen_in_training"].as_bool();
-    assert_eq!((seen(6), seen(20)), (Some(false), Some(true)));
+    assert_eq!((seen(90), seen(20)), (Some(false), Some(true)));
+    assert_provenance(&lstm, 8);
     // the random bundle's fc+tl is untrained: the label-mean baseline must beat it
     let at = |v: &str| {
         rows.iter()
@@ -166,10 +181,74 @@ fn eval_writes_the_lstm_and_decoder_tables() {
     let cv = read_json(&reports.join("decoder_cv.json"));
     assert_eq!(cv["metric"], "E_mesh");
     let cv_rows = cv["rows"].as_array().unwrap();
-    assert_eq!(cv_rows.len(), 1, "one decoder, one fold: {cv_rows:?}");
+    assert_eq!(
+        cv_rows.len(),
+        2,
+        "one decoder, one fold, one carried row: {cv_rows:?}"
+    );
     assert_eq!(
         (cv_rows[0]["variant"].as_str(), cv_rows[0]["fold"].as_u64()),
         (Some("pca"), Some(0))
     );
-    assert!(cv_rows[0]["mean"].as_f64().unwrap() > 0.0);
+    let pca = cv_rows[0]["mean"].as_f64().unwrap();
+    assert!(
+        pca > 0.0 && pca != 9.0,
+        "the fresh pca row replaces the old one"
+    );
+    assert!(cv_rows[0].get("carried_over_from").is_none());
+    assert_eq!(cv_rows[1]["variant"], "s2d");
+    assert_eq!(cv_rows[1]["mean"], 0.4);
+    assert!(
+        cv_rows[1]["carried_over_from"].is_string(),
+        "{}",
+        cv_rows[1]
+    );
+    assert_quality(&cv_rows[0]);
+    assert_provenance(&cv, 8);
+
+    // Table 1: one test identity's meshes at 6 frames, quality measures on every decoded row
+    let e2e = read_json(&reports.join("e2e.json"));
+    assert_eq!(e2e["identities"], 1);
+    assert_provenance(&e2e, 8);
+    let rows = e2e["rows"].as_array().unwrap();
+    let decoded: Vec<&serde_json::Value> = rows
+        .iter()
+        .filter(|r| r["mesh_sequences"].as_u64() > Some(0))
+        .collect();
+    assert!(
+        decoded.len() >= 4,
+        "label-mean and fc+tl rows, both profiles: {rows:?}"
+    );
+    for row in decoded {
+        assert_quality(row);
+    }
+    let gt = rows.iter().find(|r| r["pipeline"] == "gt").unwrap();
+    assert!(gt.get("noise_ratio_median").is_none(), "{gt}");
+}
+
+/// Every quality field of a row is a finite number, with a per-label breakdown.
+fn assert_quality(row: &serde_json::Value) {
+    for key in [
+        "noise_ratio_median",
+        "noise_ratio_max",
+        "extra_flips_pp_max",
+        "lve_mm",
+        "jerk_ratio",
+    ] {
+        let v = row[key].as_f64().unwrap_or(f64::NAN);
+        assert!(v.is_finite(), "{key} in {row}");
+    }
+    assert!(row["noise_ratio_max"].as_f64() >= row["noise_ratio_median"].as_f64());
+    assert!(!row["per_label"].as_array().unwrap().is_empty(), "{row}");
+}
+
+/// A report names the bundle's manifest hash and the dataset's seed and counts.
+fn assert_provenance(report: &serde_json::Value, identities: u64) {
+    let p = &report["provenance"];
+    let sha = p["bundle_manifest_sha256"].as_str().unwrap_or_default();
+    assert_eq!(sha.len(), 64, "{p}");
+    assert_eq!(p["dataset"]["identities"], identities, "{p}");
+    assert!(p["dataset"]["seed"].is_u64(), "{p}");
+    assert!(p["dataset"]["sequences"].as_u64() > Some(0), "{p}");
+    assert!(p.get("git_commit").is_some(), "{p}");
 }

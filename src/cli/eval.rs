@@ -479,9 +479,21 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
             });
         }
     }
+    let carried = carried_over_rows(&args.out.join("decoder_cv.json"), &rows);
+    rows.extend(carried.iter().map(|(row, _)| row.clone()));
+    let json_rows: Vec<serde_json::Value> = rows
+        .iter()
+        .map(|r| {
+            let mut v = serde_json::to_value(r).unwrap_or_default();
+            if let Some((_, from)) = carried.iter().find(|(c, _)| c.variant == r.variant) {
+                v["carried_over_from"] = serde_json::Value::String(from.clone());
+            }
+            v
+        })
+        .collect();
     write_json(
         &args.out.join("decoder_cv.json"),
-        &serde_json::json!({"metric": "E_mesh", "unit": "mm", "rows": rows,
+        &serde_json::json!({"metric": "E_mesh", "unit": "mm", "rows": json_rows,
             "frames_per_sequence": cfg.frames, "sequence_stride": cfg.stride,
             "landmarks": "ground truth", "seconds": started.elapsed().as_secs_f64(),
             "provenance": provenance(args, ds)}),
@@ -492,6 +504,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         cfg.frames,
         cfg.stride,
         cv_markdown(&rows)
+            + &carried_note(&carried)
             + "\nSurface and motion quality (docs/metrics.md) on the same frames:\n\n"
             + &cv_quality_markdown(&rows),
         heat_max(&panels)
@@ -514,6 +527,67 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         "decoder table written"
     );
     Ok(())
+}
+
+/// Rows of the previous `decoder_cv.json` whose variant has no model in this run (the
+/// ablations are not shipped, and retraining them all is hours of CPU): kept, marked with
+/// the report they came from, so the table still compares against them.
+fn carried_over_rows(path: &Path, fresh: &[CvRow]) -> Vec<(CvRow, String)> {
+    let Some(old) = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return Vec::new();
+    };
+    let from = old["provenance"]["git_commit"]
+        .as_str()
+        .map(|c| format!("decoder_cv.json of commit {c}"))
+        .unwrap_or_else(|| "an earlier decoder_cv.json (before provenance was recorded)".into());
+    let rows = old["rows"].as_array().cloned().unwrap_or_default();
+    rows.iter()
+        .filter_map(|r| {
+            let variant = r["variant"].as_str()?.to_string();
+            if fresh.iter().any(|f| f.variant == variant) {
+                return None;
+            }
+            let fold = match &r["fold"] {
+                serde_json::Value::String(s) if s == "all" => FoldId::All(AllFolds),
+                v => FoldId::Fold(v.as_u64()? as usize),
+            };
+            let from = r["carried_over_from"]
+                .as_str()
+                .map_or_else(|| from.clone(), String::from);
+            let row = CvRow {
+                variant,
+                fold,
+                mean: r["mean"].as_f64()?,
+                std: r["std"].as_f64()?,
+                sequences: r["sequences"].as_u64()? as usize,
+                frames: r["frames"].as_u64()? as usize,
+                quality: None,
+            };
+            Some((row, from))
+        })
+        .collect()
+}
+
+fn carried_note(carried: &[(CvRow, String)]) -> String {
+    let mut names: Vec<(&str, &str)> = carried
+        .iter()
+        .map(|(r, from)| (r.variant.as_str(), from.as_str()))
+        .collect();
+    names.dedup();
+    if names.is_empty() {
+        return String::new();
+    }
+    let list: Vec<String> = names
+        .iter()
+        .map(|(v, from)| format!("`{v}` ({from})"))
+        .collect();
+    format!(
+        "\nRows not re-run here (no model in `ablations/`), carried over from an earlier report, without quality measures: {}.\n",
+        list.join(", ")
+    )
 }
 
 /// A heatmap panel: variant, per-vertex errors (mm), the decoded mesh.

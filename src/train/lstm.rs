@@ -126,7 +126,7 @@ impl Default for LstmTrainConfig {
             lr_final_factor: 0.05,
             temporal_weight: 0.3,
             seed: 0,
-            min_frames: 10,
+            min_frames: 2,
             max_frames: 60,
             clip_norm: 1.0,
             val_lengths: vec![20, 25, 30],
