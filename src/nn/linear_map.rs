@@ -251,7 +251,8 @@ mod tests {
             .matmul(&(v.narrow(0, 1, 1).unwrap() * 0.1).unwrap())
             .unwrap();
         let err = max_diff(&apply(&one, &probe), &want);
-        let weak_size = max_diff(&probe.matmul(&weak).unwrap(), &probe.zeros_like().unwrap());
+        let weak_out = probe.matmul(&weak).unwrap();
+        let weak_size = max_diff(&weak_out, &weak_out.zeros_like().unwrap());
         assert!(err < 1.5 * weak_size + 1e-3, "{err} vs {weak_size}");
     }
 
