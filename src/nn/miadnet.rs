@@ -311,7 +311,7 @@ pub struct MiadNet {
     decoder: Vec<SpiralConv>,
     joins: Vec<Join>,
     output: SpiralConv,
-    prior: Option<LinearPrior>,
+    prior: Option<Box<LinearPrior>>,
 }
 
 /// The frozen linear prior of `miad-lp`: `D = ((delta - mu_L) C) B + mu_M`, the `pca`
@@ -426,12 +426,12 @@ impl MiadNet {
         let output = SpiralConv::new(vb.pp("out"), hierarchy.level(0).clone(), last, 3, false)?;
         let prior = match config.prior_components {
             0 => None,
-            k => Some(LinearPrior::new(
+            k => Some(Box::new(LinearPrior::new(
                 &vb,
                 config.landmark_count,
                 hierarchy.level(0).vertex_count(),
                 k,
-            )?),
+            )?)),
         };
         Ok(Self {
             config,
@@ -513,7 +513,10 @@ impl MiadNet {
     pub fn prior_only(&self) -> Option<PriorOnly<'_>> {
         self.prior
             .as_ref()
-            .map(|prior| PriorOnly { model: self, prior })
+            .map(|prior| PriorOnly {
+                model: self,
+                prior: prior.as_ref(),
+            })
     }
 
     /// Decodes and also returns the generator's feature map at every level (index = level,
