@@ -8,12 +8,11 @@
 //! `127.0.0.1:0`; nothing here is a second server.
 
 use crate::bundle::model::{BundleError, Decoder};
-use crate::data::Profile;
+use crate::core::Profile;
+use crate::core::{Frame, GenerateParams, Generator, OutputKind};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::miadnet::IdentityFeatures;
-use crate::pipeline::{
-    BundleGenerator, DECODE_CHUNK, Frame, GenerateParams, Generator, OutputKind,
-};
+use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
 use crate::server::generation::{Chunk, encoder_for};
 use crate::server::request::{Format, Prepared, RequestFields, prepare};
 use crate::server::{self, AppState, ServerConfig};

@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod bundle;
+pub mod core;
 pub mod data;
 pub mod eval;
 pub mod export;

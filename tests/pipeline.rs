@@ -2,8 +2,8 @@
 //! frame counts, determinism, intensity, every rejection, corrupt bundles, and `generate`'s formats.
 
 use fc4dfs::bundle::model::{BundleError, ModelBundle, write_random_bundle};
-use fc4dfs::data::Profile;
-use fc4dfs::pipeline::{BundleGenerator, GenerateParams, Generator, OutputKind, PipelineError};
+use fc4dfs::core::{GenerateError, GenerateParams, Generator, OutputKind, Profile};
+use fc4dfs::pipeline::BundleGenerator;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -69,10 +69,12 @@ fn exact_frame_count_and_frame_zero_is_the_neutral() {
 #[test]
 fn every_decode_call_records_its_batch_size() {
     // 30 frames: frame 0 is the neutral, 29 decoded in chunks of 8, 8, 8 and 5.
-    let recorder = metrics_exporter_prometheus::PrometheusBuilder::new().build_recorder();
-    let handle = recorder.handle();
-    metrics::with_local_recorder(&recorder, || generator().generate_all(&params(30)).unwrap());
-    let text = handle.render();
+    // The core reports each decode call to the thread's observer; the server's metrics are one.
+    let metrics = std::sync::Arc::new(fc4dfs::server::metrics::Metrics::new());
+    fc4dfs::core::observe(metrics.clone(), || {
+        generator().generate_all(&params(30)).unwrap()
+    });
+    let text = metrics.render();
     assert!(text.contains("fc4dfs_decode_batch_size_count 4"), "{text}");
     assert!(text.contains("fc4dfs_decode_batch_size_sum 29"), "{text}");
 }
@@ -121,9 +123,9 @@ fn a_custom_neutral_moves_the_output() {
     assert_eq!(frames[0].values, shifted);
 }
 
-fn field_of(err: PipelineError) -> String {
+fn field_of(err: GenerateError) -> String {
     match err {
-        PipelineError::Validation { field, message } => {
+        GenerateError::Validation { field, message } => {
             assert!(!message.is_empty());
             field
         }

@@ -1,8 +1,8 @@
 //! README's run command: `fc4dfs serve` on the shipped `models/default` bundle answers a real
 //! generation over loopback with exactly the pipeline's frames.
 
-use fc4dfs::data::Profile;
-use fc4dfs::pipeline::{BundleGenerator, GenerateParams, OutputKind};
+use fc4dfs::core::{GenerateParams, OutputKind, Profile};
+use fc4dfs::pipeline::BundleGenerator;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 

@@ -6,9 +6,8 @@ mod common;
 
 use base64::Engine as _;
 use common::{LineReader, TestGenerator, TestServer, assert_frames_close, config, params};
-use fc4dfs::data::Profile;
+use fc4dfs::core::{Frame, OutputKind, Profile};
 use fc4dfs::export::{fc4d, json, ndjson};
-use fc4dfs::pipeline::{Frame, OutputKind};
 use serde_json::json;
 use std::sync::Arc;
 use std::time::{Duration, Instant};

@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
-use fc4dfs::data::Profile;
+use fc4dfs::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use fc4dfs::export::{SequenceHeader, fc4d, glb, ndjson, obj_dir, output_kind_name};
-use fc4dfs::pipeline::{BundleGenerator, Frame, GenerateParams, Generator, OutputKind};
+use fc4dfs::pipeline::BundleGenerator;
 
 /// Output formats of `generate`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -64,26 +64,6 @@ pub struct GenerateArgs {
     pub model: PathBuf,
 }
 
-fn frame_count(args: &GenerateArgs) -> anyhow::Result<usize> {
-    match (args.frames, args.duration) {
-        (Some(n), _) => Ok(n),
-        (None, Some(d)) => {
-            anyhow::ensure!(
-                d.is_finite() && d > 0.0 && args.fps.is_finite() && args.fps > 0.0,
-                "--duration and --fps must be positive"
-            );
-            let n = (d * args.fps).round() + 1.0;
-            anyhow::ensure!(
-                n < 1e7,
-                "--duration {d} s at {} fps is far too long",
-                args.fps
-            );
-            Ok(n as usize)
-        }
-        (None, None) => anyhow::bail!("give --frames N or --duration SECONDS"),
-    }
-}
-
 fn format_of(args: &GenerateArgs) -> FormatArg {
     args.format
         .unwrap_or_else(|| match args.out.extension().and_then(|e| e.to_str()) {
@@ -108,26 +88,25 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     } else {
         OutputKind::Positions
     };
-    let params = GenerateParams {
+    let spec = RequestSpec {
         label: args.label.clone(),
-        profile: match args.profile {
+        profile: Some(match args.profile {
             ProfileArg::Return => Profile::Return,
             ProfileArg::Hold => Profile::Hold,
-        },
-        frames: frame_count(&args)?,
-        fps: args.fps,
+        }),
+        frames: args.frames,
+        duration: args.duration,
+        fps: Some(args.fps),
         neutral,
-        intensity: args.intensity,
-        output,
+        intensity: Some(args.intensity),
+        output: Some(output),
         include_landmarks: args.include_landmarks,
     };
-    generator
-        .validate(&params)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The generation core's one validation, as the server's: same limits, same messages.
+    let params = fc4dfs::core::resolve(spec, generator.info(), generator.template(), usize::MAX)?;
+    generator.validate(&params)?;
     let started = std::time::Instant::now();
-    let frames = generator
-        .generate_all(&params)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let frames = generator.generate_all(&params)?;
     let base: Vec<[f32; 3]> = params
         .neutral
         .clone()

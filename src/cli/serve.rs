@@ -1,7 +1,7 @@
 //! `fc4dfs serve`: the HTTP server (DESIGN 5) over a model bundle.
 
 use clap::{Args, ValueEnum};
-use fc4dfs::pipeline::Generator;
+use fc4dfs::core::Generator;
 use fc4dfs::server::{self, ServerConfig};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};

@@ -6,7 +6,7 @@
 //! 2 error (u32 length + UTF-8 error JSON), 3 end (u32 frames sent). A stream that ends without
 //! its end record was cut short.
 
-use crate::pipeline::{Frame, OutputKind};
+use crate::core::{Frame, OutputKind};
 use std::io::{self, Read, Write};
 
 pub const MAGIC: [u8; 4] = *b"FC4D";

@@ -4,7 +4,7 @@
 //! three.js and game engines play it back at the requested frame rate.
 
 use super::ExportError;
-use crate::pipeline::{Frame, OutputKind};
+use crate::core::{Frame, OutputKind};
 use gltf_json as json;
 use json::validation::Checked::Valid;
 use json::validation::USize64;

@@ -1,7 +1,7 @@
 //! A whole sequence as one JSON document: `{"header": {...}, "frames": [{...}, ...]}`.
 
 use super::{ExportError, FrameRecord, Sequence, SequenceHeader};
-use crate::pipeline::Frame;
+use crate::core::Frame;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 

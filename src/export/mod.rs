@@ -7,7 +7,7 @@ pub mod json;
 pub mod ndjson;
 pub mod obj_dir;
 
-use crate::pipeline::{Frame, OutputKind};
+use crate::core::{Frame, OutputKind};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 

@@ -2,7 +2,7 @@
 //! produced, and a final `{"done":true,"frames":n}` line; an error is an `{"error":{...}}` line.
 
 use super::{ErrorDetail, ExportError, FrameRecord, SequenceHeader};
-use crate::pipeline::Frame;
+use crate::core::Frame;
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
 use utoipa::ToSchema;

@@ -2,9 +2,9 @@
 //! written with the mesh module's OBJ writer.
 
 use super::ExportError;
+use crate::core::{Frame, OutputKind};
 use crate::mesh::Mesh;
 use crate::mesh::obj::obj_string;
-use crate::pipeline::{Frame, OutputKind};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 

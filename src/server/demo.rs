@@ -2,9 +2,9 @@
 //! bulge) so the server can be tried and tested end to end without a trained bundle
 //! (`fc4dfs serve --demo`). It is not a model and says so in its name.
 
-use crate::data::Profile;
+use crate::core::Profile;
+use crate::core::{Frame, GenerateError, GenerateParams, Generator, ModelInfo, OutputKind};
 use crate::mesh::Mesh;
-use crate::pipeline::{Frame, GenerateParams, Generator, ModelInfo, OutputKind, PipelineError};
 use std::ops::ControlFlow;
 use std::time::Duration;
 
@@ -107,48 +107,18 @@ impl Generator for DemoGenerator {
         &self.template
     }
 
-    fn validate(&self, params: &GenerateParams) -> Result<(), PipelineError> {
-        let invalid = |field: &str, message: String| PipelineError::Validation {
-            field: field.into(),
-            message,
-        };
-        if self.label_index(&params.label).is_none() {
-            return Err(invalid(
-                "label",
-                format!("unknown label `{}`", params.label),
-            ));
-        }
-        if params.frames < 2 || params.frames > self.info.max_frames {
-            return Err(invalid(
-                "frames",
-                format!("frames must be within 2..={}", self.info.max_frames),
-            ));
-        }
-        if params
-            .neutral
-            .as_ref()
-            .is_some_and(|n| n.len() != self.info.vertex_count)
-        {
-            return Err(invalid(
-                "neutral",
-                format!("the neutral must have {} vertices", self.info.vertex_count),
-            ));
-        }
-        Ok(())
-    }
-
     fn generate(
         &self,
         params: &GenerateParams,
         sink: &mut dyn FnMut(Frame) -> ControlFlow<()>,
-    ) -> Result<usize, PipelineError> {
+    ) -> Result<usize, GenerateError> {
         self.validate(params)?;
         let label = self.label_index(&params.label).unwrap_or(0);
         let neutral = params.neutral.as_deref().unwrap_or(&self.template.vertices);
         for index in 0..params.frames {
             if index % DEMO_DECODE_BATCH == 0 {
                 let batch = DEMO_DECODE_BATCH.min(params.frames - index);
-                metrics::histogram!(super::metrics::DECODE_BATCH_SIZE).record(batch as f64);
+                crate::core::report_decode_batch(batch);
             }
             if !self.frame_delay.is_zero() {
                 std::thread::sleep(self.frame_delay);

@@ -1,8 +1,8 @@
 //! The server's one error shape, `{"error": {"type", "message", "field"}}`, with its HTTP status,
-//! and the mapping of axum's rejections and pipeline errors onto it.
+//! and the mapping of axum's rejections and the generation core's errors onto it.
 
+use crate::core::GenerateError;
 use crate::export::ErrorDetail;
-use crate::pipeline::PipelineError;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -170,11 +170,12 @@ impl IntoResponse for ApiError {
     }
 }
 
-impl From<PipelineError> for ApiError {
-    fn from(error: PipelineError) -> Self {
+/// The generation core's errors as HTTP answers: a refusal is a 422 naming its field.
+impl From<GenerateError> for ApiError {
+    fn from(error: GenerateError) -> Self {
         match error {
-            PipelineError::Validation { field, message } => ApiError::validation(field, message),
-            PipelineError::Internal(message) => {
+            GenerateError::Validation { field, message } => ApiError::validation(field, message),
+            GenerateError::Internal(message) => {
                 ApiError::internal(format!("generation failed: {message}"))
             }
         }

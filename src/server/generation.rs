@@ -5,9 +5,9 @@
 use super::error::ApiError;
 use super::metrics::Metrics;
 use super::request::{Format, Interpolation, Precision, Prepared};
+use crate::core::{Frame, GenerateParams, Generator, OutputKind};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::export::{SequenceHeader, glb, json, ndjson};
-use crate::pipeline::{Frame, GenerateParams, Generator, OutputKind};
 use axum::body::Bytes;
 use std::ops::ControlFlow;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -246,7 +246,7 @@ impl GenerationJob {
         let params = self.params.clone();
         let metrics = self.metrics.clone();
         let outcome = catch_unwind(AssertUnwindSafe(|| {
-            metrics.scoped(|| {
+            crate::core::observe(metrics, || {
                 generator.generate(&params, &mut |frame| match self.accept_frame(frame, sent) {
                     Ok(()) => {
                         sent += 1;

@@ -12,9 +12,9 @@ use super::schema::{
     TemplateJson,
 };
 use super::state::{AppState, InFlight};
+use crate::core::Generator;
 use crate::export::json::SequenceDocument;
 use crate::mesh::obj::obj_string;
-use crate::pipeline::Generator;
 use axum::Json;
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::{BytesRejection, QueryRejection};
@@ -83,6 +83,7 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
     let generator = state.generator()?;
     let info = generator.info();
     let config = state.config();
+    let (fps_min, fps_max) = crate::core::validate::fps_range(info);
     Ok(Json(ModelResponse {
         name: info.name.clone(),
         labels: info.labels.clone(),
@@ -90,8 +91,8 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
         units: info.units.clone(),
         vertex_count: info.vertex_count,
         landmark_count: info.landmark_count,
-        fps_min: info.fps_min.max(super::request::FPS_RANGE.0),
-        fps_max: info.fps_max.min(super::request::FPS_RANGE.1),
+        fps_min,
+        fps_max,
         max_frames: info.max_frames.min(config.max_frames),
         formats: Format::ALL.iter().map(|f| f.as_str().to_string()).collect(),
         outputs: vec!["positions".into(), "displacements".into()],

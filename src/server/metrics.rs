@@ -2,8 +2,8 @@
 //! its HTTP listener: `/metrics` renders them.
 //!
 //! Each server owns its recorder (so several servers in one process, as in tests, do not mix).
-//! Inference workers run the generator under [`Metrics::scoped`], so a pipeline that records
-//! `metrics::histogram!(DECODE_BATCH_SIZE)` on its generating thread lands in this server's exporter.
+//! Inference workers run the generator under [`crate::core::observe`] with this server's
+//! [`Metrics`] as the observer, so the core's decode-batch reports land in this server's exporter.
 
 use metrics::{Gauge, Recorder};
 use metrics_exporter_prometheus::{
@@ -20,7 +20,7 @@ pub const QUEUE_DEPTH: &str = "fc4dfs_queue_depth";
 pub const IN_FLIGHT: &str = "fc4dfs_in_flight_requests";
 pub const WORKERS_BUSY: &str = "fc4dfs_workers_busy";
 pub const REJECTED: &str = "fc4dfs_rejected_total";
-/// Recorded by the pipeline (frames per MIADNet decode call) on the thread that runs `generate`.
+/// Frames per decode call, as the generation core reports them ([`crate::core::GenerationObserver`]).
 pub const DECODE_BATCH_SIZE: &str = "fc4dfs_decode_batch_size";
 
 const SECONDS_BUCKETS: &[f64] = &[
@@ -124,6 +124,12 @@ impl Metrics {
 
     pub fn workers_busy(&self) -> &Gauge {
         &self.workers_busy
+    }
+}
+
+impl crate::core::GenerationObserver for Metrics {
+    fn decode_batch(&self, frames: usize) {
+        self.scoped(|| metrics::histogram!(DECODE_BATCH_SIZE).record(frames as f64));
     }
 }
 

@@ -22,7 +22,7 @@ pub mod workers;
 pub use error::{ApiError, ErrorKind, ErrorResponse};
 pub use state::{AppState, ServerConfig};
 
-use crate::pipeline::Generator;
+use crate::core::Generator;
 use anyhow::Context as _;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;

@@ -1,10 +1,11 @@
 //! Generate requests: the JSON body and the raw binary form's query string, parsed field by field
-//! (so a 422 names its field), then checked and converted into [`GenerateParams`] in the model's units.
+//! (so a 422 names its field), converted to the model's units, then checked by the generation
+//! core's one validation ([`crate::core::resolve`]) into [`GenerateParams`].
 
 use super::error::ApiError;
-use crate::data::Profile;
+use crate::core::Profile;
+use crate::core::{GenerateParams, Generator, OutputKind, RequestSpec};
 use crate::export::{SequenceHeader, output_kind_name};
-use crate::pipeline::{GenerateParams, Generator, OutputKind};
 use axum::http::{HeaderMap, header};
 use base64::Engine as _;
 use serde::de::DeserializeOwned;
@@ -12,14 +13,6 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::collections::HashMap;
 use utoipa::{IntoParams, ToSchema};
-
-/// Fastest and slowest frame rates any request may ask for (the model's own range also applies).
-pub const FPS_RANGE: (f32, f32) = (1.0, 240.0);
-/// Allowed `intensity` range.
-pub const INTENSITY_RANGE: (f32, f32) = (0.0, 2.0);
-/// A neutral whose bounding-box diagonal differs from the template's by more than this factor
-/// (either way) is refused as "far outside the template's scale".
-pub const SCALE_TOLERANCE: f32 = 4.0;
 
 /// Response format of `/v1/generate`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema, Default)]
@@ -484,54 +477,28 @@ pub fn prepare(
     fallback_format: Format,
 ) -> Result<Prepared, ApiError> {
     let info = generator.info();
-    if !info.labels.contains(&fields.label) {
-        return Err(ApiError::validation(
-            "label",
-            format!(
-                "unknown label `{}`; known labels: {}",
-                fields.label,
-                info.labels.join(", ")
-            ),
-        ));
-    }
-    let fps = check_fps(fields.fps, info.fps_min, info.fps_max)?;
-    let frames = frame_count(&fields, fps, limits.max_frames.min(info.max_frames))?;
-    let intensity = fields.intensity.unwrap_or(1.0);
-    if !(intensity.is_finite() && (INTENSITY_RANGE.0..=INTENSITY_RANGE.1).contains(&intensity)) {
-        return Err(ApiError::validation(
-            "intensity",
-            format!("intensity must be within {INTENSITY_RANGE:?}, got {intensity}"),
-        ));
-    }
     let (units, to_model, output_scale) = unit_factor(fields.units, &info.units)?;
     let template = generator.template();
-    let neutral = match &fields.neutral {
-        Some(vertices) => Some(check_neutral(
-            vertices,
-            to_model,
-            info.vertex_count,
-            template.bbox_diagonal(),
-        )?),
-        None => None,
-    };
     let format = fields.format.unwrap_or(fallback_format);
     let neutral_out = match (&fields.neutral, format) {
         (_, f) if f != Format::Glb => Vec::new(),
         (Some(vertices), _) => vertices.clone(),
         (None, _) => scaled(&template.vertices, output_scale),
     };
-    let output = fields.output.unwrap_or_default();
-    let params = GenerateParams {
+    let spec = RequestSpec {
         label: fields.label,
-        profile: fields.profile.unwrap_or_default(),
-        frames,
-        fps,
-        neutral,
-        intensity,
-        output,
+        profile: fields.profile,
+        frames: fields.frames,
+        duration: fields.duration,
+        fps: fields.fps,
+        neutral: fields.neutral.map(|v| scaled(&v, to_model)),
+        intensity: fields.intensity,
+        output: fields.output,
         include_landmarks: fields.include_landmarks,
     };
+    let params = crate::core::resolve(spec, info, template, limits.max_frames)?;
     generator.validate(&params)?;
+    let (frames, fps, output) = (params.frames, params.fps, params.output);
     let header = SequenceHeader {
         model: info.name.clone(),
         label: params.label.clone(),
@@ -558,60 +525,6 @@ pub fn prepare(
     })
 }
 
-fn check_fps(fps: Option<f32>, model_min: f32, model_max: f32) -> Result<f32, ApiError> {
-    let lo = FPS_RANGE.0.max(model_min);
-    let hi = FPS_RANGE.1.min(model_max);
-    let fps = fps.unwrap_or_else(|| 30f32.clamp(lo, hi.max(lo)));
-    if !(fps.is_finite() && fps >= lo && fps <= hi) {
-        return Err(ApiError::validation(
-            "fps",
-            format!("fps must be within {lo}..={hi}, got {fps}"),
-        ));
-    }
-    Ok(fps)
-}
-
-fn frame_count(fields: &RequestFields, fps: f32, max_frames: usize) -> Result<usize, ApiError> {
-    let (frames, field) = match (fields.frames, fields.duration) {
-        (Some(_), Some(_)) => {
-            return Err(ApiError::validation(
-                "frames",
-                "give `frames` or `duration`, not both",
-            ));
-        }
-        (None, None) => {
-            return Err(ApiError::validation(
-                "frames",
-                "give `frames` or `duration`",
-            ));
-        }
-        (Some(n), None) => (n, "frames"),
-        (None, Some(seconds)) => {
-            if !(seconds.is_finite() && seconds > 0.0) {
-                return Err(ApiError::validation(
-                    "duration",
-                    format!("duration must be a positive number of seconds, got {seconds}"),
-                ));
-            }
-            let n = f64::from(seconds) * f64::from(fps);
-            if n > max_frames as f64 {
-                return Err(ApiError::validation(
-                    "duration",
-                    format!("{seconds} s at {fps} fps is more than {max_frames} frames"),
-                ));
-            }
-            (n.round() as usize + 1, "duration")
-        }
-    };
-    if frames < 2 || frames > max_frames {
-        return Err(ApiError::validation(
-            field,
-            format!("frames must be within 2..={max_frames}, got {frames}"),
-        ));
-    }
-    Ok(frames)
-}
-
 /// The response's units, the factor from the request's units to the model's, and back.
 fn unit_factor(
     requested: Option<Units>,
@@ -632,46 +545,6 @@ fn unit_factor(
         )),
         _ => Ok((model_units.to_string(), 1.0, 1.0)),
     }
-}
-
-fn check_neutral(
-    vertices: &[[f32; 3]],
-    to_model: f32,
-    vertex_count: usize,
-    template_diagonal: f32,
-) -> Result<Vec<[f32; 3]>, ApiError> {
-    if vertices.len() != vertex_count {
-        return Err(ApiError::validation(
-            "neutral",
-            format!(
-                "the neutral has {} vertices; the model's template has {vertex_count}",
-                vertices.len()
-            ),
-        ));
-    }
-    if let Some(i) = vertices
-        .iter()
-        .position(|v| v.iter().any(|x| !x.is_finite()))
-    {
-        return Err(ApiError::validation(
-            "neutral",
-            format!("vertex {i} has a NaN or infinite coordinate"),
-        ));
-    }
-    let converted = scaled(vertices, to_model);
-    let diagonal = crate::mesh::Mesh::new(converted.clone(), Vec::new()).bbox_diagonal();
-    if template_diagonal > 0.0 {
-        let ratio = diagonal / template_diagonal;
-        if !(ratio.is_finite() && (1.0 / SCALE_TOLERANCE..=SCALE_TOLERANCE).contains(&ratio)) {
-            return Err(ApiError::validation(
-                "neutral",
-                format!(
-                    "the neutral's size ({diagonal:.3} model units across) is far outside the template's ({template_diagonal:.3}); check `units`"
-                ),
-            ));
-        }
-    }
-    Ok(converted)
 }
 
 fn scaled(vertices: &[[f32; 3]], factor: f32) -> Vec<[f32; 3]> {

@@ -2,9 +2,10 @@
 //! runs the real router on 127.0.0.1:0.
 #![allow(dead_code)]
 
-use fc4dfs::data::Profile;
+use fc4dfs::core::{
+    Frame, GenerateError, GenerateParams, Generator, ModelInfo, OutputKind, Profile,
+};
 use fc4dfs::mesh::Mesh;
-use fc4dfs::pipeline::{Frame, GenerateParams, Generator, ModelInfo, OutputKind, PipelineError};
 use fc4dfs::server::{self, AppState, ServerConfig};
 use std::net::SocketAddr;
 use std::ops::ControlFlow;
@@ -147,27 +148,21 @@ impl Generator for TestGenerator {
         &self.template
     }
 
-    fn validate(&self, params: &GenerateParams) -> Result<(), PipelineError> {
+    fn validate(&self, params: &GenerateParams) -> Result<(), GenerateError> {
         if params.label == PANIC_IN_HANDLER_LABEL {
             panic!("injected panic in validate");
         }
-        if !self.info.labels.contains(&params.label) {
-            return Err(PipelineError::Validation {
-                field: "label".into(),
-                message: "unknown label".into(),
-            });
-        }
-        Ok(())
+        fc4dfs::core::validate::validate(params, &self.info, &self.template)
     }
 
     fn generate(
         &self,
         params: &GenerateParams,
         sink: &mut dyn FnMut(Frame) -> ControlFlow<()>,
-    ) -> Result<usize, PipelineError> {
+    ) -> Result<usize, GenerateError> {
         self.calls.fetch_add(1, Ordering::SeqCst);
         for index in 0..params.frames {
-            metrics::histogram!(server::metrics::DECODE_BATCH_SIZE).record(1.0);
+            fc4dfs::core::report_decode_batch(1);
             let delay = self.delay_ms.load(Ordering::SeqCst);
             if delay > 0 {
                 std::thread::sleep(Duration::from_millis(delay));
@@ -176,7 +171,7 @@ impl Generator for TestGenerator {
                 panic!("injected panic in the test generator");
             }
             if params.label == FAIL_LABEL && index == 2 {
-                return Err(PipelineError::Internal("injected failure".into()));
+                return Err(GenerateError::Internal("injected failure".into()));
             }
             self.produced.fetch_add(1, Ordering::SeqCst);
             if sink(self.frame(params, index)).is_break() {
