@@ -642,15 +642,30 @@ impl<'a> Components<'a> {
         start: usize,
         len: usize,
     ) -> Result<(), BenchError> {
+        let frames = rolled.narrow(0, start, len).map_err(model_err("decode"))?;
+        self.decode_chunked(features, &frames, len)
+    }
+
+    /// `landmarks` through the pipeline's one chunked decode, `chunk` frames per call.
+    fn decode_chunked(
+        &self,
+        features: &IdentityFeatures,
+        landmarks: &Tensor,
+        chunk: usize,
+    ) -> Result<(), BenchError> {
         let decoder = self.generator.bundle().decoder.as_dyn();
-        let delta = rolled
-            .narrow(0, start, len)
-            .and_then(|t| t.broadcast_sub(&self.lm0_flat))
-            .map_err(model_err("decode"))?;
-        let out = decoder
-            .decode(features, &delta, &self.lm0_flat)
-            .map_err(model_err("decode"))?;
-        std::hint::black_box(out);
+        crate::pipeline::decode_chunked(
+            decoder,
+            features,
+            landmarks,
+            &self.lm0_flat,
+            chunk,
+            &mut |_, _, out| {
+                std::hint::black_box(out);
+                Ok(ControlFlow::Continue(()))
+            },
+        )
+        .map_err(model_err("decode"))?;
         Ok(())
     }
 
@@ -684,13 +699,10 @@ impl<'a> Components<'a> {
             tracing::info!(batch, ms_per_frame, "bench: decode");
         }
         let pipeline_decode_ms = median_ms(runs, || {
-            let mut start = 1;
-            while start < REQUEST_FRAMES {
-                let len = DECODE_CHUNK.min(REQUEST_FRAMES - start);
-                self.decode(&features, &rolled, start, len)?;
-                start += len;
-            }
-            Ok(())
+            let frames = rolled
+                .narrow(0, 1, REQUEST_FRAMES - 1)
+                .map_err(model_err("decode"))?;
+            self.decode_chunked(&features, &frames, DECODE_CHUNK)
         })?;
         let per_frame = |b: usize| {
             batches

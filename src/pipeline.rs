@@ -5,6 +5,8 @@
 use crate::core::validate::check_label;
 use crate::core::{Frame, GenerateError, Generator, ModelInfo, Profile};
 use crate::mesh::Mesh;
+use crate::nn::miadnet::{IdentityFeatures, MeshDecoder, MiadError};
+use candle_core::Tensor;
 use std::ops::ControlFlow;
 
 // Re-exported from the vocabulary's old home for `cli/eval.rs`, which still imports them here.
@@ -67,18 +69,50 @@ fn internal(e: impl std::fmt::Display) -> GenerateError {
     GenerateError::internal(e)
 }
 
-fn to_rows(t: &candle_core::Tensor) -> Result<Vec<Vec<[f32; 3]>>, GenerateError> {
-    let v = t.to_vec3::<f32>().map_err(internal)?;
-    Ok(v.into_iter()
+/// `[T, N, 3]` as T rows of N points.
+fn rows(t: &Tensor) -> candle_core::Result<Vec<Vec<[f32; 3]>>> {
+    Ok(t.to_vec3::<f32>()?
+        .into_iter()
         .map(|frame| frame.into_iter().map(|p| [p[0], p[1], p[2]]).collect())
         .collect())
+}
+
+/// The one chunked decode, used by the pipeline, the evaluation and the benchmark: decode
+/// `landmarks` (`[T, 68, 3]`, normalised) against `lm0` (`[68, 3]`) with `features` of one
+/// neutral, `chunk` frames per decoder call. Each call is reported to the thread's
+/// [`GenerationObserver`](crate::core::GenerationObserver), then `on_chunk` gets the chunk's first
+/// row (an offset into `landmarks`), its landmark rows and the decoder's normalised displacements
+/// `[n, V, 3]`; `on_chunk` returning `Break` stops the decode.
+pub fn decode_chunked(
+    decoder: &dyn MeshDecoder,
+    features: &IdentityFeatures,
+    landmarks: &Tensor,
+    lm0: &Tensor,
+    chunk: usize,
+    on_chunk: &mut dyn FnMut(usize, &Tensor, Tensor) -> Result<ControlFlow<()>, MiadError>,
+) -> Result<(), MiadError> {
+    let total = landmarks.dim(0)?;
+    let chunk = chunk.max(1);
+    let mut start = 0;
+    while start < total {
+        let len = chunk.min(total - start);
+        crate::core::report_decode_batch(len);
+        let lm_chunk = landmarks.narrow(0, start, len)?;
+        let delta = lm_chunk.broadcast_sub(lm0)?;
+        let displacements = decoder.decode(features, &delta, lm0)?;
+        if on_chunk(start, &lm_chunk, displacements)?.is_break() {
+            break;
+        }
+        start += len;
+    }
+    Ok(())
 }
 
 fn normalized_tensor(
     norm: &crate::nn::fc_lstm::LandmarkNormalizer,
     points: &[[f32; 3]],
-) -> Result<candle_core::Tensor, GenerateError> {
-    candle_core::Tensor::from_vec(
+) -> Result<Tensor, GenerateError> {
+    Tensor::from_vec(
         norm.normalize_flat(points),
         (1, points.len(), 3),
         &candle_core::Device::Cpu,
@@ -161,29 +195,29 @@ impl Generator for BundleGenerator {
             return Ok(1);
         }
         let mut sent = 1;
-        let mut start = 1;
-        while start < params.frames {
-            let len = DECODE_CHUNK.min(params.frames - start);
-            crate::core::report_decode_batch(len);
-            let lm_chunk = rolled.narrow(0, start, len).map_err(internal)?;
-            let delta = lm_chunk.broadcast_sub(&lm0_flat).map_err(internal)?;
-            let disp_n = decoder
-                .decode(&features, &delta, &lm0_flat)
-                .map_err(internal)?;
-            let disp = (disp_n * f64::from(norm.scale)).map_err(internal)?;
-            let disp_rows = to_rows(&disp)?;
-            let lm_rows: Vec<Vec<[f32; 3]>> = to_rows(&lm_chunk)?
-                .into_iter()
-                .map(|f| f.into_iter().map(|p| norm.denormalize(p)).collect())
-                .collect();
+        let rest = rolled.narrow(0, 1, params.frames - 1).map_err(internal)?;
+        let mut emit = |offset: usize, lm_chunk: &Tensor, disp_n: Tensor| {
+            let disp = (disp_n * f64::from(norm.scale))?;
+            let disp_rows = rows(&disp)?;
+            let lm_rows = rows(lm_chunk)?;
             for (j, (d, l)) in disp_rows.iter().zip(&lm_rows).enumerate() {
+                let l: Vec<[f32; 3]> = l.iter().map(|p| norm.denormalize(*p)).collect();
                 sent += 1;
-                if sink(frame_of(start + j, Some(d), Some(l))).is_break() {
-                    return Ok(sent);
+                if sink(frame_of(1 + offset + j, Some(d), Some(&l))).is_break() {
+                    return Ok(ControlFlow::Break(()));
                 }
             }
-            start += len;
-        }
+            Ok(ControlFlow::Continue(()))
+        };
+        decode_chunked(
+            decoder,
+            &features,
+            &rest,
+            &lm0_flat,
+            DECODE_CHUNK,
+            &mut emit,
+        )
+        .map_err(internal)?;
         Ok(sent)
     }
 }

@@ -378,3 +378,32 @@ fn generate_rejects_bad_input_with_one_line_and_status_1() {
     assert_eq!(o.status.code(), Some(1));
     assert!(!out.exists());
 }
+
+#[test]
+fn the_evaluation_decodes_the_pipelines_landmarks_into_the_pipelines_meshes() {
+    // One chunked decode: eval's decode_meshes, fed the pipeline's landmarks, gives its meshes.
+    let g = generator();
+    let frames = g.generate_all(&params(19)).unwrap();
+    let lms: Vec<Vec<[f32; 3]>> = frames
+        .iter()
+        .map(|f| f.landmarks.clone().unwrap())
+        .collect();
+    let bundle = g.bundle();
+    let meshes = fc4dfs::eval::e2e::decode_meshes(
+        bundle.decoder.as_dyn(),
+        &bundle.normalizer,
+        &g.template().vertices,
+        &lms,
+    )
+    .unwrap();
+    assert_eq!(meshes.len(), frames.len());
+    for (mesh, frame) in meshes.iter().zip(&frames) {
+        for (a, b) in mesh.iter().flatten().zip(frame.values.iter().flatten()) {
+            assert!(
+                (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
+                "frame {}: {a} vs {b}",
+                frame.index
+            );
+        }
+    }
+}

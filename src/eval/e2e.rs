@@ -152,13 +152,15 @@ pub fn decode_meshes(
     let l = lms[0].len();
     let lm0 = Tensor::from_vec(flat(&lms[0]), (l, 3), &dev).map_err(model_err)?;
     let mut out = vec![neutral.to_vec()];
-    for chunk in lms[1..].chunks(crate::pipeline::DECODE_CHUNK) {
-        let data: Vec<f32> = chunk.iter().flat_map(|f| flat(f)).collect();
-        let lm = Tensor::from_vec(data, (chunk.len(), l, 3), &dev).map_err(model_err)?;
-        let delta = lm.broadcast_sub(&lm0).map_err(model_err)?;
-        let disp = decoder.decode(&features, &delta, &lm0).map_err(model_err)?;
-        let disp = (disp * f64::from(norm.scale)).map_err(model_err)?;
-        for frame in disp.to_vec3::<f32>().map_err(model_err)? {
+    if lms.len() < 2 {
+        return Ok(out);
+    }
+    let data: Vec<f32> = lms[1..].iter().flat_map(|f| flat(f)).collect();
+    let rest = Tensor::from_vec(data, (lms.len() - 1, l, 3), &dev).map_err(model_err)?;
+    let chunk = crate::pipeline::DECODE_CHUNK;
+    crate::pipeline::decode_chunked(decoder, &features, &rest, &lm0, chunk, &mut |_, _, disp| {
+        let disp = (disp * f64::from(norm.scale))?;
+        for frame in disp.to_vec3::<f32>()? {
             out.push(
                 frame
                     .iter()
@@ -167,7 +169,9 @@ pub fn decode_meshes(
                     .collect(),
             );
         }
-    }
+        Ok(std::ops::ControlFlow::Continue(()))
+    })
+    .map_err(model_err)?;
     Ok(out)
 }
 
