@@ -10,6 +10,7 @@ pub mod data;
 pub mod eval;
 pub mod export;
 pub mod face_model;
+pub mod files;
 pub mod mesh;
 pub mod nn;
 pub mod pipeline;

@@ -4,9 +4,7 @@
 
 use super::topology::Topology;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// The manifest format this code writes.
@@ -148,28 +146,16 @@ impl Manifest {
     }
 }
 
-/// Lowercase hex sha256 of a byte slice.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(Sha256::digest(bytes))
-}
+pub use crate::files::sha256_hex;
 
-/// Lowercase hex sha256 of a file, streamed.
+/// Lowercase hex sha256 of a file ([`crate::files::sha256_file`]).
 pub fn sha256_file(path: &Path) -> Result<String, ManifestError> {
-    let io = |source| ManifestError::Io {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut f = std::fs::File::open(path).map_err(io)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = f.read(&mut buf).map_err(io)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex::encode(h.finalize()))
+    crate::files::sha256_file(path)
+        .map(|(hex, _)| hex)
+        .map_err(|e| ManifestError::Io {
+            path: e.path,
+            source: e.source,
+        })
 }
 
 #[cfg(test)]

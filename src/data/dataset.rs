@@ -765,8 +765,7 @@ pub(crate) fn find_face_model(
         let Ok(bytes) = std::fs::read(&c) else {
             continue;
         };
-        use sha2::{Digest, Sha256};
-        if hex::encode(Sha256::digest(&bytes)) != reference.sha256 {
+        if crate::files::sha256_hex(&bytes) != reference.sha256 {
             tracing::debug!(path = %c.display(), "face model candidate has another sha256");
             continue;
         }

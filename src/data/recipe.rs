@@ -2,7 +2,6 @@
 //! from a TOML data file (`assets/labels.toml` is embedded as the default).
 
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -150,7 +149,7 @@ impl RecipeBook {
         }
         Ok(Self {
             file: file.to_string(),
-            sha256: hex::encode(Sha256::digest(text.as_bytes())),
+            sha256: crate::files::sha256_hex(text.as_bytes()),
             labels,
         })
     }

@@ -211,38 +211,18 @@ pub fn read_dataset(dir: &Path) -> Result<StoredDataset, DataError> {
     Ok(stored)
 }
 
-/// Write bytes to `path` through a temporary file and a rename.
+/// Write bytes to `path` atomically ([`crate::files::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    let tmp = path.with_extension("tmp");
-    let io = |error| DataError::Write {
-        path: path.to_path_buf(),
-        error,
-    };
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    crate::files::write_atomic(path, bytes).map_err(|e| DataError::Write {
+        path: e.path,
+        error: e.source,
+    })
 }
 
-/// sha256 of a file, hex.
+/// sha256 of a file, hex, and its length ([`crate::files::sha256_file`]).
 pub fn sha256_file(path: &Path) -> Result<(String, u64), DataError> {
-    use sha2::{Digest, Sha256};
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|error| DataError::Io {
-        path: path.to_path_buf(),
-        error,
-    })?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut total = 0u64;
-    loop {
-        let n = f.read(&mut buf).map_err(|error| DataError::Io {
-            path: path.to_path_buf(),
-            error,
-        })?;
-        if n == 0 {
-            break;
-        }
-        total += n as u64;
-        h.update(&buf[..n]);
-    }
-    Ok((hex::encode(h.finalize()), total))
+    crate::files::sha256_file(path).map_err(|e| DataError::Io {
+        path: e.path,
+        error: e.source,
+    })
 }

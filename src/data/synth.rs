@@ -169,14 +169,13 @@ pub fn splits_of(dataset: &Dataset) -> Splits {
 }
 
 fn face_model_ref(path: &Path, bytes: &[u8], region: Region) -> FaceModelRef {
-    use sha2::{Digest, Sha256};
     let absolute = std::fs::canonicalize(path)
         .or_else(|_| std::path::absolute(path))
         .unwrap_or_else(|_| path.to_path_buf());
     FaceModelRef {
         path: path.display().to_string(),
         absolute_path: absolute.display().to_string(),
-        sha256: hex::encode(Sha256::digest(bytes)),
+        sha256: crate::files::sha256_hex(bytes),
         region,
     }
 }

@@ -644,6 +644,12 @@ fn progress_bar(config: &DecoderTrainConfig, epochs_done: usize) -> ProgressBar 
     bar
 }
 
+impl From<crate::files::FileError> for DecoderTrainError {
+    fn from(e: crate::files::FileError) -> Self {
+        checkpoint_error(&e.path, e.source)
+    }
+}
+
 fn checkpoint_error(path: &Path, e: impl std::fmt::Display) -> DecoderTrainError {
     DecoderTrainError::Checkpoint {
         path: path.to_path_buf(),
@@ -678,23 +684,19 @@ pub fn save_checkpoint(
     optimizer: &Adam,
     state: &CheckpointState,
 ) -> Result<()> {
-    let weights = dir.join(CHECKPOINT_WEIGHTS);
-    let tmp = dir.join(format!("{CHECKPOINT_WEIGHTS}.tmp"));
-    varmap.save(&tmp).map_err(|e| checkpoint_error(&tmp, e))?;
-    std::fs::rename(&tmp, &weights).map_err(|e| checkpoint_error(&weights, e))?;
-    let adam = dir.join(CHECKPOINT_ADAM);
-    let tmp = dir.join(format!("{CHECKPOINT_ADAM}.tmp"));
-    optimizer.save_state(&tmp)?;
-    std::fs::rename(&tmp, &adam).map_err(|e| checkpoint_error(&adam, e))?;
+    use crate::files::replace_with;
+    replace_with::<DecoderTrainError, _>(&dir.join(CHECKPOINT_WEIGHTS), |tmp| {
+        varmap.save(tmp).map_err(|e| checkpoint_error(tmp, e))
+    })?;
+    replace_with::<DecoderTrainError, _>(&dir.join(CHECKPOINT_ADAM), |tmp| {
+        Ok(optimizer.save_state(tmp)?)
+    })?;
     let history =
         serde_json::to_string_pretty(&state.history).map_err(|e| checkpoint_error(dir, e))?;
     let history_path = dir.join(LOSS_HISTORY);
     std::fs::write(&history_path, history).map_err(|e| checkpoint_error(&history_path, e))?;
-    let json = serde_json::to_string_pretty(state).map_err(|e| checkpoint_error(dir, e))?;
     let state_path = dir.join(CHECKPOINT_STATE);
-    let tmp = dir.join(format!("{CHECKPOINT_STATE}.tmp"));
-    std::fs::write(&tmp, json).map_err(|e| checkpoint_error(&tmp, e))?;
-    std::fs::rename(&tmp, &state_path).map_err(|e| checkpoint_error(&state_path, e))
+    crate::files::write_json(&state_path, state).map_err(|e| checkpoint_error(&e.path, e.source))
 }
 
 /// Loads a checkpoint into `varmap` if `dir` has one.

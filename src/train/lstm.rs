@@ -488,11 +488,12 @@ impl<'a> LstmTrainer<'a> {
         let Some(dir) = &self.checkpoint_dir else {
             return Ok(());
         };
-        atomic_write(&dir.join("model.safetensors"), |p| {
+        use crate::files::replace_with;
+        replace_with::<TrainError, _>(&dir.join("model.safetensors"), |p| {
             Ok(self.model.save_weights(p)?)
         })?;
-        atomic_write(&dir.join("model.json"), |p| Ok(self.model.save_spec(p)?))?;
-        atomic_write(&dir.join("optimizer.safetensors"), |p| {
+        replace_with::<TrainError, _>(&dir.join("model.json"), |p| Ok(self.model.save_spec(p)?))?;
+        replace_with::<TrainError, _>(&dir.join("optimizer.safetensors"), |p| {
             Ok(self.adam.save_state(p)?)
         })?;
         let state = CheckpointState {
@@ -500,8 +501,8 @@ impl<'a> LstmTrainer<'a> {
             optimizer_step: self.adam.step_count(),
             history: self.history.clone(),
         };
-        atomic_write(&dir.join("history.json"), |p| write_json(p, &self.history))?;
-        atomic_write(&dir.join("state.json"), |p| write_json(p, &state))?;
+        write_json(&dir.join("history.json"), &self.history)?;
+        write_json(&dir.join("state.json"), &state)?;
         tracing::debug!("checkpoint written to {}", dir.display());
         Ok(())
     }
@@ -594,29 +595,17 @@ fn epoch_rng(seed: u64, epoch: usize) -> ChaCha8Rng {
     rng
 }
 
-fn atomic_write(
-    path: &Path,
-    write: impl FnOnce(&Path) -> Result<(), TrainError>,
-) -> Result<(), TrainError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    write(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(|source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+impl From<crate::files::FileError> for TrainError {
+    fn from(e: crate::files::FileError) -> Self {
+        TrainError::Io {
+            path: e.path,
+            source: e.source,
+        }
+    }
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| TrainError::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    std::fs::write(path, text).map_err(|source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    Ok(crate::files::write_json(path, value)?)
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
