@@ -6,7 +6,8 @@ mod common;
 
 use base64::Engine as _;
 use common::{
-    FAIL_LABEL, LineReader, PANIC_IN_HANDLER_LABEL, PANIC_LABEL, TestGenerator, TestServer, config,
+    FAIL_LABEL, LineReader, PANIC_IN_HANDLER_LABEL, PANIC_LABEL, Req, TestGenerator, TestServer,
+    assert_error, config,
 };
 use fc4dfs::export::{fc4d, ndjson};
 use fc4dfs::server::ServerConfig;
@@ -16,29 +17,6 @@ use std::time::Duration;
 
 async fn server_with(config: ServerConfig) -> TestServer {
     TestServer::start(config, Arc::new(TestGenerator::new(Duration::ZERO))).await
-}
-
-/// Assert an error response's status, `type` and `field`.
-async fn assert_error(
-    response: reqwest::Response,
-    status: u16,
-    kind: &str,
-    field: Option<&str>,
-) -> Value {
-    assert_eq!(response.status(), status);
-    assert_eq!(response.headers()["content-type"], "application/json");
-    let body: Value = response.json().await.unwrap();
-    assert_eq!(body["error"]["type"], kind, "{body}");
-    assert!(
-        body["error"]["message"]
-            .as_str()
-            .is_some_and(|m| !m.is_empty())
-    );
-    match field {
-        Some(f) => assert_eq!(body["error"]["field"], f, "{body}"),
-        None => assert!(body["error"].get("field").is_none(), "{body}"),
-    }
-    body
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -119,22 +97,20 @@ async fn validation_errors_are_422_naming_the_field() {
     }
     let raw_nan: Vec<u8> = nan.iter().flatten().flat_map(|x| x.to_le_bytes()).collect();
     let response = server
-        .client
-        .post(server.url("/v1/generate?label=smile&frames=3"))
-        .header("content-type", "application/octet-stream")
-        .body(raw_nan)
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate?label=smile&frames=3")
+                .header("content-type", "application/octet-stream")
+                .body(raw_nan),
+        )
+        .await;
     assert_error(response, 422, "validation", Some("neutral")).await;
     let response = server
-        .client
-        .post(server.url("/v1/generate?label=smile&frames=3"))
-        .header("content-type", "application/octet-stream")
-        .body(vec![0u8; 13])
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate?label=smile&frames=3")
+                .header("content-type", "application/octet-stream")
+                .body(vec![0u8; 13]),
+        )
+        .await;
     assert_error(response, 422, "validation", Some("neutral")).await;
     assert_eq!(
         server
@@ -154,13 +130,12 @@ async fn malformed_json_wrong_content_type_and_oversized_bodies() {
     })
     .await;
     let malformed = server
-        .client
-        .post(server.url("/v1/generate"))
-        .header("content-type", "application/json")
-        .body(r#"{"label": "smile", "frames": "#)
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate")
+                .header("content-type", "application/json")
+                .body(r#"{"label": "smile", "frames": "#),
+        )
+        .await;
     let body = assert_error(malformed, 400, "bad_request", None).await;
     assert!(
         body["error"]["message"]
@@ -169,64 +144,47 @@ async fn malformed_json_wrong_content_type_and_oversized_bodies() {
             .contains("malformed JSON")
     );
     let malformed_batch = server
-        .client
-        .post(server.url("/v1/batch"))
-        .header("content-type", "application/json")
-        .body("not json")
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/batch")
+                .header("content-type", "application/json")
+                .body("not json"),
+        )
+        .await;
     assert_error(malformed_batch, 400, "bad_request", None).await;
 
     let text = server
-        .client
-        .post(server.url("/v1/generate"))
-        .header("content-type", "text/plain")
-        .body("hi")
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate")
+                .header("content-type", "text/plain")
+                .body("hi"),
+        )
+        .await;
     assert_error(text, 415, "unsupported_media_type", None).await;
     let none = server
-        .client
-        .post(server.url("/v1/generate"))
-        .body(r#"{"label":"smile","frames":3}"#)
-        .send()
-        .await
-        .unwrap();
+        .send(Req::post("/v1/generate").body(r#"{"label":"smile","frames":3}"#))
+        .await;
     assert_error(none, 415, "unsupported_media_type", None).await;
     let raw_batch = server
-        .client
-        .post(server.url("/v1/batch"))
-        .header("content-type", "application/octet-stream")
-        .body("x")
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/batch")
+                .header("content-type", "application/octet-stream")
+                .body("x"),
+        )
+        .await;
     assert_error(raw_batch, 415, "unsupported_media_type", None).await;
 
     let big = json!({"label": "smile", "frames": 3, "neutral": {"vertices": server.generator.template_mesh().vertices}});
     let too_large = server.post_json("/v1/generate", &big).await;
     assert_error(too_large, 413, "payload_too_large", None).await;
     let raw_large = server
-        .client
-        .post(server.url("/v1/generate?label=smile&frames=3"))
-        .header("content-type", "application/octet-stream")
-        .body(vec![0u8; 8192])
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate?label=smile&frames=3")
+                .header("content-type", "application/octet-stream")
+                .body(vec![0u8; 8192]),
+        )
+        .await;
     assert_error(raw_large, 413, "payload_too_large", None).await;
-    assert_eq!(
-        server
-            .client
-            .get(server.url("/health"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(server.get("/health").await.status(), 200);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -236,75 +194,36 @@ async fn api_key_guards_v1_only() {
         ..config()
     })
     .await;
-    let anonymous = server
-        .client
-        .get(server.url("/v1/model"))
-        .send()
-        .await
-        .unwrap();
+    let anonymous = server.get("/v1/model").await;
     assert_eq!(anonymous.headers()["www-authenticate"], "Bearer");
     assert_error(anonymous, 401, "unauthorized", None).await;
     let wrong = server
-        .client
-        .get(server.url("/v1/model"))
-        .bearer_auth("s3cret-kez")
-        .send()
-        .await
-        .unwrap();
+        .send(Req::get("/v1/model").bearer("s3cret-kez"))
+        .await;
     assert_error(wrong, 401, "unauthorized", None).await;
-    let prefix = server
-        .client
-        .get(server.url("/v1/model"))
-        .bearer_auth("s3cret")
-        .send()
-        .await
-        .unwrap();
+    let prefix = server.send(Req::get("/v1/model").bearer("s3cret")).await;
     assert_error(prefix, 401, "unauthorized", None).await;
-    let unknown_v1 = server
-        .client
-        .get(server.url("/v1/secret-route"))
-        .send()
-        .await
-        .unwrap();
+    let unknown_v1 = server.get("/v1/secret-route").await;
     assert_error(unknown_v1, 401, "unauthorized", None).await;
     let generate = server
-        .client
-        .post(server.url("/v1/generate"))
-        .json(&json!({"label": "smile", "frames": 3}))
-        .send()
-        .await
-        .unwrap();
+        .send(Req::post("/v1/generate").json(json!({"label": "smile", "frames": 3})))
+        .await;
     assert_error(generate, 401, "unauthorized", None).await;
 
     let good = server
-        .client
-        .get(server.url("/v1/model"))
-        .bearer_auth("s3cret-key")
-        .send()
-        .await
-        .unwrap();
+        .send(Req::get("/v1/model").bearer("s3cret-key"))
+        .await;
     assert_eq!(good.status(), 200);
     let generate = server
-        .client
-        .post(server.url("/v1/generate"))
-        .bearer_auth("s3cret-key")
-        .json(&json!({"label": "smile", "frames": 3}))
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate")
+                .bearer("s3cret-key")
+                .json(json!({"label": "smile", "frames": 3})),
+        )
+        .await;
     assert_eq!(generate.status(), 200);
     for open in ["/health", "/ready", "/metrics", "/openapi.json"] {
-        assert_eq!(
-            server
-                .client
-                .get(server.url(open))
-                .send()
-                .await
-                .unwrap()
-                .status(),
-            200,
-            "{open} needs no key"
-        );
+        assert_eq!(server.get(open).await.status(), 200, "{open} needs no key");
     }
 }
 
@@ -318,20 +237,19 @@ async fn full_queue_answers_429_with_retry_after_at_once() {
     .await;
     server.generator.set_delay(Duration::from_millis(40));
     let stream = |label: &str| {
-        server
-            .client
-            .post(server.url("/v1/generate"))
-            .json(&json!({"label": label, "frames": 100, "format": "ndjson"}))
-            .send()
+        server.send(
+            Req::post("/v1/generate")
+                .json(json!({"label": label, "frames": 100, "format": "ndjson"})),
+        )
     };
     // One job running (its first frame has arrived), one waiting in the queue.
-    let mut running = LineReader::new(stream("smile").await.unwrap());
+    let mut running = LineReader::new(stream("smile").await);
     running.next_line().await.unwrap();
     running.next_line().await.unwrap();
-    let queued = stream("frown").await.unwrap();
+    let queued = stream("frown").await;
     assert_eq!(queued.status(), 200);
     let started = std::time::Instant::now();
-    let refused = stream("smile").await.unwrap();
+    let refused = stream("smile").await;
     assert!(
         started.elapsed() < Duration::from_millis(500),
         "refused at once"
@@ -345,15 +263,7 @@ async fn full_queue_answers_429_with_retry_after_at_once() {
         )
         .await;
     assert_error(refused_batch, 429, "overloaded", None).await;
-    let metrics = server
-        .client
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = server.get_text("/metrics").await;
     assert!(
         metrics.contains(r#"fc4dfs_rejected_total{reason="queue_full"} 2"#),
         "{metrics}"
@@ -450,15 +360,7 @@ async fn panics_and_failures_become_errors_and_the_server_lives_on() {
         .await;
     assert_eq!(fine.status(), 200);
     server.wait_idle(Duration::from_secs(5)).await;
-    let metrics = server
-        .client
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = server.get_text("/metrics").await;
     assert!(
         metrics.contains(
             r#"fc4dfs_http_requests_total{route="/v1/generate",method="POST",status="500"} 3"#

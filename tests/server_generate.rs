@@ -5,7 +5,9 @@
 mod common;
 
 use base64::Engine as _;
-use common::{LineReader, TestGenerator, TestServer, assert_frames_close, config, params};
+use common::{
+    LineReader, Req, TestGenerator, TestServer, assert_error, assert_frames_close, config, params,
+};
 use fc4dfs::core::{Frame, OutputKind, Profile};
 use fc4dfs::export::{fc4d, json, ndjson};
 use serde_json::json;
@@ -59,14 +61,14 @@ async fn ndjson_streams_frames_as_they_are_produced() {
     let server = server().await;
     server.generator.set_delay(Duration::from_millis(80));
     let started = Instant::now();
+    let body = json!({"label": "frown", "frames": 8, "fps": 30, "profile": "hold", "include_landmarks": true});
     let response = server
-        .client
-        .post(server.url("/v1/generate"))
-        .header("accept", "application/x-ndjson")
-        .json(&json!({"label": "frown", "frames": 8, "fps": 30, "profile": "hold", "include_landmarks": true}))
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate")
+                .header("accept", "application/x-ndjson")
+                .json(body),
+        )
+        .await;
     assert_eq!(response.status(), 200);
     assert_eq!(response.headers()["content-type"], "application/x-ndjson");
     let mut lines = LineReader::new(response);
@@ -111,14 +113,14 @@ async fn ndjson_streams_frames_as_they_are_produced() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fc4d_stream_reads_back_with_the_reader() {
     let server = server().await;
+    let body = json!({"label": "smile", "frames": 5, "fps": 60, "output": "displacements", "include_landmarks": true});
     let response = server
-        .client
-        .post(server.url("/v1/generate"))
-        .header("accept", "application/octet-stream")
-        .json(&json!({"label": "smile", "frames": 5, "fps": 60, "output": "displacements", "include_landmarks": true}))
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate")
+                .header("accept", "application/octet-stream")
+                .json(body),
+        )
+        .await;
     assert_eq!(response.status(), 200);
     assert_eq!(
         response.headers()["content-type"],
@@ -291,13 +293,12 @@ async fn raw_binary_form_takes_the_neutral_as_f32_le() {
         .flat_map(|x| x.to_le_bytes())
         .collect();
     let response = server
-        .client
-        .post(server.url("/v1/generate?label=frown&frames=4&fps=30&include_landmarks=true"))
-        .header("content-type", "application/octet-stream")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate?label=frown&frames=4&fps=30&include_landmarks=true")
+                .header("content-type", "application/octet-stream")
+                .body(body),
+        )
+        .await;
     assert_eq!(response.status(), 200);
     assert_eq!(
         response.headers()["content-type"],
@@ -312,12 +313,11 @@ async fn raw_binary_form_takes_the_neutral_as_f32_le() {
     assert_eq!(stream.frames[0].values, neutral);
 
     let as_ndjson = server
-        .client
-        .post(server.url("/v1/generate?label=frown&frames=3&format=ndjson"))
-        .header("content-type", "application/octet-stream")
-        .send()
-        .await
-        .unwrap();
+        .send(
+            Req::post("/v1/generate?label=frown&frames=3&format=ndjson")
+                .header("content-type", "application/octet-stream"),
+        )
+        .await;
     let sequence = ndjson::read_sequence(as_ndjson.bytes().await.unwrap().as_ref()).unwrap();
     assert_eq!(
         sequence.frames,
@@ -440,11 +440,7 @@ async fn batch_answers_each_item_and_one_bad_item_fails_only_itself() {
     }
     let too_many = json!({"requests": vec![json!({"label": "smile", "frames": 2}); 9]});
     let response = server.post_json("/v1/batch", &too_many).await;
-    assert_eq!(response.status(), 422);
-    assert_eq!(
-        response.json::<serde_json::Value>().await.unwrap()["error"]["field"],
-        "requests"
-    );
+    assert_error(response, 422, "validation", Some("requests")).await;
 }
 
 /// With `FC4DFS_GLTF_VALIDATOR` set to a `node_modules` folder holding the npm package

@@ -92,12 +92,7 @@ async fn the_route_serves_the_same_bytes() {
         Arc::new(TestGenerator::new(Duration::ZERO)),
     )
     .await;
-    let response = server
-        .client
-        .get(server.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap();
+    let response = server.get("/openapi.json").await;
     assert_eq!(response.status(), 200);
     assert_eq!(response.headers()["content-type"], "application/json");
     let body = response.text().await.unwrap();

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{TestGenerator, TestServer, config};
+use common::{Req, TestGenerator, TestServer, assert_error, config};
 use fc4dfs::server::AppState;
 use std::sync::Arc;
 use std::time::Duration;
@@ -15,26 +15,10 @@ fn generator() -> Arc<TestGenerator> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_model_template_and_metrics() {
     let server = TestServer::start(config(), generator()).await;
-    let health: serde_json::Value = server
-        .client
-        .get(server.url("/health"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let health: serde_json::Value = server.get_json("/health").await;
     assert_eq!(health, serde_json::json!({"status": "ok"}));
 
-    let model: serde_json::Value = server
-        .client
-        .get(server.url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let model: serde_json::Value = server.get_json("/v1/model").await;
     assert_eq!(model["name"], "test-generator");
     assert_eq!(model["labels"][0], "smile");
     assert_eq!(model["vertex_count"], 256);
@@ -50,12 +34,7 @@ async fn health_model_template_and_metrics() {
     );
     assert_eq!(model["limits"]["max_batch_items"], 8);
 
-    let obj = server
-        .client
-        .get(server.url("/v1/template"))
-        .send()
-        .await
-        .unwrap();
+    let obj = server.get("/v1/template").await;
     assert_eq!(obj.headers()["content-type"], "model/obj");
     let text = obj.text().await.unwrap();
     let template = server.generator.template_mesh();
@@ -73,39 +52,17 @@ async fn health_model_template_and_metrics() {
         .collect();
     assert_eq!(first_v, template.vertices[0].to_vec());
 
-    let json: serde_json::Value = server
-        .client
-        .get(server.url("/v1/template?format=json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let json: serde_json::Value = server.get_json("/v1/template?format=json").await;
     assert_eq!(json["vertex_count"], 256);
     assert_eq!(
         json["faces"].as_array().unwrap().len(),
         template.faces.len()
     );
     assert_eq!(json["faces"][0], serde_json::json!(template.faces[0]));
-    let bad = server
-        .client
-        .get(server.url("/v1/template?format=ply"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(bad.status(), 422);
-    assert_eq!(
-        bad.json::<serde_json::Value>().await.unwrap()["error"]["field"],
-        "format"
-    );
+    let bad = server.get("/v1/template?format=ply").await;
+    assert_error(bad, 422, "validation", Some("format")).await;
 
-    let metrics = server
-        .client
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap();
+    let metrics = server.get("/metrics").await;
     assert!(
         metrics.headers()["content-type"]
             .to_str()
@@ -147,41 +104,16 @@ async fn ready_is_503_until_loaded_and_warmed_up_and_again_while_draining() {
     let generator = Arc::new(TestGenerator::new(Duration::from_millis(250)));
     let state = AppState::new(config()).unwrap();
     let server = TestServer::with_state(state.clone(), generator.clone()).await;
-    let ready = server
-        .client
-        .get(server.url("/ready"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(ready.status(), 503);
-    let body: serde_json::Value = ready.json().await.unwrap();
-    assert_eq!(body["error"]["type"], "unavailable");
+    let ready = server.get("/ready").await;
+    let body = assert_error(ready, 503, "unavailable", None).await;
     assert!(
         body["error"]["message"]
             .as_str()
             .unwrap()
             .contains("loading")
     );
-    assert_eq!(
-        server
-            .client
-            .get(server.url("/health"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
-    assert_eq!(
-        server
-            .client
-            .get(server.url("/v1/model"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        503
-    );
+    assert_eq!(server.get("/health").await.status(), 200);
+    assert_eq!(server.get("/v1/model").await.status(), 503);
 
     let installing = tokio::spawn({
         let state = state.clone();
@@ -192,12 +124,7 @@ async fn ready_is_503_until_loaded_and_warmed_up_and_again_while_draining() {
     let mut saw_warming_up = false;
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     loop {
-        let response = server
-            .client
-            .get(server.url("/ready"))
-            .send()
-            .await
-            .unwrap();
+        let response = server.get("/ready").await;
         if response.status() == 200 {
             break;
         }
@@ -220,12 +147,7 @@ async fn ready_is_503_until_loaded_and_warmed_up_and_again_while_draining() {
         1,
         "one warm-up generation"
     );
-    let ready = server
-        .client
-        .get(server.url("/ready"))
-        .send()
-        .await
-        .unwrap();
+    let ready = server.get("/ready").await;
     assert_eq!(ready.status(), 200);
     assert_eq!(
         ready.json::<serde_json::Value>().await.unwrap(),
@@ -233,70 +155,32 @@ async fn ready_is_503_until_loaded_and_warmed_up_and_again_while_draining() {
     );
 
     state.begin_drain();
-    let draining = server
-        .client
-        .get(server.url("/ready"))
-        .send()
-        .await
-        .unwrap();
+    let draining = server.get("/ready").await;
     assert_eq!(draining.status(), 503);
     assert!(draining.text().await.unwrap().contains("draining"));
-    assert_eq!(
-        server
-            .client
-            .get(server.url("/health"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(server.get("/health").await.status(), 200);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unknown_routes_and_methods_are_json_errors_with_request_ids() {
     let server = TestServer::start(config(), generator()).await;
-    let missing = server
-        .client
-        .get(server.url("/v2/nothing"))
-        .send()
-        .await
-        .unwrap();
+    let missing = server.get("/v2/nothing").await;
     assert_eq!(missing.status(), 404);
     let id = missing.headers()["x-request-id"]
         .to_str()
         .unwrap()
         .to_string();
     assert_eq!(id.len(), 36, "a UUID: {id}");
-    let body: serde_json::Value = missing.json().await.unwrap();
-    assert_eq!(body["error"]["type"], "not_found");
+    assert_error(missing, 404, "not_found", None).await;
 
-    let wrong_method = server
-        .client
-        .get(server.url("/v1/generate"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(wrong_method.status(), 405);
-    assert_eq!(
-        wrong_method.json::<serde_json::Value>().await.unwrap()["error"]["type"],
-        "bad_request"
-    );
+    let wrong_method = server.get("/v1/generate").await;
+    assert_error(wrong_method, 405, "bad_request", None).await;
 
     let mine = server
-        .client
-        .get(server.url("/health"))
-        .header("x-request-id", "client-chosen-42")
-        .send()
-        .await
-        .unwrap();
+        .send(Req::get("/health").header("x-request-id", "client-chosen-42"))
+        .await;
     assert_eq!(mine.headers()["x-request-id"], "client-chosen-42");
-    let other = server
-        .client
-        .get(server.url("/health"))
-        .send()
-        .await
-        .unwrap();
+    let other = server.get("/health").await;
     assert_ne!(
         other.headers()["x-request-id"].to_str().unwrap(),
         id,

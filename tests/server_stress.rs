@@ -61,16 +61,7 @@ async fn a_client_that_disconnects_mid_stream_stops_its_work() {
         produced < 120,
         "JSON work stopped early too: {produced} of 120"
     );
-    assert_eq!(
-        server
-            .client
-            .get(server.url("/health"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
-    );
+    assert_eq!(server.get("/health").await.status(), 200);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

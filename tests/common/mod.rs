@@ -1,5 +1,6 @@
-//! Shared test support: a deterministic test generator over a tiny grid mesh, and a helper that
-//! runs the real router on 127.0.0.1:0.
+//! Shared test support: a deterministic test generator over a tiny grid mesh, a helper that
+//! runs the real router on 127.0.0.1:0, the one request helper ([`TestServer::send`] with a
+//! [`Req`]) and the one error assertion ([`assert_error`]).
 #![allow(dead_code)]
 
 use fc4dfs::core::{
@@ -262,27 +263,45 @@ impl TestServer {
         }
     }
 
+    /// The one request helper: every HTTP test's request to this server goes through here.
+    pub async fn send(&self, request: Req) -> reqwest::Response {
+        let mut builder = self.client.request(request.method, self.url(&request.path));
+        for (name, value) in request.headers {
+            builder = builder.header(name, value);
+        }
+        if let Some(key) = request.bearer {
+            builder = builder.bearer_auth(key);
+        }
+        if let Some(json) = &request.json {
+            builder = builder.json(json);
+        }
+        if let Some(body) = request.body {
+            builder = builder.body(body);
+        }
+        builder.send().await.expect("request")
+    }
+
+    pub async fn get(&self, path: &str) -> reqwest::Response {
+        self.send(Req::get(path)).await
+    }
+
+    /// `GET path` and its body as JSON.
+    pub async fn get_json(&self, path: &str) -> serde_json::Value {
+        self.get(path).await.json().await.expect("a JSON body")
+    }
+
+    /// `GET path` and its body as text.
+    pub async fn get_text(&self, path: &str) -> String {
+        self.get(path).await.text().await.expect("a text body")
+    }
+
     pub async fn post_json(&self, path: &str, body: &serde_json::Value) -> reqwest::Response {
-        self.client
-            .post(self.url(path))
-            .json(body)
-            .send()
-            .await
-            .expect("request")
+        self.send(Req::post(path).json(body.clone())).await
     }
 
     /// The value of an unlabelled metric (gauge or counter), 0 when absent.
     pub async fn metric(&self, name: &str) -> f64 {
-        let text = self
-            .client
-            .get(self.url("/metrics"))
-            .send()
-            .await
-            .expect("metrics")
-            .text()
-            .await
-            .expect("text");
-        metric_value(&text, name)
+        metric_value(&self.get_text("/metrics").await, name)
     }
 
     /// Poll until the in-flight and busy gauges are both 0 (or panic after `timeout`).
@@ -308,6 +327,83 @@ impl Drop for TestServer {
     fn drop(&mut self) {
         self.shutdown();
     }
+}
+
+/// One request to a [`TestServer`]: method and path, and what it carries.
+#[derive(Debug, Default)]
+pub struct Req {
+    pub method: reqwest::Method,
+    pub path: String,
+    pub headers: Vec<(&'static str, String)>,
+    pub bearer: Option<String>,
+    pub json: Option<serde_json::Value>,
+    pub body: Option<Vec<u8>>,
+}
+
+impl Req {
+    pub fn get(path: &str) -> Self {
+        Self {
+            method: reqwest::Method::GET,
+            path: path.into(),
+            ..Self::default()
+        }
+    }
+
+    pub fn post(path: &str) -> Self {
+        Self {
+            method: reqwest::Method::POST,
+            path: path.into(),
+            ..Self::default()
+        }
+    }
+
+    pub fn header(mut self, name: &'static str, value: &str) -> Self {
+        self.headers.push((name, value.into()));
+        self
+    }
+
+    /// `Authorization: Bearer <key>`.
+    pub fn bearer(mut self, key: &str) -> Self {
+        self.bearer = Some(key.into());
+        self
+    }
+
+    /// A JSON body (and its content type).
+    pub fn json(mut self, value: serde_json::Value) -> Self {
+        self.json = Some(value);
+        self
+    }
+
+    /// A raw body, sent with whatever `content-type` header was set.
+    pub fn body(mut self, bytes: impl Into<Vec<u8>>) -> Self {
+        self.body = Some(bytes.into());
+        self
+    }
+}
+
+/// The one error assertion: an error response's status, JSON content type, `type`, a non-empty
+/// `message`, and `field` (or its absence). Returns the body.
+pub async fn assert_error(
+    response: reqwest::Response,
+    status: u16,
+    kind: &str,
+    field: Option<&str>,
+) -> serde_json::Value {
+    assert_eq!(response.status(), status);
+    assert_eq!(response.headers()["content-type"], "application/json");
+    let body: serde_json::Value = response.json().await.expect("a JSON error body");
+    assert_eq!(body["error"]["type"], kind, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()),
+        "{body}"
+    );
+    match field {
+        Some(f) => assert_eq!(body["error"]["field"], f, "{body}"),
+        None => assert!(body["error"].get("field").is_none(), "{body}"),
+    }
+    body
 }
 
 pub fn metric_value(text: &str, name: &str) -> f64 {
