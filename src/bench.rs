@@ -1,7 +1,7 @@
-//! `fc4dfs bench` (DESIGN 7): FC-LSTM rollout, MIADNet encode and decode at several batch sizes
-//! against the same run's matmul roofline, the in-process pipeline and server job, the response
-//! encoders, and the real server over loopback HTTP with 1, 4 and 16 concurrent clients; every
-//! figure is a median (or percentile) of several runs, gathered into one [`BenchReport`].
+//! `fc4dfs bench` (`docs/performance.md`): FC-LSTM rollout, MIADNet encode and decode at several
+//! batch sizes against the same run's matmul roofline, the in-process pipeline and server job, the
+//! response encoders, and the real server over loopback HTTP with 1, 4 and 16 concurrent clients;
+//! every figure is a median (or percentile) of several runs, gathered into one [`BenchReport`].
 //!
 //! [`run`] does the whole job synchronously (it starts its own async runtime for the HTTP part).
 //! The server is the library's own ([`crate::server::AppState`] + [`crate::server::serve`]) on

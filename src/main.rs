@@ -19,7 +19,7 @@ struct Cli {
 enum Command {
     /// A contact-sheet PNG of a mesh or a directory of mesh frames.
     Render(cli::render::RenderArgs),
-    /// The HTTP server (DESIGN 5).
+    /// The HTTP server (docs/api.md).
     Serve(cli::serve::ServeArgs),
     /// Template topology: decimation hierarchy, sampling and spirals.
     Template(cli::template::TemplateArgs),
@@ -27,7 +27,7 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Model bundle maintenance.
     Bundle(cli::bundle::BundleArgs),
-    /// Performance figures (DESIGN 7): model, pipeline and loopback HTTP benchmarks.
+    /// Performance figures (docs/performance.md): model, pipeline and loopback HTTP benchmarks.
     Bench(cli::bench::BenchArgs),
     /// Generate one sequence offline through the serving pipeline.
     Generate(cli::generate::GenerateArgs),

@@ -1,5 +1,6 @@
 //! `fc4dfs bench --json --quick` on a random bundle over the shipped topology: one JSON object with
-//! every figure of DESIGN 7 present, positive and finite, and the 1/4/16 x ndjson/fc4d HTTP cells.
+//! every figure of `docs/performance.md` present, positive and finite, and the 1/4/16 x
+//! ndjson/fc4d HTTP cells.
 //! Timings are never asserted.
 
 use fc4dfs::bundle::model::write_random_bundle;

@@ -1,5 +1,5 @@
 //! `fc4dfs eval --tables lstm,decoder` end to end on a tiny ICT-4D (8 identities) with a random
-//! bundle and two quickly trained ablations: the reports exist, have DESIGN's JSON shape, and
+//! bundle and two quickly trained ablations: the reports exist, have their JSON shape, and
 //! the label-mean baseline and the trained models each get their rows. Needs the face model
 //! (skipped with a message without it; a failure when `FC4DFS_REQUIRE_FACE_MODEL=1`).
 

@@ -1,6 +1,7 @@
-//! Error answers over real HTTP: the DESIGN's JSON shape and status for validation (422), malformed
-//! JSON (400), content type (415), body size (413), API key (401), a full queue (429), and panics
-//! or failures in handlers and workers (500 / in-band errors) that leave the server serving.
+//! Error answers over real HTTP: the JSON shape and status of `docs/api.md` for validation (422),
+//! malformed JSON (400), content type (415), body size (413), API key (401), a full queue (429),
+//! and panics or failures in handlers and workers (500 / in-band errors) that leave the server
+//! serving.
 
 mod common;
 

@@ -1,5 +1,5 @@
-//! `fc4dfs bench`: the performance figures of DESIGN 7 (see `fc4dfs::bench`), as one JSON object
-//! (`--json`) or a table.
+//! `fc4dfs bench`: the performance figures of `docs/performance.md` (see `fc4dfs::bench`), as one
+//! JSON object (`--json`) or a table.
 
 use std::path::PathBuf;
 

@@ -1,4 +1,4 @@
-//! `fc4dfs serve`: the HTTP server (DESIGN 5) over a model bundle.
+//! `fc4dfs serve`: the HTTP server (`docs/api.md`) over a model bundle.
 
 use clap::{Args, ValueEnum};
 use fc4dfs::core::Generator;

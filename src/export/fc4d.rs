@@ -1,4 +1,4 @@
-//! The FC4D binary stream (DESIGN 5), little-endian.
+//! The FC4D binary stream (`docs/formats.md`), little-endian.
 //!
 //! Header: `b"FC4D"`, u16 version (1), u16 flags (bit 0 displacements, bit 1 landmarks present,
 //! bit 2 f16 values), u32 vertex count, u32 landmark count, u32 frame count, f32 fps. Then records,
