@@ -77,6 +77,10 @@ fn rows(t: &Tensor) -> candle_core::Result<Vec<Vec<[f32; 3]>>> {
         .collect())
 }
 
+/// What [`decode_chunked`] hands each chunk to: (offset, landmark rows, normalised displacements).
+pub type ChunkSink<'a> =
+    dyn FnMut(usize, &Tensor, Tensor) -> Result<ControlFlow<()>, MiadError> + 'a;
+
 /// The one chunked decode, used by the pipeline, the evaluation and the benchmark: decode
 /// `landmarks` (`[T, 68, 3]`, normalised) against `lm0` (`[68, 3]`) with `features` of one
 /// neutral, `chunk` frames per decoder call. Each call is reported to the thread's
@@ -89,7 +93,7 @@ pub fn decode_chunked(
     landmarks: &Tensor,
     lm0: &Tensor,
     chunk: usize,
-    on_chunk: &mut dyn FnMut(usize, &Tensor, Tensor) -> Result<ControlFlow<()>, MiadError>,
+    on_chunk: &mut ChunkSink<'_>,
 ) -> Result<(), MiadError> {
     let total = landmarks.dim(0)?;
     let chunk = chunk.max(1);

@@ -312,7 +312,8 @@ mod tests {
         )
         .unwrap();
         assert_eq!(p.frames, 25);
-        let cases: [(&dyn Fn(&mut RequestSpec), &str); 9] = [
+        type Edit<'a> = &'a dyn Fn(&mut RequestSpec);
+        let cases: [(Edit, &str); 9] = [
             (&|s| s.label = "grin".into(), "label"),
             (&|s| s.fps = Some(0.0), "fps"),
             (&|s| s.frames = Some(101), "frames"),
