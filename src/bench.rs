@@ -8,8 +8,7 @@
 //! `127.0.0.1:0`; nothing here is a second server.
 
 use crate::bundle::model::{BundleError, Decoder};
-use crate::core::Profile;
-use crate::core::{Frame, GenerateParams, Generator, OutputKind};
+use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::miadnet::IdentityFeatures;
 use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
@@ -779,10 +778,13 @@ fn prepared(
     format: Format,
 ) -> Result<Prepared, BenchError> {
     let fields = RequestFields {
-        label: label.to_string(),
-        profile: Some(Profile::Return),
-        frames: Some(REQUEST_FRAMES),
-        fps: Some(REQUEST_FPS),
+        spec: RequestSpec {
+            label: label.to_string(),
+            profile: Some(Profile::Return),
+            frames: Some(REQUEST_FRAMES),
+            fps: Some(REQUEST_FPS),
+            ..Default::default()
+        },
         format: Some(format),
         ..Default::default()
     };

@@ -2,8 +2,9 @@
 //! bulge) so the server can be tried and tested end to end without a trained bundle
 //! (`fc4dfs serve --demo`). It is not a model and says so in its name.
 
-use crate::core::Profile;
-use crate::core::{Frame, GenerateError, GenerateParams, Generator, ModelInfo, OutputKind};
+use crate::core::{
+    Frame, GenerateError, GenerateParams, Generator, ModelInfo, OutputKind, Profile,
+};
 use crate::mesh::Mesh;
 use std::ops::ControlFlow;
 use std::time::Duration;

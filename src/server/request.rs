@@ -3,8 +3,7 @@
 //! core's one validation ([`crate::core::resolve`]) into [`GenerateParams`].
 
 use super::error::ApiError;
-use crate::core::Profile;
-use crate::core::{GenerateParams, Generator, OutputKind, RequestSpec};
+use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::{SequenceHeader, output_kind_name};
 use axum::http::{HeaderMap, header};
 use base64::Engine as _;
@@ -225,20 +224,12 @@ pub struct BatchRequest {
     pub requests: Vec<GenerateRequest>,
 }
 
-/// A request's fields after parsing, before checks against the model.
+/// A request's fields after parsing, before checks against the model: the generation core's
+/// [`RequestSpec`] (its neutral still in the request's units) and the server's own fields.
 #[derive(Debug, Clone, Default)]
 pub struct RequestFields {
-    pub label: String,
-    pub profile: Option<Profile>,
-    pub frames: Option<usize>,
-    pub duration: Option<f32>,
-    pub fps: Option<f32>,
-    /// In the request's units.
-    pub neutral: Option<Vec<[f32; 3]>>,
+    pub spec: RequestSpec,
     pub units: Option<Units>,
-    pub intensity: Option<f32>,
-    pub output: Option<OutputKind>,
-    pub include_landmarks: bool,
     pub format: Option<Format>,
     pub precision: Option<Precision>,
     pub interpolation: Option<Interpolation>,
@@ -274,7 +265,7 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
         ));
     }
     let mut fields = parse_scalars(object)?;
-    fields.neutral = match object.get("neutral") {
+    fields.spec.neutral = match object.get("neutral") {
         None | Some(Value::Null) => None,
         Some(neutral) => Some(parse_neutral(neutral)?),
     };
@@ -298,7 +289,7 @@ pub fn parse_raw_request(
     }
     let mut fields = parse_scalars(&object)?;
     if !body.is_empty() {
-        fields.neutral = Some(f32_triples(body, "neutral")?);
+        fields.spec.neutral = Some(f32_triples(body, "neutral")?);
     }
     Ok(fields)
 }
@@ -321,7 +312,7 @@ fn query_value(key: &str, text: &str) -> Result<Value, ApiError> {
 fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
     let label: String = field(object, "label")?
         .ok_or_else(|| ApiError::validation("label", "`label` is required"))?;
-    Ok(RequestFields {
+    let spec = RequestSpec {
         label,
         profile: field::<ProfileName>(object, "profile")?.map(|p| match p {
             ProfileName::Return => Profile::Return,
@@ -331,13 +322,16 @@ fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError>
         duration: field(object, "duration")?,
         fps: field(object, "fps")?,
         neutral: None,
-        units: field(object, "units")?,
         intensity: field(object, "intensity")?,
         output: field::<OutputName>(object, "output")?.map(|o| match o {
             OutputName::Positions => OutputKind::Positions,
             OutputName::Displacements => OutputKind::Displacements,
         }),
         include_landmarks: field(object, "include_landmarks")?.unwrap_or(false),
+    };
+    Ok(RequestFields {
+        spec,
+        units: field(object, "units")?,
         format: field(object, "format")?,
         precision: field(object, "precision")?,
         interpolation: field(object, "interpolation")?,
@@ -480,22 +474,13 @@ pub fn prepare(
     let (units, to_model, output_scale) = unit_factor(fields.units, &info.units)?;
     let template = generator.template();
     let format = fields.format.unwrap_or(fallback_format);
-    let neutral_out = match (&fields.neutral, format) {
+    let mut spec = fields.spec;
+    let neutral_out = match (&spec.neutral, format) {
         (_, f) if f != Format::Glb => Vec::new(),
         (Some(vertices), _) => vertices.clone(),
         (None, _) => scaled(&template.vertices, output_scale),
     };
-    let spec = RequestSpec {
-        label: fields.label,
-        profile: fields.profile,
-        frames: fields.frames,
-        duration: fields.duration,
-        fps: fields.fps,
-        neutral: fields.neutral.map(|v| scaled(&v, to_model)),
-        intensity: fields.intensity,
-        output: fields.output,
-        include_landmarks: fields.include_landmarks,
-    };
+    spec.neutral = spec.neutral.map(|v| scaled(&v, to_model));
     let params = crate::core::resolve(spec, info, template, limits.max_frames)?;
     generator.validate(&params)?;
     let (frames, fps, output) = (params.frames, params.fps, params.output);
@@ -568,6 +553,7 @@ mod tests {
             &json!({"label": "happy", "frames": 12, "profile": "hold", "output": "displacements"}),
         )
         .unwrap();
+        let fields = fields.spec;
         assert_eq!(
             (fields.frames, fields.profile, fields.output),
             (
@@ -603,7 +589,7 @@ mod tests {
         ];
         for neutral in forms {
             let fields = parse_json_request(&json!({"label": "a", "neutral": neutral})).unwrap();
-            assert_eq!(fields.neutral.as_deref(), Some(vertices.as_slice()));
+            assert_eq!(fields.spec.neutral.as_deref(), Some(vertices.as_slice()));
         }
         let err = parse_json_request(&json!({"label": "a", "neutral": {"vertices": [[1, 2]]}}))
             .unwrap_err();
@@ -628,7 +614,7 @@ mod tests {
             .iter()
             .flat_map(|x| x.to_le_bytes())
             .collect();
-        let fields = parse_raw_request(&query, &body).unwrap();
+        let fields = parse_raw_request(&query, &body).unwrap().spec;
         assert_eq!(
             (fields.frames, fields.fps, fields.include_landmarks),
             (Some(5), Some(24.0), true)

@@ -6,8 +6,7 @@ use super::generation::{CHANNEL_FRAMES, Chunk, GenerationJob, encoder_for};
 use super::metrics::Metrics;
 use super::request::{Format, Prepared, RequestFields, RequestLimits};
 use super::workers::WorkerPool;
-use crate::core::Generator;
-use crate::core::Profile;
+use crate::core::{Generator, Profile, RequestSpec};
 use sha2::{Digest, Sha256};
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -139,9 +138,12 @@ impl AppState {
             .cloned()
             .ok_or_else(|| anyhow::anyhow!("the model has no labels"))?;
         let fields = RequestFields {
-            label,
-            profile: Some(Profile::Return),
-            frames: Some(2),
+            spec: RequestSpec {
+                label,
+                profile: Some(Profile::Return),
+                frames: Some(2),
+                ..Default::default()
+            },
             format: Some(Format::Json),
             ..Default::default()
         };
