@@ -1,19 +1,17 @@
-//! `fc4dfs bench` (DESIGN 7): FC-LSTM rollout, MIADNet encode and decode at several batch sizes
-//! against the same run's matmul roofline, the in-process pipeline and server job, the response
-//! encoders, and the real server over loopback HTTP with 1, 4 and 16 concurrent clients; every
-//! figure is a median (or percentile) of several runs, gathered into one [`BenchReport`].
+//! `fc4dfs bench` (`docs/performance.md`): FC-LSTM rollout, MIADNet encode and decode at several
+//! batch sizes against the same run's matmul roofline, the in-process pipeline and server job, the
+//! response encoders, and the real server over loopback HTTP with 1, 4 and 16 concurrent clients;
+//! every figure is a median (or percentile) of several runs, gathered into one [`BenchReport`].
 //!
 //! [`run`] does the whole job synchronously (it starts its own async runtime for the HTTP part).
 //! The server is the library's own ([`crate::server::AppState`] + [`crate::server::serve`]) on
 //! `127.0.0.1:0`; nothing here is a second server.
 
 use crate::bundle::model::{BundleError, Decoder};
-use crate::data::Profile;
+use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::miadnet::IdentityFeatures;
-use crate::pipeline::{
-    BundleGenerator, DECODE_CHUNK, Frame, GenerateParams, Generator, OutputKind,
-};
+use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
 use crate::server::generation::{Chunk, encoder_for};
 use crate::server::request::{Format, Prepared, RequestFields, prepare};
 use crate::server::{self, AppState, ServerConfig};
@@ -643,15 +641,30 @@ impl<'a> Components<'a> {
         start: usize,
         len: usize,
     ) -> Result<(), BenchError> {
+        let frames = rolled.narrow(0, start, len).map_err(model_err("decode"))?;
+        self.decode_chunked(features, &frames, len)
+    }
+
+    /// `landmarks` through the pipeline's one chunked decode, `chunk` frames per call.
+    fn decode_chunked(
+        &self,
+        features: &IdentityFeatures,
+        landmarks: &Tensor,
+        chunk: usize,
+    ) -> Result<(), BenchError> {
         let decoder = self.generator.bundle().decoder.as_dyn();
-        let delta = rolled
-            .narrow(0, start, len)
-            .and_then(|t| t.broadcast_sub(&self.lm0_flat))
-            .map_err(model_err("decode"))?;
-        let out = decoder
-            .decode(features, &delta, &self.lm0_flat)
-            .map_err(model_err("decode"))?;
-        std::hint::black_box(out);
+        crate::pipeline::decode_chunked(
+            decoder,
+            features,
+            landmarks,
+            &self.lm0_flat,
+            chunk,
+            &mut |_, _, out| {
+                std::hint::black_box(out);
+                Ok(ControlFlow::Continue(()))
+            },
+        )
+        .map_err(model_err("decode"))?;
         Ok(())
     }
 
@@ -685,13 +698,10 @@ impl<'a> Components<'a> {
             tracing::info!(batch, ms_per_frame, "bench: decode");
         }
         let pipeline_decode_ms = median_ms(runs, || {
-            let mut start = 1;
-            while start < REQUEST_FRAMES {
-                let len = DECODE_CHUNK.min(REQUEST_FRAMES - start);
-                self.decode(&features, &rolled, start, len)?;
-                start += len;
-            }
-            Ok(())
+            let frames = rolled
+                .narrow(0, 1, REQUEST_FRAMES - 1)
+                .map_err(model_err("decode"))?;
+            self.decode_chunked(&features, &frames, DECODE_CHUNK)
         })?;
         let per_frame = |b: usize| {
             batches
@@ -768,10 +778,13 @@ fn prepared(
     format: Format,
 ) -> Result<Prepared, BenchError> {
     let fields = RequestFields {
-        label: label.to_string(),
-        profile: Some(Profile::Return),
-        frames: Some(REQUEST_FRAMES),
-        fps: Some(REQUEST_FPS),
+        spec: RequestSpec {
+            label: label.to_string(),
+            profile: Some(Profile::Return),
+            frames: Some(REQUEST_FRAMES),
+            fps: Some(REQUEST_FPS),
+            ..Default::default()
+        },
         format: Some(format),
         ..Default::default()
     };

@@ -5,10 +5,12 @@
 
 pub mod bench;
 pub mod bundle;
+pub mod core;
 pub mod data;
 pub mod eval;
 pub mod export;
 pub mod face_model;
+pub mod files;
 pub mod mesh;
 pub mod nn;
 pub mod pipeline;

@@ -1,4 +1,4 @@
-//! The FC4D binary stream (DESIGN 5), little-endian.
+//! The FC4D binary stream (`docs/formats.md`), little-endian.
 //!
 //! Header: `b"FC4D"`, u16 version (1), u16 flags (bit 0 displacements, bit 1 landmarks present,
 //! bit 2 f16 values), u32 vertex count, u32 landmark count, u32 frame count, f32 fps. Then records,
@@ -6,7 +6,7 @@
 //! 2 error (u32 length + UTF-8 error JSON), 3 end (u32 frames sent). A stream that ends without
 //! its end record was cut short.
 
-use crate::pipeline::{Frame, OutputKind};
+use crate::core::{Frame, OutputKind};
 use std::io::{self, Read, Write};
 
 pub const MAGIC: [u8; 4] = *b"FC4D";

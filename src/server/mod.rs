@@ -1,5 +1,5 @@
-//! The HTTP server (DESIGN 5): axum router, handlers, streaming, batch, the inference worker pool,
-//! metrics, API key, errors, graceful drain.
+//! The HTTP server (`docs/api.md`): axum router, handlers, streaming, batch, the inference worker
+//! pool, metrics, API key, errors, graceful drain.
 //!
 //! Library API: build an [`AppState`] (with [`AppState::with_generator`] or [`AppState::new`] +
 //! [`AppState::install_generator`]), then [`router`] for in-process use or [`serve`] on a listener
@@ -22,7 +22,7 @@ pub mod workers;
 pub use error::{ApiError, ErrorKind, ErrorResponse};
 pub use state::{AppState, ServerConfig};
 
-use crate::pipeline::Generator;
+use crate::core::Generator;
 use anyhow::Context as _;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;

@@ -1,10 +1,10 @@
 //! Generate requests: the JSON body and the raw binary form's query string, parsed field by field
-//! (so a 422 names its field), then checked and converted into [`GenerateParams`] in the model's units.
+//! (so a 422 names its field), converted to the model's units, then checked by the generation
+//! core's one validation ([`crate::core::resolve`]) into [`GenerateParams`].
 
 use super::error::ApiError;
-use crate::data::Profile;
+use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::{SequenceHeader, output_kind_name};
-use crate::pipeline::{GenerateParams, Generator, OutputKind};
 use axum::http::{HeaderMap, header};
 use base64::Engine as _;
 use serde::de::DeserializeOwned;
@@ -12,14 +12,6 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use std::collections::HashMap;
 use utoipa::{IntoParams, ToSchema};
-
-/// Fastest and slowest frame rates any request may ask for (the model's own range also applies).
-pub const FPS_RANGE: (f32, f32) = (1.0, 240.0);
-/// Allowed `intensity` range.
-pub const INTENSITY_RANGE: (f32, f32) = (0.0, 2.0);
-/// A neutral whose bounding-box diagonal differs from the template's by more than this factor
-/// (either way) is refused as "far outside the template's scale".
-pub const SCALE_TOLERANCE: f32 = 4.0;
 
 /// Response format of `/v1/generate`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema, Default)]
@@ -232,20 +224,12 @@ pub struct BatchRequest {
     pub requests: Vec<GenerateRequest>,
 }
 
-/// A request's fields after parsing, before checks against the model.
+/// A request's fields after parsing, before checks against the model: the generation core's
+/// [`RequestSpec`] (its neutral still in the request's units) and the server's own fields.
 #[derive(Debug, Clone, Default)]
 pub struct RequestFields {
-    pub label: String,
-    pub profile: Option<Profile>,
-    pub frames: Option<usize>,
-    pub duration: Option<f32>,
-    pub fps: Option<f32>,
-    /// In the request's units.
-    pub neutral: Option<Vec<[f32; 3]>>,
+    pub spec: RequestSpec,
     pub units: Option<Units>,
-    pub intensity: Option<f32>,
-    pub output: Option<OutputKind>,
-    pub include_landmarks: bool,
     pub format: Option<Format>,
     pub precision: Option<Precision>,
     pub interpolation: Option<Interpolation>,
@@ -281,7 +265,7 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
         ));
     }
     let mut fields = parse_scalars(object)?;
-    fields.neutral = match object.get("neutral") {
+    fields.spec.neutral = match object.get("neutral") {
         None | Some(Value::Null) => None,
         Some(neutral) => Some(parse_neutral(neutral)?),
     };
@@ -305,7 +289,7 @@ pub fn parse_raw_request(
     }
     let mut fields = parse_scalars(&object)?;
     if !body.is_empty() {
-        fields.neutral = Some(f32_triples(body, "neutral")?);
+        fields.spec.neutral = Some(f32_triples(body, "neutral")?);
     }
     Ok(fields)
 }
@@ -328,7 +312,7 @@ fn query_value(key: &str, text: &str) -> Result<Value, ApiError> {
 fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
     let label: String = field(object, "label")?
         .ok_or_else(|| ApiError::validation("label", "`label` is required"))?;
-    Ok(RequestFields {
+    let spec = RequestSpec {
         label,
         profile: field::<ProfileName>(object, "profile")?.map(|p| match p {
             ProfileName::Return => Profile::Return,
@@ -338,13 +322,16 @@ fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError>
         duration: field(object, "duration")?,
         fps: field(object, "fps")?,
         neutral: None,
-        units: field(object, "units")?,
         intensity: field(object, "intensity")?,
         output: field::<OutputName>(object, "output")?.map(|o| match o {
             OutputName::Positions => OutputKind::Positions,
             OutputName::Displacements => OutputKind::Displacements,
         }),
         include_landmarks: field(object, "include_landmarks")?.unwrap_or(false),
+    };
+    Ok(RequestFields {
+        spec,
+        units: field(object, "units")?,
         format: field(object, "format")?,
         precision: field(object, "precision")?,
         interpolation: field(object, "interpolation")?,
@@ -484,54 +471,19 @@ pub fn prepare(
     fallback_format: Format,
 ) -> Result<Prepared, ApiError> {
     let info = generator.info();
-    if !info.labels.contains(&fields.label) {
-        return Err(ApiError::validation(
-            "label",
-            format!(
-                "unknown label `{}`; known labels: {}",
-                fields.label,
-                info.labels.join(", ")
-            ),
-        ));
-    }
-    let fps = check_fps(fields.fps, info.fps_min, info.fps_max)?;
-    let frames = frame_count(&fields, fps, limits.max_frames.min(info.max_frames))?;
-    let intensity = fields.intensity.unwrap_or(1.0);
-    if !(intensity.is_finite() && (INTENSITY_RANGE.0..=INTENSITY_RANGE.1).contains(&intensity)) {
-        return Err(ApiError::validation(
-            "intensity",
-            format!("intensity must be within {INTENSITY_RANGE:?}, got {intensity}"),
-        ));
-    }
     let (units, to_model, output_scale) = unit_factor(fields.units, &info.units)?;
     let template = generator.template();
-    let neutral = match &fields.neutral {
-        Some(vertices) => Some(check_neutral(
-            vertices,
-            to_model,
-            info.vertex_count,
-            template.bbox_diagonal(),
-        )?),
-        None => None,
-    };
     let format = fields.format.unwrap_or(fallback_format);
-    let neutral_out = match (&fields.neutral, format) {
+    let mut spec = fields.spec;
+    let neutral_out = match (&spec.neutral, format) {
         (_, f) if f != Format::Glb => Vec::new(),
         (Some(vertices), _) => vertices.clone(),
         (None, _) => scaled(&template.vertices, output_scale),
     };
-    let output = fields.output.unwrap_or_default();
-    let params = GenerateParams {
-        label: fields.label,
-        profile: fields.profile.unwrap_or_default(),
-        frames,
-        fps,
-        neutral,
-        intensity,
-        output,
-        include_landmarks: fields.include_landmarks,
-    };
+    spec.neutral = spec.neutral.map(|v| scaled(&v, to_model));
+    let params = crate::core::resolve(spec, info, template, limits.max_frames)?;
     generator.validate(&params)?;
+    let (frames, fps, output) = (params.frames, params.fps, params.output);
     let header = SequenceHeader {
         model: info.name.clone(),
         label: params.label.clone(),
@@ -558,60 +510,6 @@ pub fn prepare(
     })
 }
 
-fn check_fps(fps: Option<f32>, model_min: f32, model_max: f32) -> Result<f32, ApiError> {
-    let lo = FPS_RANGE.0.max(model_min);
-    let hi = FPS_RANGE.1.min(model_max);
-    let fps = fps.unwrap_or_else(|| 30f32.clamp(lo, hi.max(lo)));
-    if !(fps.is_finite() && fps >= lo && fps <= hi) {
-        return Err(ApiError::validation(
-            "fps",
-            format!("fps must be within {lo}..={hi}, got {fps}"),
-        ));
-    }
-    Ok(fps)
-}
-
-fn frame_count(fields: &RequestFields, fps: f32, max_frames: usize) -> Result<usize, ApiError> {
-    let (frames, field) = match (fields.frames, fields.duration) {
-        (Some(_), Some(_)) => {
-            return Err(ApiError::validation(
-                "frames",
-                "give `frames` or `duration`, not both",
-            ));
-        }
-        (None, None) => {
-            return Err(ApiError::validation(
-                "frames",
-                "give `frames` or `duration`",
-            ));
-        }
-        (Some(n), None) => (n, "frames"),
-        (None, Some(seconds)) => {
-            if !(seconds.is_finite() && seconds > 0.0) {
-                return Err(ApiError::validation(
-                    "duration",
-                    format!("duration must be a positive number of seconds, got {seconds}"),
-                ));
-            }
-            let n = f64::from(seconds) * f64::from(fps);
-            if n > max_frames as f64 {
-                return Err(ApiError::validation(
-                    "duration",
-                    format!("{seconds} s at {fps} fps is more than {max_frames} frames"),
-                ));
-            }
-            (n.round() as usize + 1, "duration")
-        }
-    };
-    if frames < 2 || frames > max_frames {
-        return Err(ApiError::validation(
-            field,
-            format!("frames must be within 2..={max_frames}, got {frames}"),
-        ));
-    }
-    Ok(frames)
-}
-
 /// The response's units, the factor from the request's units to the model's, and back.
 fn unit_factor(
     requested: Option<Units>,
@@ -632,46 +530,6 @@ fn unit_factor(
         )),
         _ => Ok((model_units.to_string(), 1.0, 1.0)),
     }
-}
-
-fn check_neutral(
-    vertices: &[[f32; 3]],
-    to_model: f32,
-    vertex_count: usize,
-    template_diagonal: f32,
-) -> Result<Vec<[f32; 3]>, ApiError> {
-    if vertices.len() != vertex_count {
-        return Err(ApiError::validation(
-            "neutral",
-            format!(
-                "the neutral has {} vertices; the model's template has {vertex_count}",
-                vertices.len()
-            ),
-        ));
-    }
-    if let Some(i) = vertices
-        .iter()
-        .position(|v| v.iter().any(|x| !x.is_finite()))
-    {
-        return Err(ApiError::validation(
-            "neutral",
-            format!("vertex {i} has a NaN or infinite coordinate"),
-        ));
-    }
-    let converted = scaled(vertices, to_model);
-    let diagonal = crate::mesh::Mesh::new(converted.clone(), Vec::new()).bbox_diagonal();
-    if template_diagonal > 0.0 {
-        let ratio = diagonal / template_diagonal;
-        if !(ratio.is_finite() && (1.0 / SCALE_TOLERANCE..=SCALE_TOLERANCE).contains(&ratio)) {
-            return Err(ApiError::validation(
-                "neutral",
-                format!(
-                    "the neutral's size ({diagonal:.3} model units across) is far outside the template's ({template_diagonal:.3}); check `units`"
-                ),
-            ));
-        }
-    }
-    Ok(converted)
 }
 
 fn scaled(vertices: &[[f32; 3]], factor: f32) -> Vec<[f32; 3]> {
@@ -695,6 +553,7 @@ mod tests {
             &json!({"label": "happy", "frames": 12, "profile": "hold", "output": "displacements"}),
         )
         .unwrap();
+        let fields = fields.spec;
         assert_eq!(
             (fields.frames, fields.profile, fields.output),
             (
@@ -730,7 +589,7 @@ mod tests {
         ];
         for neutral in forms {
             let fields = parse_json_request(&json!({"label": "a", "neutral": neutral})).unwrap();
-            assert_eq!(fields.neutral.as_deref(), Some(vertices.as_slice()));
+            assert_eq!(fields.spec.neutral.as_deref(), Some(vertices.as_slice()));
         }
         let err = parse_json_request(&json!({"label": "a", "neutral": {"vertices": [[1, 2]]}}))
             .unwrap_err();
@@ -755,7 +614,7 @@ mod tests {
             .iter()
             .flat_map(|x| x.to_le_bytes())
             .collect();
-        let fields = parse_raw_request(&query, &body).unwrap();
+        let fields = parse_raw_request(&query, &body).unwrap().spec;
         assert_eq!(
             (fields.frames, fields.fps, fields.include_landmarks),
             (Some(5), Some(24.0), true)
