@@ -121,7 +121,16 @@ fn provenance(args: &EvalArgs, ds: &Dataset) -> serde_json::Value {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
     };
     let commit = git(&["rev-parse", "HEAD"]);
-    let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).map(|s| !s.is_empty());
+    // the reports being written are not what produced them
+    let dirty = git(&[
+        "status",
+        "--porcelain",
+        "--untracked-files=no",
+        "--",
+        ".",
+        ":(exclude)reports",
+    ])
+    .map(|s| !s.is_empty());
     let sha = |path: &Path| {
         std::fs::read(path)
             .ok()
@@ -823,5 +832,62 @@ fn write_sheet(ds: &Dataset, generator: &BundleGenerator, path: &Path) -> anyhow
         .collect();
     let img = sheet_from_sequences(&seqs, 160, Some(8))?;
     save_png(&img, path)?;
+    write_mouth_sheet(ds, &owned, &path.with_file_name("e2e_mouth.png"))?;
+    Ok(())
+}
+
+/// The same rows, cropped to the mouth (the template vertices within one mouth width of the
+/// lips' centre) and drawn large, where surface noise and folded lips show first.
+fn write_mouth_sheet(
+    ds: &Dataset,
+    rows: &[(String, Vec<Vec<[f32; 3]>>)],
+    path: &Path,
+) -> anyhow::Result<()> {
+    let template = ds.template();
+    let lm = ds.landmark_ids();
+    anyhow::ensure!(lm.len() == 68, "the mouth close-up needs 68 landmarks");
+    let at = |i: usize| template.vertices[lm[i] as usize];
+    let lips: Vec<[f32; 3]> = (48..68).map(at).collect();
+    let centre = [0, 1, 2].map(|k| lips.iter().map(|p| p[k]).sum::<f32>() / lips.len() as f32);
+    let (a, b) = (at(48), at(54));
+    let width = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+    let near = |p: &[f32; 3]| {
+        (0..3).map(|k| (p[k] - centre[k]).powi(2)).sum::<f32>().sqrt() <= width
+    };
+    let keep: Vec<usize> = (0..template.vertices.len())
+        .filter(|&v| near(&template.vertices[v]))
+        .collect();
+    let mut new_id = vec![u32::MAX; template.vertices.len()];
+    for (i, &v) in keep.iter().enumerate() {
+        new_id[v] = i as u32;
+    }
+    let faces: Vec<[u32; 3]> = template
+        .faces
+        .iter()
+        .filter_map(|f| {
+            let g = f.map(|v| new_id[v as usize]);
+            g.iter().all(|&v| v != u32::MAX).then_some(g)
+        })
+        .collect();
+    let cropped: Vec<(String, Vec<Vec<[f32; 3]>>)> = rows
+        .iter()
+        .map(|(label, frames)| {
+            let frames = frames
+                .iter()
+                .map(|f| keep.iter().map(|&v| f[v]).collect())
+                .collect();
+            (label.clone(), frames)
+        })
+        .collect();
+    let seqs: Vec<Sequence> = cropped
+        .iter()
+        .map(|(l, frames)| Sequence {
+            label: Some(l),
+            faces: &faces,
+            frames,
+            colors: None,
+        })
+        .collect();
+    save_png(&sheet_from_sequences(&seqs, 220, Some(6))?, path)?;
     Ok(())
 }
