@@ -15,9 +15,8 @@ use fc4dfs::eval::e2e::{
     E2eConfig, E2ePipeline, LandmarkSource, bundle_pipelines, e2e_markdown, evaluate_pipelines,
 };
 use fc4dfs::eval::lstm_ablation::{LstmEvalConfig, NamedGenerator, evaluate_lstm, lstm_markdown};
-use fc4dfs::eval::metrics::{MeanStd, mm_per_unit};
+use fc4dfs::eval::metrics::mm_per_unit;
 use fc4dfs::eval::plot::{PALETTE, PlotSpec, Series, line_plot};
-use fc4dfs::eval::quality::QualityAcc;
 use fc4dfs::nn::lstm_baselines::LandmarkModel;
 use fc4dfs::nn::miadnet::MeshDecoder;
 use fc4dfs::pipeline::{BundleGenerator, GenerateParams, OutputKind};
@@ -424,8 +423,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         frames: args.cv_frames,
         stride: args.cv_stride,
     };
-    let mut rows: Vec<CvRow> = Vec::new();
-    let mut pooled: Vec<(String, MeanStd, QualityAcc, usize, usize, usize)> = Vec::new();
+    let mut table = CvTable::default();
     let heat_fold = 3;
     let heat_seq = heatmap_sequence(ds, heat_fold, "high_smile")?;
     let heat_n = 21;
@@ -436,31 +434,18 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         let t = std::time::Instant::now();
         let result = evaluate_fold(ds, &bundle.normalizer, mm, decoder.as_dyn(), *fold, &cfg)?;
         tracing::info!(%variant, fold, mean = result.stats.mean(), seconds = t.elapsed().as_secs_f64(), "decoder fold evaluated");
-        rows.push(CvRow {
-            variant: variant.clone(),
-            fold: FoldId::Fold(*fold),
-            mean: result.stats.mean(),
-            std: result.stats.std(),
-            sequences: result.sequences,
-            frames: result.frames,
-            quality: Some(result.quality.summary(ds.labels())),
-        });
-        match pooled.iter_mut().find(|p| &p.0 == variant) {
-            Some(p) => {
-                p.1.merge(&result.stats);
-                p.2.merge(&result.quality);
-                p.3 += result.sequences;
-                p.4 += result.frames;
-                p.5 += 1;
-            }
-            None => pooled.push((
-                variant.clone(),
-                result.stats,
-                result.quality,
-                result.sequences,
-                result.frames,
-                1,
-            )),
+        table.add(variant, *fold, result, ds.labels());
+        // a miad-lp's linear prior alone: what its network improves on
+        if let fc4dfs::bundle::model::Decoder::Miad(m) = &decoder
+            && let Some(prior) = m.prior_only()
+        {
+            let result = evaluate_fold(ds, &bundle.normalizer, mm, &prior, *fold, &cfg)?;
+            table.add(
+                &format!("{variant} (prior only)"),
+                *fold,
+                result,
+                ds.labels(),
+            );
         }
         if *fold == heat_fold {
             let (errors, mesh) = frame_errors(
@@ -475,19 +460,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
             panels.push((variant.clone(), errors, mesh));
         }
     }
-    for (variant, stats, quality, sequences, frames, folds) in pooled {
-        if folds == 4 {
-            rows.push(CvRow {
-                variant,
-                fold: FoldId::All(AllFolds),
-                mean: stats.mean(),
-                std: stats.std(),
-                sequences,
-                frames,
-                quality: Some(quality.summary(ds.labels())),
-            });
-        }
-    }
+    let mut rows = table.finish(ds.labels());
     let carried = carried_over_rows(&args.out.join("decoder_cv.json"), &rows);
     rows.extend(carried.iter().map(|(row, _)| row.clone()));
     let json_rows: Vec<serde_json::Value> = rows
@@ -536,6 +509,61 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         "decoder table written"
     );
     Ok(())
+}
+
+/// Table 2's rows as they are measured, and each variant's pooled figures.
+#[derive(Default)]
+struct CvTable {
+    rows: Vec<CvRow>,
+    pooled: Vec<(String, fc4dfs::eval::decoder_cv::FoldResult, usize)>,
+}
+
+impl CvTable {
+    fn add(
+        &mut self,
+        variant: &str,
+        fold: usize,
+        result: fc4dfs::eval::decoder_cv::FoldResult,
+        labels: &[String],
+    ) {
+        self.rows.push(CvRow {
+            variant: variant.to_string(),
+            fold: FoldId::Fold(fold),
+            mean: result.stats.mean(),
+            std: result.stats.std(),
+            sequences: result.sequences,
+            frames: result.frames,
+            quality: Some(result.quality.summary(labels)),
+        });
+        match self.pooled.iter_mut().find(|p| p.0 == variant) {
+            Some((_, all, folds)) => {
+                all.stats.merge(&result.stats);
+                all.quality.merge(&result.quality);
+                all.sequences += result.sequences;
+                all.frames += result.frames;
+                *folds += 1;
+            }
+            None => self.pooled.push((variant.to_string(), result, 1)),
+        }
+    }
+
+    /// The rows, with an `all` row for every variant measured on the 4 folds.
+    fn finish(mut self, labels: &[String]) -> Vec<CvRow> {
+        for (variant, all, folds) in self.pooled {
+            if folds == 4 {
+                self.rows.push(CvRow {
+                    variant,
+                    fold: FoldId::All(AllFolds),
+                    mean: all.stats.mean(),
+                    std: all.stats.std(),
+                    sequences: all.sequences,
+                    frames: all.frames,
+                    quality: Some(all.quality.summary(labels)),
+                });
+            }
+        }
+        self.rows
+    }
 }
 
 /// Rows of the previous `decoder_cv.json` whose variant has no model in this run (the
@@ -852,7 +880,11 @@ fn write_mouth_sheet(
     let (a, b) = (at(48), at(54));
     let width = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
     let near = |p: &[f32; 3]| {
-        (0..3).map(|k| (p[k] - centre[k]).powi(2)).sum::<f32>().sqrt() <= width
+        (0..3)
+            .map(|k| (p[k] - centre[k]).powi(2))
+            .sum::<f32>()
+            .sqrt()
+            <= width
     };
     let keep: Vec<usize> = (0..template.vertices.len())
         .filter(|&v| near(&template.vertices[v]))
