@@ -318,6 +318,7 @@ pub fn evaluate_pipelines(
     for &n in &cfg.lengths {
         let means = label_means(ds, n)?;
         let mut acc: BTreeMap<(usize, Profile), Acc> = BTreeMap::new();
+        let mut last_identity = None;
         for &seq in &test {
             let info = ds.sequences()[seq];
             let with_mesh = cfg.meshes_at(n) && mesh_ids.binary_search(&info.identity).is_ok();
@@ -371,7 +372,11 @@ pub fn evaluate_pipelines(
                     a.mesh.sequences += 1;
                 }
             }
-            ds.clear_cache(info.identity);
+            // identities' sequences are contiguous: drop a face's cache once it is done
+            if let Some(id) = last_identity.filter(|&id| id != info.identity) {
+                ds.clear_cache(id);
+            }
+            last_identity = Some(info.identity);
         }
         for ((p, profile), a) in acc {
             let learned = !matches!(pipelines[p].landmarks, LandmarkSource::GroundTruth);
