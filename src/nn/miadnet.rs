@@ -35,7 +35,7 @@ use candle_core::{DType, Device, Result as CandleResult, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
-use super::gather_op::cross_attention;
+use super::ops::cross_attention;
 use super::spiral_conv::{MeshHierarchy, SpiralConv};
 
 /// Errors of the mesh decoders.
@@ -511,12 +511,10 @@ impl MiadNet {
 
     /// The linear prior alone as a decoder (`miad-lp` only): what the network improves on.
     pub fn prior_only(&self) -> Option<PriorOnly<'_>> {
-        self.prior
-            .as_ref()
-            .map(|prior| PriorOnly {
-                model: self,
-                prior: prior.as_ref(),
-            })
+        self.prior.as_ref().map(|prior| PriorOnly {
+            model: self,
+            prior: prior.as_ref(),
+        })
     }
 
     /// Decodes and also returns the generator's feature map at every level (index = level,

@@ -2,10 +2,10 @@
 
 pub mod classifier;
 pub mod fc_lstm;
-pub mod gather_op;
 pub mod linear_map;
 pub mod lstm_baselines;
 pub mod miadnet;
+pub mod ops;
 pub mod pca;
 pub mod pos_enc;
 pub mod spiral_conv;

@@ -3,7 +3,7 @@
 //! A spiral convolution gathers each vertex's spiral of `L` vertex ids (padding id `V` reads a
 //! zero row), flattens the `[L, C_in]` neighbourhood and applies one linear layer, then ELU
 //! (the network's last layer has no activation). The gather is the fused parallel
-//! [`Gather`] op of [`super::gather_op`]. Two equivalent evaluation orders exist:
+//! [`Gather`] op of [`super::ops`]. Two equivalent evaluation orders exist:
 //!
 //! - gather first: `G = gather(x)` `[B, V, L*C_in]`, then `G @ W^T`;
 //! - matmul first: `P = x @ W'` `[B, V, L*C_out]` (`W'` the weight regrouped per spiral
@@ -20,7 +20,7 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::gather_op::{Activation, Gather, GatherLinear, RowMap, RowMapError};
+use super::ops::{Activation, Gather, GatherLinear, RowMap, RowMapError};
 
 /// A hierarchy or spiral table that does not fit together.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -1,0 +1,50 @@
+//! Fused, parallel CPU custom ops for the mesh networks: the kernels under SpiralConv, the up- and
+//! down-sampling and MIADNet's attention.
+//!
+//! - [`gather`]: [`RowMap`], a sparse linear map between channels-last row blocks (spiral
+//!   gathers, barycentric up-sampling, kept-vertex selection), and [`Gather`], the map as a
+//!   differentiable op with a race-free, deterministic backward (its precomputed transpose).
+//! - [`gather_linear`]: [`GatherLinear`], a gather fused with the linear layer, bias and
+//!   activation that follow it (the SpiralConv), forward and backward tile-fused.
+//! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
+//! - [`attention`]: [`cross_attention`], fused per block of query rows.
+//! - [`softmax`]: [`softmax_last_dim`] with a backward pass.
+//!
+//! The helpers shared by the ops (storage access, task sizes) live here.
+
+use candle_core::{CpuStorage, Layout, Result};
+
+pub mod attention;
+pub mod gather;
+pub mod gather_linear;
+pub mod gemm;
+pub mod softmax;
+
+pub use attention::cross_attention;
+pub use gather::{Gather, MapEntry, RowMap, RowMapError};
+pub use gather_linear::{Activation, GatherLinear};
+pub use softmax::softmax_last_dim;
+
+/// Target number of f32 values written per rayon task (keeps tasks a few tens of µs).
+const FLOATS_PER_TASK: usize = 32 * 1024;
+
+/// Number of independent partial sums of a weight gradient (fixed, for determinism).
+const GRAD_GROUPS: usize = 16;
+
+/// Contiguous f32 data of a CPU storage, or an error naming the op.
+fn f32_slice<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((a, b))) => Ok(&data[a..b]),
+        (CpuStorage::F32(_), None) => candle_core::bail!("{op}: input must be contiguous"),
+        _ => candle_core::bail!("{op}: only f32 is supported"),
+    }
+}
+
+/// `(batch, rows, width)` of a rank-2 or rank-3 layout.
+fn batch_rows_width(op: &str, layout: &Layout) -> Result<(usize, usize, usize)> {
+    match *layout.dims() {
+        [r, w] => Ok((1, r, w)),
+        [b, r, w] => Ok((b, r, w)),
+        ref d => candle_core::bail!("{op}: expected rank 2 or 3, got {d:?}"),
+    }
+}

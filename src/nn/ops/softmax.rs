@@ -1,0 +1,81 @@
+//! Softmax over the last dimension with a backward pass.
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::FLOATS_PER_TASK;
+
+/// Softmax over the last dimension (f32, CPU, parallel over rows) with a backward pass.
+///
+/// `candle_nn::ops::softmax_last_dim` has no backward; this op does.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(SoftmaxLastDim)
+}
+
+struct SoftmaxLastDim;
+
+impl CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "fc4dfs-softmax-last-dim"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = match (storage, layout.contiguous_offsets()) {
+            (CpuStorage::F32(data), Some((a, b))) => &data[a..b],
+            (CpuStorage::F32(_), None) => candle_core::bail!("softmax: input must be contiguous"),
+            _ => candle_core::bail!("softmax: only f32 is supported"),
+        };
+        let width = layout.dims().last().copied().unwrap_or(1).max(1);
+        let mut out = src.to_vec();
+        let rows_per_task = (FLOATS_PER_TASK / width).max(1);
+        out.par_chunks_mut(rows_per_task * width).for_each(|chunk| {
+            for row in chunk.chunks_exact_mut(width) {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0f32;
+                for v in row.iter_mut() {
+                    *v = (*v - max).exp();
+                    sum += *v;
+                }
+                let inv = 1.0 / sum;
+                row.iter_mut().for_each(|v| *v *= inv);
+            }
+        });
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        // dx = y * (g - sum(g * y))
+        let dot = (grad_res * res)?.sum_keepdim(candle_core::D::Minus1)?;
+        Ok(Some((res * grad_res.broadcast_sub(&dot)?)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    fn tensor(data: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_slice(data, shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn softmax_forward_and_backward_match_candle_nn() {
+        let x = Var::from_tensor(&tensor(&[0.1, 2.0, -1.0, 3.0, 0.0, 0.5], &[2, 3])).unwrap();
+        let g = tensor(&[1., -2., 0.5, 0.3, 0.2, -1.], &[2, 3]);
+        let ours = softmax_last_dim(x.as_tensor()).unwrap();
+        let theirs = candle_nn::ops::softmax(x.as_tensor(), 1).unwrap();
+        let d = (&ours - &theirs).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+        let ga = (&ours * &g).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (&theirs * &g)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let a = ga.get(&x).unwrap();
+        let b = gb.get(&x).unwrap();
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+    }
+}
