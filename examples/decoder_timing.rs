@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use fc4dfs::nn::miadnet::{MeshDecoder, MiadConfig, MiadNet, Variant};
+use fc4dfs::nn::decoders::MeshDecoder;
+use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant};
 use fc4dfs::nn::spiral_conv::{ConvOrder, MeshHierarchy, SpiralConv};
 use fc4dfs::train::adam::Adam;
 use fc4dfs::train::decoder::{DecoderLoss, FrameBatch, LossConfig, new_adam, train_step};

@@ -10,7 +10,7 @@
 use crate::bundle::model::{BundleError, Decoder};
 use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
-use crate::nn::miadnet::IdentityFeatures;
+use crate::nn::decoders::IdentityFeatures;
 use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
 use crate::server::generation::{Chunk, encoder_for};
 use crate::server::request::{Format, Prepared, RequestFields, prepare};

@@ -5,7 +5,7 @@
 use crate::core::validate::check_label;
 use crate::core::{Frame, GenerateError, Generator, ModelInfo, Profile};
 use crate::mesh::Mesh;
-use crate::nn::miadnet::{IdentityFeatures, MeshDecoder, MiadError};
+use crate::nn::decoders::{DecoderError, IdentityFeatures, MeshDecoder};
 use candle_core::Tensor;
 use std::ops::ControlFlow;
 
@@ -79,7 +79,7 @@ fn rows(t: &Tensor) -> candle_core::Result<Vec<Vec<[f32; 3]>>> {
 
 /// What [`decode_chunked`] hands each chunk to: (offset, landmark rows, normalised displacements).
 pub type ChunkSink<'a> =
-    dyn FnMut(usize, &Tensor, Tensor) -> Result<ControlFlow<()>, MiadError> + 'a;
+    dyn FnMut(usize, &Tensor, Tensor) -> Result<ControlFlow<()>, DecoderError> + 'a;
 
 /// The one chunked decode, used by the pipeline, the evaluation and the benchmark: decode
 /// `landmarks` (`[T, 68, 3]`, normalised) against `lm0` (`[68, 3]`) with `features` of one
@@ -94,7 +94,7 @@ pub fn decode_chunked(
     lm0: &Tensor,
     chunk: usize,
     on_chunk: &mut ChunkSink<'_>,
-) -> Result<(), MiadError> {
+) -> Result<(), DecoderError> {
     let total = landmarks.dim(0)?;
     let chunk = chunk.max(1);
     let mut start = 0;

@@ -3,10 +3,11 @@
 use super::manifest::{Manifest, ManifestError};
 use super::topology::{Topology, TopologyError};
 use crate::nn::classifier::{ClassifierConfig, ExpressionClassifier};
+use crate::nn::decoders::MeshDecoder;
+use crate::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant as DecoderVariant};
+use crate::nn::decoders::pca::PcaDecoder;
 use crate::nn::fc_lstm::LandmarkNormalizer;
 use crate::nn::lstm_baselines::{LandmarkGenerator, LandmarkModel, ModelSpec};
-use crate::nn::miadnet::{MeshDecoder, MiadConfig, MiadNet, Variant as DecoderVariant};
-use crate::nn::pca::PcaDecoder;
 use crate::nn::spiral_conv::{LevelSpec, MeshHierarchy, TransitionSpec};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};

@@ -13,10 +13,11 @@ use fc4dfs::bundle::model::{self as bmodel, DecoderSection};
 use fc4dfs::data::{Dataset, Split};
 use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
+use fc4dfs::nn::decoders::MeshDecoder;
+use fc4dfs::nn::decoders::linear_map::LinearMapFit;
+use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant, install_prior};
+use fc4dfs::nn::decoders::pca::PcaConfig;
 use fc4dfs::nn::fc_lstm::LandmarkNormalizer;
-use fc4dfs::nn::linear_map::LinearMapFit;
-use fc4dfs::nn::miadnet::{MeshDecoder, MiadConfig, MiadNet, Variant, install_prior};
-use fc4dfs::nn::pca::PcaConfig;
 use fc4dfs::train::decoder::{
     DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, LrSchedule,
     displacement_scales, fit_pca, train_decoder, vertex_loss_weights,
@@ -278,7 +279,7 @@ fn pca_config(args: &TrainDecoderArgs) -> anyhow::Result<PcaConfig> {
 }
 
 /// The `miad-lp` linear prior, fitted on `--prior-batches` batches of the run's training
-/// frames drawn with the run's seed, as `[mu_L, C, B, mu_M]` (see `nn::linear_map`).
+/// frames drawn with the run's seed, as `[mu_L, C, B, mu_M]` (see `nn::decoders::linear_map`).
 fn fit_prior(
     args: &TrainDecoderArgs,
     source: &mut dyn FrameBatchSource,

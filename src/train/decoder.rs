@@ -35,8 +35,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::mesh::laplacian::UniformLaplacian;
-use crate::nn::miadnet::{MeshDecoder, MiadError, MiadNet, PRIOR_VARS};
-use crate::nn::pca::{PcaConfig, PcaDecoder, PcaError, PcaFitData};
+use crate::nn::decoders::miadnet::{MiadNet, PRIOR_VARS};
+use crate::nn::decoders::pca::{PcaConfig, PcaDecoder, PcaError, PcaFitData};
+use crate::nn::decoders::{DecoderError, MeshDecoder};
 use crate::train::adam::{Adam, AdamError, AdamParams};
 
 /// Errors of decoder training.
@@ -45,7 +46,7 @@ pub enum DecoderTrainError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
-    Model(#[from] MiadError),
+    Model(#[from] DecoderError),
     #[error(transparent)]
     Pca(#[from] PcaError),
     #[error(transparent)]
@@ -728,8 +729,8 @@ pub fn train_decoder(
 
 /// RMS of the landmark displacements and of the vertex displacements over `batches` batches
 /// of `frames` frames from `source`: the decoder's
-/// [`input_scale`](crate::nn::miadnet::MiadConfig::input_scale) and
-/// [`output_scale`](crate::nn::miadnet::MiadConfig::output_scale). With a `baseline` (the
+/// [`input_scale`](crate::nn::decoders::miadnet::MiadConfig::input_scale) and
+/// [`output_scale`](crate::nn::decoders::miadnet::MiadConfig::output_scale). With a `baseline` (the
 /// linear prior of `miad-lp`), the vertex RMS is that of the residual the network learns,
 /// `D_t - baseline(delta lm_t)`.
 pub fn displacement_scales(
@@ -879,7 +880,7 @@ pub fn load_checkpoint(dir: &Path, varmap: &mut VarMap) -> Result<Option<Checkpo
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::miadnet::{MiadConfig, Variant};
+    use crate::nn::decoders::miadnet::{MiadConfig, Variant};
     use crate::nn::spiral_conv::MeshHierarchy;
     use candle_core::DType;
     use std::sync::Arc;

@@ -35,24 +35,9 @@ use candle_core::{DType, Device, Result as CandleResult, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
-use super::ops::cross_attention;
-use super::spiral_conv::{MeshHierarchy, SpiralConv};
-
-/// Errors of the mesh decoders.
-#[derive(Debug, thiserror::Error)]
-pub enum MiadError {
-    #[error(transparent)]
-    Candle(#[from] candle_core::Error),
-    #[error("invalid decoder config: {0}")]
-    Config(String),
-    #[error("invalid decoder input: {0}")]
-    Input(String),
-    #[error(transparent)]
-    Pca(#[from] super::pca::PcaError),
-}
-
-/// Result alias of this module.
-pub type Result<T> = std::result::Result<T, MiadError>;
+use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
+use crate::nn::ops::cross_attention;
+use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -122,10 +107,10 @@ impl std::fmt::Display for Variant {
 }
 
 impl std::str::FromStr for Variant {
-    type Err = MiadError;
+    type Err = DecoderError;
     fn from_str(s: &str) -> Result<Self> {
         Self::parse(s).ok_or_else(|| {
-            MiadError::Config(format!(
+            DecoderError::Config(format!(
                 "unknown decoder variant {s:?} (expected s2d, s2d-lmn, s2d-meshn, miad, miad-lp or pca)"
             ))
         })
@@ -186,7 +171,7 @@ impl MiadConfig {
     }
 
     fn validate(&self, levels: usize) -> Result<()> {
-        let bad = |m: String| Err(MiadError::Config(m));
+        let bad = |m: String| Err(DecoderError::Config(m));
         if self.variant == Variant::Pca {
             return bad("the pca variant is a PcaDecoder, not a MiadNet".into());
         }
@@ -227,45 +212,6 @@ impl MiadConfig {
             ));
         }
         Ok(())
-    }
-}
-
-/// The per-sequence identity features: the neutral and the encoder maps `F_en^i` `[1, V_i, c_i]`.
-#[derive(Debug, Clone)]
-pub struct IdentityFeatures {
-    /// The (normalised) neutral mesh `[1, V, 3]`.
-    pub neutral: Tensor,
-    /// `F_en^i` per level (empty for variants without the identity extractor).
-    pub levels: Vec<Tensor>,
-    /// Per level, the frame-independent share of a skip-joined decoder conv
-    /// (`conv.linear_part(F_en^i)`, `[1, V_i, C_out]`), precomputed by `encode` so chunked
-    /// decoding pays it once per sequence. Tied to the weights at encode time; `None` (or an
-    /// empty vector) means "compute it in decode".
-    pub skip_parts: Vec<Option<Tensor>>,
-}
-
-/// A per-frame mesh decoder: `encode` once per neutral, `decode` any number of frames.
-pub trait MeshDecoder {
-    /// Vertex count of level 0.
-    fn vertex_count(&self) -> usize;
-    /// `neutral` `[V, 3]` or `[1, V, 3]` -> the features reused by every frame of the sequence.
-    fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures>;
-    /// `delta_lm` `[T, 68, 3]` (or `[T, 204]`) and `lm0` `[68, 3]` -> displacements `[T, V, 3]`.
-    fn decode(
-        &self,
-        features: &IdentityFeatures,
-        delta_lm: &Tensor,
-        lm0: &Tensor,
-    ) -> Result<Tensor>;
-    /// `M_t = M_0 + D_t`: meshes `[T, V, 3]`.
-    fn decode_meshes(
-        &self,
-        features: &IdentityFeatures,
-        delta_lm: &Tensor,
-        lm0: &Tensor,
-    ) -> Result<Tensor> {
-        let d = self.decode(features, delta_lm, lm0)?;
-        Ok(d.broadcast_add(&features.neutral)?)
     }
 }
 
@@ -529,7 +475,7 @@ impl MiadNet {
         let top = levels - 1;
         let (delta, lm0) = self.flatten_landmarks(delta_lm, lm0)?;
         if self.config.variant.uses_identity() && features.levels.len() != levels {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "identity features have {} levels, the {} variant needs {levels} (use this model's encode)",
                 features.levels.len(),
                 self.config.variant
@@ -633,14 +579,14 @@ impl MiadNet {
         let n = self.config.landmark_count * 3;
         let frames = delta_lm.dims().first().copied().unwrap_or(0);
         if frames == 0 || delta_lm.elem_count() != frames * n {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "delta landmarks must be [T, {}, 3] with T >= 1, got {:?}",
                 self.config.landmark_count,
                 delta_lm.dims()
             )));
         }
         if lm0.elem_count() != n {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "neutral landmarks must be [{}, 3], got {:?}",
                 self.config.landmark_count,
                 lm0.dims()
@@ -652,7 +598,7 @@ impl MiadNet {
     fn neutral_tensor(&self, neutral: &Tensor) -> Result<Tensor> {
         let v = self.hierarchy.level(0).vertex_count();
         if neutral.elem_count() != v * 3 || neutral.dims().last() != Some(&3) {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "neutral must be [{v}, 3], got {:?}",
                 neutral.dims()
             )));
@@ -736,13 +682,13 @@ pub fn install_prior(varmap: &VarMap, parts: [&Tensor; 4]) -> Result<()> {
     let vars = varmap
         .data()
         .lock()
-        .map_err(|_| MiadError::Config("decoder variables are poisoned".into()))?;
+        .map_err(|_| DecoderError::Config("decoder variables are poisoned".into()))?;
     for (name, value) in PRIOR_VARS.iter().zip(parts) {
         let var = vars.get(*name).ok_or_else(|| {
-            MiadError::Config(format!("the decoder has no {name} (not miad-lp?)"))
+            DecoderError::Config(format!("the decoder has no {name} (not miad-lp?)"))
         })?;
         if var.dims() != value.dims() {
-            return Err(MiadError::Config(format!(
+            return Err(DecoderError::Config(format!(
                 "{name} is {:?}, the fitted prior gives {:?}",
                 var.dims(),
                 value.dims()
@@ -1105,21 +1051,21 @@ mod tests {
         cfg.decoder_filters.pop();
         assert!(matches!(
             MiadNet::fresh(cfg, h.clone()),
-            Err(MiadError::Config(_))
+            Err(DecoderError::Config(_))
         ));
         assert!(MiadNet::fresh(small_config(Variant::Pca), h.clone()).is_err());
         let (model, _) = MiadNet::fresh(small_config(Variant::Miad), h).unwrap();
         let (neutral, lm0, delta) = inputs(2, &pos);
         let wrong = Tensor::zeros((10, 3), DType::F32, &Device::Cpu).unwrap();
-        assert!(matches!(model.encode(&wrong), Err(MiadError::Input(_))));
+        assert!(matches!(model.encode(&wrong), Err(DecoderError::Input(_))));
         let feats = model.encode(&neutral).unwrap();
         assert!(matches!(
             model.decode(&feats, &delta, &wrong),
-            Err(MiadError::Input(_))
+            Err(DecoderError::Input(_))
         ));
         assert!(matches!(
             model.decode(&feats, &wrong, &lm0),
-            Err(MiadError::Input(_))
+            Err(DecoderError::Input(_))
         ));
         let empty = IdentityFeatures {
             neutral: feats.neutral.clone(),
@@ -1128,7 +1074,7 @@ mod tests {
         };
         assert!(matches!(
             model.decode(&empty, &delta, &lm0),
-            Err(MiadError::Input(_))
+            Err(DecoderError::Input(_))
         ));
         assert_eq!("s2d-meshn".parse::<Variant>().unwrap(), Variant::S2dMeshn);
         assert!("s2d-foo".parse::<Variant>().is_err());

@@ -7,7 +7,7 @@
 //! `3L` directions of the `3V`-dimensional output; keeping the `K` strongest (reduced-rank
 //! regression: the top right singular vectors `V_K` of `C_xx^{1/2} W`) gives the factored map
 //! `D = ((x - mu_x) C) B + mu_y` with `C = W V_K` `[3L, K]` and `B = V_K^T` `[K, 3V]`, the
-//! form [`crate::nn::miadnet::LinearPrior`] stores. Unlike the `pca` baseline, which fits
+//! form [`super::miadnet::LinearPrior`] stores. Unlike the `pca` baseline, which fits
 //! a joint PCA to the landmarks and reads the mesh off it, this map minimises the vertex
 //! error directly, and its sufficient statistics stream (no frame-count limit).
 

@@ -17,7 +17,7 @@ use candle_core::{DType, Device, Tensor};
 use faer::{Mat, Side};
 use serde::{Deserialize, Serialize};
 
-use super::miadnet::{IdentityFeatures, MeshDecoder, MiadError};
+use super::{DecoderError, IdentityFeatures, MeshDecoder};
 
 /// Errors of fitting, loading or running the PCA decoder.
 #[derive(Debug, thiserror::Error)]
@@ -441,10 +441,10 @@ impl MeshDecoder for PcaDecoder {
         self.vertex_count
     }
 
-    fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures, MiadError> {
+    fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures, DecoderError> {
         let v = self.vertex_count;
         if neutral.elem_count() != 3 * v || neutral.dims().last() != Some(&3) {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "neutral must be [{v}, 3], got {:?}",
                 neutral.dims()
             )));
@@ -461,11 +461,11 @@ impl MeshDecoder for PcaDecoder {
         features: &IdentityFeatures,
         delta_lm: &Tensor,
         lm0: &Tensor,
-    ) -> Result<Tensor, MiadError> {
+    ) -> Result<Tensor, DecoderError> {
         let nl = 3 * self.landmark_count;
         let frames = delta_lm.dims().first().copied().unwrap_or(0);
         if frames == 0 || delta_lm.elem_count() != frames * nl || lm0.elem_count() != nl {
-            return Err(MiadError::Input(format!(
+            return Err(DecoderError::Input(format!(
                 "landmarks must be [T, {0}, 3] and [{0}, 3], got {1:?} and {2:?}",
                 self.landmark_count,
                 delta_lm.dims(),

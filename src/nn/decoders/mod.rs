@@ -1,0 +1,65 @@
+//! The mesh decoders: MIADNet and its S2D-like ablation variants ([`miadnet`]), the linear
+//! `pca` baseline ([`pca`]) and the linear prior's reduced-rank regression ([`linear_map`]);
+//! here, what they share: the [`MeshDecoder`] interface, the per-sequence [`IdentityFeatures`]
+//! and the one error type [`DecoderError`].
+
+use candle_core::Tensor;
+
+pub mod linear_map;
+pub mod miadnet;
+pub mod pca;
+
+/// Errors of the mesh decoders.
+#[derive(Debug, thiserror::Error)]
+pub enum DecoderError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("invalid decoder config: {0}")]
+    Config(String),
+    #[error("invalid decoder input: {0}")]
+    Input(String),
+    #[error(transparent)]
+    Pca(#[from] pca::PcaError),
+}
+
+/// Result alias of the decoders.
+pub type Result<T> = std::result::Result<T, DecoderError>;
+
+/// The per-sequence identity features: the neutral and the encoder maps `F_en^i` `[1, V_i, c_i]`.
+#[derive(Debug, Clone)]
+pub struct IdentityFeatures {
+    /// The (normalised) neutral mesh `[1, V, 3]`.
+    pub neutral: Tensor,
+    /// `F_en^i` per level (empty for variants without the identity extractor).
+    pub levels: Vec<Tensor>,
+    /// Per level, the frame-independent share of a skip-joined decoder conv
+    /// (`conv.linear_part(F_en^i)`, `[1, V_i, C_out]`), precomputed by `encode` so chunked
+    /// decoding pays it once per sequence. Tied to the weights at encode time; `None` (or an
+    /// empty vector) means "compute it in decode".
+    pub skip_parts: Vec<Option<Tensor>>,
+}
+
+/// A per-frame mesh decoder: `encode` once per neutral, `decode` any number of frames.
+pub trait MeshDecoder {
+    /// Vertex count of level 0.
+    fn vertex_count(&self) -> usize;
+    /// `neutral` `[V, 3]` or `[1, V, 3]` -> the features reused by every frame of the sequence.
+    fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures>;
+    /// `delta_lm` `[T, 68, 3]` (or `[T, 204]`) and `lm0` `[68, 3]` -> displacements `[T, V, 3]`.
+    fn decode(
+        &self,
+        features: &IdentityFeatures,
+        delta_lm: &Tensor,
+        lm0: &Tensor,
+    ) -> Result<Tensor>;
+    /// `M_t = M_0 + D_t`: meshes `[T, V, 3]`.
+    fn decode_meshes(
+        &self,
+        features: &IdentityFeatures,
+        delta_lm: &Tensor,
+        lm0: &Tensor,
+    ) -> Result<Tensor> {
+        let d = self.decode(features, delta_lm, lm0)?;
+        Ok(d.broadcast_add(&features.neutral)?)
+    }
+}
