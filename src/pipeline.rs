@@ -113,7 +113,7 @@ pub fn decode_chunked(
 }
 
 fn normalized_tensor(
-    norm: &crate::nn::fc_lstm::LandmarkNormalizer,
+    norm: &crate::nn::landmarks::fc_lstm::LandmarkNormalizer,
     points: &[[f32; 3]],
 ) -> Result<Tensor, GenerateError> {
     Tensor::from_vec(

@@ -6,8 +6,8 @@ use crate::nn::classifier::{ClassifierConfig, ExpressionClassifier};
 use crate::nn::decoders::MeshDecoder;
 use crate::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant as DecoderVariant};
 use crate::nn::decoders::pca::PcaDecoder;
-use crate::nn::fc_lstm::LandmarkNormalizer;
-use crate::nn::lstm_baselines::{LandmarkGenerator, LandmarkModel, ModelSpec};
+use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
+use crate::nn::landmarks::{LandmarkGenerator, LandmarkModel, ModelSpec};
 use crate::nn::spiral_conv::{LevelSpec, MeshHierarchy, TransitionSpec};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
@@ -381,7 +381,7 @@ pub fn write_random_bundle(
     labels: &[String],
     seed: u64,
 ) -> Result<(), BundleError> {
-    use crate::nn::lstm_baselines::Variant as LmVariant;
+    use crate::nn::landmarks::Variant as LmVariant;
     let io = |e: std::io::Error| invalid(dir, e.to_string());
     std::fs::create_dir_all(dir).map_err(io)?;
     let topology = Topology::load(topology_file)?;
@@ -389,7 +389,7 @@ pub fn write_random_bundle(
     let lms = crate::mesh::gather_points(&topology.template.vertices, &topology.landmarks);
     let normalizer = LandmarkNormalizer::fit([lms.as_slice()])
         .map_err(|e| invalid(topology_file, e.to_string()))?;
-    let config = crate::nn::fc_lstm::LandmarkGeneratorConfig {
+    let config = crate::nn::landmarks::fc_lstm::LandmarkGeneratorConfig {
         n_labels: labels.len(),
         ..Default::default()
     };

@@ -13,8 +13,8 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 
 use fc4dfs::data::{Dataset, Split};
-use fc4dfs::nn::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer};
-use fc4dfs::nn::lstm_baselines::{ModelSpec, Variant};
+use fc4dfs::nn::landmarks::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer};
+use fc4dfs::nn::landmarks::{ModelSpec, Variant};
 use fc4dfs::train::lstm::{
     FnSource, LandmarkBatchSource, LstmJob, LstmTrainConfig, SampleError, SampledLandmarks, run_job,
 };

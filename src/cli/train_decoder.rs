@@ -17,7 +17,7 @@ use fc4dfs::nn::decoders::MeshDecoder;
 use fc4dfs::nn::decoders::linear_map::LinearMapFit;
 use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant, install_prior};
 use fc4dfs::nn::decoders::pca::PcaConfig;
-use fc4dfs::nn::fc_lstm::LandmarkNormalizer;
+use fc4dfs::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use fc4dfs::train::decoder::{
     DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, LrSchedule,
     displacement_scales, fit_pca, train_decoder, vertex_loss_weights,
@@ -181,7 +181,7 @@ pub fn training_identities(ds: &Dataset, fold: Option<usize>) -> Vec<usize> {
 pub fn bundle_normalizer(bundle: &Path, ds: &Dataset) -> anyhow::Result<LandmarkNormalizer> {
     let spec_path = bundle.join("fc_lstm.json");
     if spec_path.exists() {
-        let spec = fc4dfs::nn::lstm_baselines::read_spec(&spec_path)?;
+        let spec = fc4dfs::nn::landmarks::read_spec(&spec_path)?;
         if let Some(n) = spec.normalizer {
             return Ok(n);
         }

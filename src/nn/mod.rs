@@ -2,14 +2,22 @@
 
 pub mod classifier;
 pub mod decoders;
-pub mod fc_lstm;
-pub mod lstm_baselines;
+pub mod landmarks;
 pub mod ops;
-pub mod pos_enc;
 pub mod spiral_conv;
 
 /// Old paths still imported by `src/eval/` and `src/cli/eval.rs`, which the `nn/` layout change
 /// left alone; new code imports the real paths (`nn::decoders`, `nn::landmarks`).
 pub mod miadnet {
     pub use super::decoders::MeshDecoder;
+}
+
+/// Old path of [`landmarks::fc_lstm`], for `src/eval/` and `src/cli/eval.rs`.
+pub mod fc_lstm {
+    pub use super::landmarks::fc_lstm::LandmarkNormalizer;
+}
+
+/// Old path of [`landmarks::model`], for `src/eval/` and `src/cli/eval.rs`.
+pub mod lstm_baselines {
+    pub use super::landmarks::{LandmarkGenerator, LandmarkModel};
 }

@@ -31,8 +31,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamError, AdamParams};
-use crate::nn::fc_lstm::{LandmarkError, LandmarkNormalizer};
-use crate::nn::lstm_baselines::{LandmarkModel, ModelSpec, Variant, read_spec};
+use crate::nn::landmarks::LandmarkError;
+use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
+use crate::nn::landmarks::{LandmarkModel, ModelSpec, Variant, read_spec};
 
 /// Errors of landmark-generator training.
 #[derive(Debug, thiserror::Error)]
@@ -971,7 +972,7 @@ impl LandmarkBatchSource for SyntheticLandmarks {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::fc_lstm::LandmarkGeneratorConfig;
+    use crate::nn::landmarks::fc_lstm::LandmarkGeneratorConfig;
 
     fn tiny_spec(variant: Variant) -> ModelSpec {
         ModelSpec::new(

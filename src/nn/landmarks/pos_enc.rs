@@ -15,7 +15,7 @@
 use candle_core::{Device, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
-use super::fc_lstm::LandmarkError;
+use super::LandmarkError;
 
 /// Checks `n >= 2` and a finite, positive frame rate.
 pub fn check_length(n: usize, fps: f32) -> Result<(), LandmarkError> {
@@ -196,7 +196,8 @@ mod tests {
 
     #[test]
     fn default_scale_turns_the_fastest_pair_once_per_sequence() {
-        let pe = PositionalEncoding::new(16, crate::nn::fc_lstm::DEFAULT_PE_SCALE).unwrap();
+        let pe =
+            PositionalEncoding::new(16, crate::nn::landmarks::fc_lstm::DEFAULT_PE_SCALE).unwrap();
         let (start, mid, end) = (pe.encode(0.0), pe.encode(0.5), pe.encode(1.0));
         assert!((start[0] - end[0]).abs() < 1e-5 && (start[1] - end[1]).abs() < 1e-5);
         assert!(

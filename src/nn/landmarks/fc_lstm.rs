@@ -31,36 +31,12 @@
 //! | `cell{k}.w_freq.weight` | `[2H, F]` | rows `f, i`: the freq columns of `W_f`, `W_i` (fc only) |
 //! | `head.weight`, `.bias` | `[K, H]` | displacement from `lm_0` |
 
-use std::path::PathBuf;
-
 use candle_core::{D, DType, Device, Tensor};
 use candle_nn::{Embedding, Init, Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::LandmarkError;
 use super::pos_enc::{FreqEmbedding, PositionalEncoding, check_length};
-
-/// Errors of the landmark generators.
-#[derive(Debug, thiserror::Error)]
-pub enum LandmarkError {
-    #[error("tensor error: {0}")]
-    Candle(#[from] candle_core::Error),
-    #[error("invalid input: {0}")]
-    Invalid(String),
-    #[error("invalid model config: {0}")]
-    Config(String),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: {source}")]
-    Json {
-        path: PathBuf,
-        source: serde_json::Error,
-    },
-    #[error("{path}: {message}")]
-    Weights { path: PathBuf, message: String },
-}
 
 /// Default multiplier on `p~` inside the positional encoding: 2π.
 ///
@@ -309,7 +285,7 @@ pub struct CellGates {
 /// An LSTM cell whose forget and input gates may also read `freq_t`.
 ///
 /// With a frequency input it is the FC-LSTM cell; without, a standard LSTM cell (the `lstm`
-/// baseline, see `lstm_baselines::plain_lstm_cell`).
+/// baseline, see [`super::baselines::plain_lstm_cell`]).
 #[derive(Debug, Clone)]
 pub struct FcLstmCell {
     hidden: usize,

@@ -1,5 +1,6 @@
-//! The landmark generator's ablation baselines (`lstm`, `mlp`) and the one interface that treats
-//! `fc | lstm | mlp` alike: [`LandmarkGenerator`], plus [`LandmarkModel`] (weights + save/load).
+//! The one interface that treats the landmark generators `fc | lstm | mlp` alike:
+//! [`LandmarkGenerator`], plus [`LandmarkModel`] (weights + save/load) and [`SeededVarMap`]
+//! (seeded initialisation). The two baselines ([`super::baselines`]):
 //!
 //! * `lstm`: the same model as FC-LSTM ([`RecurrentGenerator`]) with a standard LSTM cell: no
 //!   frequency term in the gates (no `cell{k}.w_freq.*` tensors); the same `freq_t` embedding
@@ -20,17 +21,15 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::var_builder::SimpleBackend;
-use candle_nn::{Init, Linear, Module, VarBuilder, VarMap};
+use candle_nn::{Init, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::fc_lstm::{
-    Conditioning, FcLstmCell, LandmarkError, LandmarkGeneratorConfig, LandmarkNormalizer,
-    RecurrentGenerator, check_rollout_input, linear_with_gain,
-};
-use super::pos_enc::PositionalEncoding;
+use super::LandmarkError;
+use super::baselines::MlpGenerator;
+use super::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer, RecurrentGenerator};
 
 /// Which landmark generator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -72,71 +71,6 @@ impl FromStr for Variant {
             .into_iter()
             .find(|v| v.as_str() == s)
             .ok_or_else(|| LandmarkError::Invalid(format!("unknown variant {s:?} (fc|lstm|mlp)")))
-    }
-}
-
-/// A standard LSTM cell: the FC-LSTM cell without its frequency term.
-pub fn plain_lstm_cell(
-    input: usize,
-    hidden: usize,
-    vb: VarBuilder,
-) -> Result<FcLstmCell, LandmarkError> {
-    FcLstmCell::without_freq(input, hidden, vb)
-}
-
-/// The `mlp` baseline.
-#[derive(Debug, Clone)]
-pub struct MlpGenerator {
-    cfg: LandmarkGeneratorConfig,
-    encoding: PositionalEncoding,
-    cond: Conditioning,
-    l1_cond: Linear,
-    l1_pos: Linear,
-    l2: Linear,
-    head: Linear,
-}
-
-impl MlpGenerator {
-    /// Builds the baseline sized by `cfg` (`mlp_hidden`, `pe_dim`, `pe_scale`, embeddings).
-    pub fn new(cfg: &LandmarkGeneratorConfig, vb: VarBuilder) -> Result<Self, LandmarkError> {
-        cfg.validate()?;
-        let encoding = cfg.encoding()?;
-        let h = cfg.mlp_hidden;
-        let mvb = vb.pp("mlp");
-        Ok(Self {
-            cfg: cfg.clone(),
-            encoding,
-            cond: Conditioning::new(cfg, vb.pp("cond"))?,
-            l1_cond: candle_nn::linear(Conditioning::width(cfg), h, mvb.pp("l1_cond"))?,
-            l1_pos: candle_nn::linear_no_bias(1 + cfg.pe_dim, h, mvb.pp("l1_pos"))?,
-            l2: candle_nn::linear(h, h, mvb.pp("l2"))?,
-            head: linear_with_gain(h, cfg.flat_dim(), 0.1, vb.pp("head"))?,
-        })
-    }
-
-    /// `n` frames `[B, n, n_landmarks, 3]`, frame 0 = `lm0` exactly, frames regressed independently.
-    pub fn rollout(
-        &self,
-        lm0: &Tensor,
-        labels: &[u32],
-        profiles: &[u32],
-        n: usize,
-        fps: f32,
-    ) -> Result<Tensor, LandmarkError> {
-        let input = check_rollout_input(&self.cfg, lm0, labels, profiles, n, fps)?;
-        let device = input.lm0.device().clone();
-        let joined = self
-            .cond
-            .joined(&input.lm0, &input.labels, &input.profiles)?;
-        let cond_term = self.l1_cond.forward(&joined)?.unsqueeze(1)?; // [B, 1, H]
-        let pos = self.encoding.frame_table(n, fps, &device)?;
-        let pos_term = self.l1_pos.forward(&pos)?.unsqueeze(0)?; // [1, n-1, H]
-        let a = cond_term.broadcast_add(&pos_term)?.silu()?;
-        let a = self.l2.forward(&a)?.silu()?;
-        let disp = self.head.forward(&a)?; // [B, n-1, K]
-        let rest = disp.broadcast_add(&input.lm0.unsqueeze(1)?)?;
-        let out = Tensor::cat(&[&input.lm0.unsqueeze(1)?, &rest], 1)?;
-        Ok(out.reshape((input.batch, n, self.cfg.n_landmarks, 3))?)
     }
 }
 
