@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use fc4dfs::nn::decoders::MeshDecoder;
 use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant};
-use fc4dfs::nn::spiral_conv::{ConvOrder, MeshHierarchy, SpiralConv};
+use fc4dfs::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 use fc4dfs::train::adam::Adam;
 use fc4dfs::train::decoder::{DecoderLoss, FrameBatch, LossConfig, new_adam, train_step};
 
@@ -63,7 +63,8 @@ fn matmul_gflops() -> anyhow::Result<f64> {
     Ok(2.0 * 2048f64.powi(3) / (ms * 1e6))
 }
 
-/// SpiralConv 32 -> 16 at level 0, batch 16, in every evaluation order.
+/// SpiralConv 32 -> 16 at level 0, batch 16 (the fused kernel; the unfused evaluation orders
+/// exist only in the tests of `nn::spiral_conv`).
 fn spiral_conv_timings(hierarchy: &MeshHierarchy) -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let (batch, v) = (16, hierarchy.level(0).vertex_count());
@@ -72,31 +73,24 @@ fn spiral_conv_timings(hierarchy: &MeshHierarchy) -> anyhow::Result<()> {
     let conv = SpiralConv::new(vb, hierarchy.level(0).clone(), 32, 16, true)?;
     let x = Var::randn(0f32, 1.0, (batch, v, 32), &dev)?;
     let g = Tensor::randn(0f32, 1.0, (batch, v, 16), &dev)?;
-    for order in [
-        ConvOrder::Reference,
-        ConvOrder::GatherFirst,
-        ConvOrder::MatmulFirst,
-        ConvOrder::Fused,
-    ] {
-        let fwd = median_ms(7, || {
-            conv.forward_with(x.as_tensor(), order).unwrap();
-        });
-        let fwd_cpu = last_cpu_ms();
-        let both = median_ms(7, || {
-            let y = conv.forward_with(x.as_tensor(), order).unwrap();
-            (&y * &g).unwrap().sum_all().unwrap().backward().unwrap();
-        });
-        let both_cpu = last_cpu_ms();
-        let b = batch as f64;
-        println!(
-            "spiral_conv 32->16 V={v} B={batch} {order:?}: forward {:.3} ms/frame (cpu {:.3}), forward+backward {:.3} ms/frame (cpu {:.3}) ({:.1} GFLOP/s fwd)",
-            fwd / b,
-            fwd_cpu / b,
-            both / b,
-            both_cpu / b,
-            conv.flops_per_frame() as f64 * b / (fwd * 1e6)
-        );
-    }
+    let fwd = median_ms(7, || {
+        conv.forward(x.as_tensor()).unwrap();
+    });
+    let fwd_cpu = last_cpu_ms();
+    let both = median_ms(7, || {
+        let y = conv.forward(x.as_tensor()).unwrap();
+        (&y * &g).unwrap().sum_all().unwrap().backward().unwrap();
+    });
+    let both_cpu = last_cpu_ms();
+    let b = batch as f64;
+    println!(
+        "spiral_conv 32->16 V={v} B={batch} Fused: forward {:.3} ms/frame (cpu {:.3}), forward+backward {:.3} ms/frame (cpu {:.3}) ({:.1} GFLOP/s fwd)",
+        fwd / b,
+        fwd_cpu / b,
+        both / b,
+        both_cpu / b,
+        conv.flops_per_frame() as f64 * b / (fwd * 1e6)
+    );
     Ok(())
 }
 

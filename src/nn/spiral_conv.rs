@@ -3,16 +3,15 @@
 //! A spiral convolution gathers each vertex's spiral of `L` vertex ids (padding id `V` reads a
 //! zero row), flattens the `[L, C_in]` neighbourhood and applies one linear layer, then ELU
 //! (the network's last layer has no activation). The gather is the fused parallel
-//! [`Gather`] op of [`super::ops`]. Two equivalent evaluation orders exist:
+//! [`Gather`] op of [`super::ops`]. A conv runs gather first without materialising the
+//! gathered `G` `[B, V, L*C_in]`: the [`GatherLinear`] op gathers cache-sized tiles and
+//! multiplies them in place (forward and backward).
 //!
-//! - gather first: `G = gather(x)` `[B, V, L*C_in]`, then `G @ W^T`;
-//! - matmul first: `P = x @ W'` `[B, V, L*C_out]` (`W'` the weight regrouped per spiral
-//!   position), then the slot sum `y[v] = sum_k P[spiral[v][k], k]`.
-//!
-//! The default, [`ConvOrder::Fused`], is gather first without materialising `G`: the
-//! [`GatherLinear`] op gathers cache-sized tiles and multiplies them in place (forward and
-//! backward). The unfused orders are kept for comparison. [`SpiralConv::forward_reference`]
-//! is the plain `index_select` + matmul version that the tests pin the fast paths to.
+//! The tests pin that fused kernel to three unfused evaluation orders, built only under
+//! `cfg(test)` (module `orders` below): gather first (`G = gather(x)`, then `G @ W^T`), matmul
+//! first (`P = x @ W'` `[B, V, L*C_out]`, `W'` the weight regrouped per spiral position, then
+//! the slot sum `y[v] = sum_k P[spiral[v][k], k]`), and the plain `index_select` + matmul
+//! reference.
 
 use std::ops::Range;
 use std::sync::Arc;
@@ -46,14 +45,12 @@ pub enum HierarchyError {
     Count { levels: usize, transitions: usize },
 }
 
-/// One level's spiral table, with the gathers built from it (shared by every conv of the level).
+/// One level's spiral table, with the fused gather built from it (shared by every conv of the level).
 #[derive(Debug, Clone)]
 pub struct SpiralIndex {
     vertex_count: usize,
     len: usize,
     spirals: Vec<u32>,
-    gather: Gather,
-    slot_sum: Gather,
     linear: GatherLinear,
 }
 
@@ -65,15 +62,11 @@ impl SpiralIndex {
         len: usize,
     ) -> std::result::Result<Self, RowMapError> {
         let map = RowMap::spiral_gather(spirals, vertex_count, len)?;
-        let linear = GatherLinear::new(map.clone())?;
-        let gather = Gather::new(map);
-        let slot_sum = Gather::new(RowMap::spiral_slot_sum(spirals, vertex_count, len)?);
+        let linear = GatherLinear::new(map)?;
         Ok(Self {
             vertex_count,
             len,
             spirals: spirals.to_vec(),
-            gather,
-            slot_sum,
             linear,
         })
     }
@@ -97,20 +90,6 @@ impl SpiralIndex {
     }
 }
 
-/// Which evaluation order a [`SpiralConv`] uses (all give the same result up to rounding).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum ConvOrder {
-    /// Tile-wise gather fused with the matmul ([`GatherLinear`]), forward and backward.
-    #[default]
-    Fused,
-    /// The parallel gather op, then a candle matmul on the `[B*V, L*C_in]` result.
-    GatherFirst,
-    /// A candle matmul `x @ W'`, then the parallel slot-sum op.
-    MatmulFirst,
-    /// `index_select` on a zero-padded copy, then matmul (the slow reference).
-    Reference,
-}
-
 /// A spiral convolution layer: weight `[C_out, L*C_in]` (flattening order: spiral position
 /// major, channel minor), bias `[C_out]`, optional ELU.
 #[derive(Debug, Clone)]
@@ -121,7 +100,6 @@ pub struct SpiralConv {
     out_channels: usize,
     index: Arc<SpiralIndex>,
     activation: bool,
-    order: ConvOrder,
 }
 
 impl SpiralConv {
@@ -151,14 +129,7 @@ impl SpiralConv {
             out_channels,
             index,
             activation,
-            order: ConvOrder::Fused,
         })
-    }
-
-    /// The same layer evaluated in another order (shares the weights).
-    pub fn with_order(mut self, order: ConvOrder) -> Self {
-        self.order = order;
-        self
     }
 
     pub fn in_channels(&self) -> usize {
@@ -180,16 +151,7 @@ impl SpiralConv {
 
     /// `[B, V, C_in] -> [B, V, C_out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, self.order)
-    }
-
-    /// Forward in an explicit evaluation order.
-    pub fn forward_with(&self, x: &Tensor, order: ConvOrder) -> Result<Tensor> {
-        if order == ConvOrder::Fused {
-            return self.fused(x, 0..self.in_channels, &self.bias, self.activation());
-        }
-        let pre = self.linear_part_with(x, 0..self.in_channels, order)?;
-        self.finish(&pre)
+        self.fused(x, 0..self.in_channels, &self.bias, self.activation())
     }
 
     /// The conv over the concatenation `[x, identity]` given `identity_part =
@@ -198,7 +160,7 @@ impl SpiralConv {
     pub fn forward_joined(&self, x: &Tensor, identity_part: &Tensor) -> Result<Tensor> {
         let c_x = x.dim(2)?;
         let per_sequence = identity_part.dims().first() == Some(&1);
-        if self.order != ConvOrder::Fused || !per_sequence {
+        if !per_sequence {
             let own = self.linear_part(x, 0..c_x)?;
             return self.finish(&own.broadcast_add(identity_part)?);
         }
@@ -271,11 +233,6 @@ impl SpiralConv {
         Ok(())
     }
 
-    /// The plain `index_select` + matmul version (what the fast paths are tested against).
-    pub fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, ConvOrder::Reference)
-    }
-
     /// The spiral linear map without bias or activation, using only the weight columns of
     /// input channels `channels` (x has `channels.len()` channels).
     ///
@@ -283,55 +240,10 @@ impl SpiralConv {
     /// `finish(linear_part(a, 0..ca) + linear_part(b, ca..ca+cb))`, which lets a caller
     /// compute a per-sequence term once and broadcast it over frames.
     pub fn linear_part(&self, x: &Tensor, channels: Range<usize>) -> Result<Tensor> {
-        self.linear_part_with(x, channels, self.order)
-    }
-
-    fn linear_part_with(
-        &self,
-        x: &Tensor,
-        channels: Range<usize>,
-        order: ConvOrder,
-    ) -> Result<Tensor> {
         self.check_input(x, &channels)?;
-        let (batch, vertices, c_in) = x.dims3()?;
-        let len = self.index.len();
         let weight = self.weight_columns(channels)?; // [C_out, L*c_in]
-        match order {
-            ConvOrder::Fused => {
-                let zero = self.bias.zeros_like()?;
-                self.index.linear.apply(x, &weight, &zero, Activation::None)
-            }
-            ConvOrder::MatmulFirst => {
-                // W'[c, k*C_out + o] = W[o, k*c_in + c]
-                let regrouped = weight
-                    .reshape((self.out_channels, len, c_in))?
-                    .permute((2, 1, 0))?
-                    .contiguous()?
-                    .reshape((c_in, len * self.out_channels))?;
-                let products = x
-                    .contiguous()?
-                    .reshape((batch * vertices, c_in))?
-                    .matmul(&regrouped)?
-                    .reshape((batch, vertices, len * self.out_channels))?;
-                self.index.slot_sum.apply(&products)
-            }
-            ConvOrder::GatherFirst => {
-                let gathered = self.index.gather.apply(x)?;
-                gathered
-                    .reshape((batch * vertices, len * c_in))?
-                    .matmul(&weight.t()?)?
-                    .reshape((batch, vertices, self.out_channels))
-            }
-            ConvOrder::Reference => {
-                let padded = x.contiguous()?.pad_with_zeros(1, 0, 1)?.contiguous()?;
-                let ids = Tensor::from_slice(self.index.spirals(), vertices * len, x.device())?;
-                padded
-                    .index_select(&ids, 1)?
-                    .reshape((batch * vertices, len * c_in))?
-                    .matmul(&weight.t()?)?
-                    .reshape((batch, vertices, self.out_channels))
-            }
-        }
+        let zero = self.bias.zeros_like()?;
+        self.index.linear.apply(x, &weight, &zero, Activation::None)
     }
 
     /// Adds the bias and applies the activation (if any) to a [`Self::linear_part`] result.
@@ -663,6 +575,94 @@ fn grid_transition(
     }
     (down, ids, weights)
 }
+
+/// The unfused evaluation orders of a [`SpiralConv`], run only by the tests, which pin the fused
+/// kernel every conv uses to them (the gathers are built per call from the spiral table).
+#[cfg(test)]
+mod orders {
+    use super::*;
+
+    /// Which evaluation order a [`SpiralConv`] uses (all give the same result up to rounding).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub(super) enum ConvOrder {
+        /// Tile-wise gather fused with the matmul ([`GatherLinear`]), forward and backward.
+        Fused,
+        /// The parallel gather op, then a candle matmul on the `[B*V, L*C_in]` result.
+        GatherFirst,
+        /// A candle matmul `x @ W'`, then the parallel slot-sum op.
+        MatmulFirst,
+        /// `index_select` on a zero-padded copy, then matmul (the slow reference).
+        Reference,
+    }
+
+    impl SpiralConv {
+        /// The plain `index_select` + matmul version (what the fast paths are tested against).
+        pub(super) fn forward_reference(&self, x: &Tensor) -> Result<Tensor> {
+            self.forward_with(x, ConvOrder::Reference)
+        }
+
+        /// Forward in an explicit evaluation order.
+        pub(super) fn forward_with(&self, x: &Tensor, order: ConvOrder) -> Result<Tensor> {
+            if order == ConvOrder::Fused {
+                return self.forward(x);
+            }
+            let pre = self.linear_part_with(x, 0..self.in_channels, order)?;
+            self.finish(&pre)
+        }
+
+        fn linear_part_with(
+            &self,
+            x: &Tensor,
+            channels: Range<usize>,
+            order: ConvOrder,
+        ) -> Result<Tensor> {
+            self.check_input(x, &channels)?;
+            let (batch, vertices, c_in) = x.dims3()?;
+            let len = self.index.len();
+            let weight = self.weight_columns(channels.clone())?; // [C_out, L*c_in]
+            match order {
+                ConvOrder::Fused => self.linear_part(x, channels),
+                ConvOrder::MatmulFirst => {
+                    // W'[c, k*C_out + o] = W[o, k*c_in + c]
+                    let regrouped = weight
+                        .reshape((self.out_channels, len, c_in))?
+                        .permute((2, 1, 0))?
+                        .contiguous()?
+                        .reshape((c_in, len * self.out_channels))?;
+                    let products = x
+                        .contiguous()?
+                        .reshape((batch * vertices, c_in))?
+                        .matmul(&regrouped)?
+                        .reshape((batch, vertices, len * self.out_channels))?;
+                    let slot_sum = RowMap::spiral_slot_sum(self.index.spirals(), vertices, len)
+                        .map_err(candle_core::Error::wrap)?;
+                    Gather::new(slot_sum).apply(&products)
+                }
+                ConvOrder::GatherFirst => {
+                    let gather = RowMap::spiral_gather(self.index.spirals(), vertices, len)
+                        .map_err(candle_core::Error::wrap)?;
+                    let gathered = Gather::new(gather).apply(x)?;
+                    gathered
+                        .reshape((batch * vertices, len * c_in))?
+                        .matmul(&weight.t()?)?
+                        .reshape((batch, vertices, self.out_channels))
+                }
+                ConvOrder::Reference => {
+                    let padded = x.contiguous()?.pad_with_zeros(1, 0, 1)?.contiguous()?;
+                    let ids = Tensor::from_slice(self.index.spirals(), vertices * len, x.device())?;
+                    padded
+                        .index_select(&ids, 1)?
+                        .reshape((batch * vertices, len * c_in))?
+                        .matmul(&weight.t()?)?
+                        .reshape((batch, vertices, self.out_channels))
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+use orders::ConvOrder;
 
 #[cfg(test)]
 mod tests {
