@@ -12,12 +12,11 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 
-use fc4dfs::data::{Dataset, Split};
+use fc4dfs::data::Dataset;
 use fc4dfs::nn::landmarks::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer};
 use fc4dfs::nn::landmarks::{ModelSpec, Variant};
-use fc4dfs::train::lstm::{
-    FnSource, LandmarkBatchSource, LstmJob, LstmTrainConfig, SampleError, SampledLandmarks, run_job,
-};
+use fc4dfs::train::lstm::{LandmarkBatchSource, LstmJob, LstmTrainConfig, run_job};
+use fc4dfs::train::sources::{fit_normalizer, landmark_source, sequences_of, split_for_validation};
 
 /// `fc4dfs train <model>`.
 #[derive(Debug, Args)]
@@ -148,61 +147,6 @@ fn open_sources(args: &TrainLstmArgs) -> anyhow::Result<LstmSources> {
         normalizer,
         labels: ds.labels().to_vec(),
     })
-}
-
-/// Training identities (first 9/10 of the training split) and validation identities (the rest).
-pub fn split_for_validation(ds: &Dataset) -> (Vec<usize>, Vec<usize>) {
-    let mut ids: Vec<usize> = ds
-        .split(Split::Train)
-        .into_iter()
-        .map(|s| ds.sequences()[s].identity)
-        .collect();
-    ids.sort_unstable();
-    ids.dedup();
-    let n_val = ids.len() / 10;
-    let val = ids.split_off(ids.len() - n_val);
-    (ids, val)
-}
-
-/// Sequence indices of the given identities.
-pub fn sequences_of(ds: &Dataset, identities: &[usize]) -> Vec<usize> {
-    ds.sequences()
-        .iter()
-        .filter(|s| identities.binary_search(&s.identity).is_ok())
-        .map(|s| s.index)
-        .collect()
-}
-
-/// The landmark normaliser fitted on the neutral landmarks of `identities`.
-pub fn fit_normalizer(ds: &Dataset, identities: &[usize]) -> anyhow::Result<LandmarkNormalizer> {
-    let mut sets = Vec::with_capacity(identities.len());
-    for &id in identities {
-        let neutral = ds.neutral(id)?;
-        sets.push(fc4dfs::mesh::gather_points(&neutral, ds.landmark_ids()));
-    }
-    Ok(LandmarkNormalizer::fit(sets.iter().map(|s| s.as_slice()))?)
-}
-
-fn landmark_source(
-    ds: &Arc<Dataset>,
-    sequences: Vec<usize>,
-    normalizer: LandmarkNormalizer,
-) -> Box<dyn LandmarkBatchSource> {
-    let ds = Arc::clone(ds);
-    let n_landmarks = ds.landmark_ids().len();
-    Box::new(FnSource::new(
-        sequences,
-        n_landmarks,
-        normalizer,
-        move |seq: usize, n: usize| -> Result<SampledLandmarks, SampleError> {
-            let info = ds.sequences()[seq];
-            Ok(SampledLandmarks {
-                frames: ds.sample_landmarks(seq, n)?,
-                label: info.label as u32,
-                profile: info.profile.index() as u32,
-            })
-        },
-    ))
 }
 
 /// Trains with given sources and writes the outputs.

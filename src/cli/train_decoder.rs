@@ -1,12 +1,12 @@
 //! `fc4dfs train decoder` and `fc4dfs train classifier`: the mesh decoder and the CA classifier,
 //! trained on a dataset's training identities, written into a bundle.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use rand::{Rng, RngCore};
+use rand::Rng;
 
 use fc4dfs::bundle::Topology;
 use fc4dfs::bundle::model::{self as bmodel, DecoderSection};
@@ -19,8 +19,11 @@ use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant, install_prior}
 use fc4dfs::nn::decoders::pca::PcaConfig;
 use fc4dfs::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use fc4dfs::train::decoder::{
-    DecoderLoss, DecoderTrainConfig, FrameBatch, FrameBatchSource, LossConfig, LrSchedule,
-    displacement_scales, fit_pca, train_decoder, vertex_loss_weights,
+    DecoderLoss, DecoderTrainConfig, FrameBatchSource, LossConfig, LrSchedule, displacement_scales,
+    fit_pca, train_decoder, vertex_loss_weights,
+};
+use fc4dfs::train::sources::{
+    DatasetFrames, append_displacements, bundle_normalizer, sequences_of, training_identities,
 };
 
 /// Decoder variants on the command line.
@@ -164,74 +167,6 @@ pub struct TrainClassifierArgs {
     pub seed: u64,
 }
 
-/// Identities a decoder trains on: a fold's training part, or the train split.
-pub fn training_identities(ds: &Dataset, fold: Option<usize>) -> Vec<usize> {
-    let split = fold.map_or(Split::Train, Split::FoldTrain);
-    let mut ids: Vec<usize> = ds
-        .split(split)
-        .into_iter()
-        .map(|s| ds.sequences()[s].identity)
-        .collect();
-    ids.sort_unstable();
-    ids.dedup();
-    ids
-}
-
-/// The landmark normaliser stored in the bundle (written by `train lstm`), or fitted afresh.
-pub fn bundle_normalizer(bundle: &Path, ds: &Dataset) -> anyhow::Result<LandmarkNormalizer> {
-    let spec_path = bundle.join("fc_lstm.json");
-    if spec_path.exists() {
-        let spec = fc4dfs::nn::landmarks::read_spec(&spec_path)?;
-        if let Some(n) = spec.normalizer {
-            return Ok(n);
-        }
-    }
-    let (train, _) = super::train::split_for_validation(ds);
-    super::train::fit_normalizer(ds, &train)
-}
-
-/// Random frames of random training sequences, normalised.
-struct DatasetFrames {
-    ds: Arc<Dataset>,
-    sequences: Vec<usize>,
-    norm: LandmarkNormalizer,
-    landmark_ids: Vec<u32>,
-}
-
-impl DatasetFrames {
-    fn norm_all(&self, pts: &[[f32; 3]]) -> Vec<[f32; 3]> {
-        pts.iter().map(|p| self.norm.normalize(*p)).collect()
-    }
-
-    fn landmarks(&self, mesh: &[[f32; 3]]) -> Vec<[f32; 3]> {
-        fc4dfs::mesh::gather_points(mesh, &self.landmark_ids)
-    }
-}
-
-impl FrameBatchSource for DatasetFrames {
-    fn batch(
-        &mut self,
-        rng: &mut dyn RngCore,
-        frames: usize,
-    ) -> Result<FrameBatch, fc4dfs::train::decoder::DecoderTrainError> {
-        let err = |e: fc4dfs::data::DataError| {
-            fc4dfs::train::decoder::DecoderTrainError::Batch(e.to_string())
-        };
-        let seq = self.sequences[rng.random_range(0..self.sequences.len())];
-        let n = 30;
-        let sampled = self.ds.sample(seq, n).map_err(err)?;
-        let picks: Vec<usize> = (0..frames).map(|_| rng.random_range(1..n)).collect();
-        let neutral = self.norm_all(&sampled.neutral);
-        let lm0 = self.landmarks(&neutral);
-        let meshes: Vec<Vec<[f32; 3]>> = picks
-            .iter()
-            .map(|&i| self.norm_all(&sampled.frames[i]))
-            .collect();
-        let lms: Vec<Vec<[f32; 3]>> = meshes.iter().map(|m| self.landmarks(m)).collect();
-        FrameBatch::from_meshes(&neutral, &lm0, &meshes, &lms)
-    }
-}
-
 /// The output conv's initial weights are scaled by this, so that a fresh decoder starts near
 /// zero displacement (the neutral). Before the output scale existed, the default Xavier init
 /// gave first outputs about 25x the data's typical displacement, and a short run spent most of
@@ -353,13 +288,8 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
     );
     let norm = bundle_normalizer(&args.bundle, &ds)?;
     let ids = training_identities(&ds, args.fold);
-    let sequences = super::train::sequences_of(&ds, &ids);
-    let mut source = DatasetFrames {
-        landmark_ids: ds.landmark_ids().to_vec(),
-        ds: Arc::clone(&ds),
-        sequences,
-        norm,
-    };
+    let sequences = sequences_of(&ds, &ids);
+    let mut source = DatasetFrames::new(Arc::clone(&ds), sequences, norm);
     let out = decoder_output(&args, variant);
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir)?;
@@ -524,18 +454,6 @@ fn classifier_batch(
         disp: candle_core::Tensor::from_vec(data, (batch, n, l * 3), &dev)?,
         labels: candle_core::Tensor::new(labels.as_slice(), &dev)?,
     })
-}
-
-/// Append `lm_t - lm_0` (normalised) for every frame of one sequence.
-pub fn append_displacements(out: &mut Vec<f32>, lms: &[Vec<[f32; 3]>], norm: &LandmarkNormalizer) {
-    let Some(first) = lms.first() else { return };
-    for frame in lms {
-        for (p, p0) in frame.iter().zip(first) {
-            for k in 0..3 {
-                out.push((p[k] - p0[k]) / norm.scale);
-            }
-        }
-    }
 }
 
 /// Runs `fc4dfs train classifier`.

@@ -1,5 +1,6 @@
-//! Training loops, losses, optimiser and checkpoints.
+//! Training loops, losses, optimiser and checkpoints, and the dataset adapters that feed them.
 
 pub mod adam;
 pub mod decoder;
 pub mod lstm;
+pub mod sources;
