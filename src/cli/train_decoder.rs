@@ -188,10 +188,10 @@ fn shrink_output_layer(varmap: &candle_nn::VarMap, scale: f64) -> anyhow::Result
         .get("out.weight")
         .ok_or_else(|| anyhow::anyhow!("decoder has no `out.weight`"))?;
     weight.set(&(weight.as_tensor() * scale)?)?;
-    if scale == 0.0 {
-        if let Some(bias) = vars.get("out.bias") {
-            bias.set(&bias.as_tensor().zeros_like()?)?;
-        }
+    if scale == 0.0
+        && let Some(bias) = vars.get("out.bias")
+    {
+        bias.set(&bias.as_tensor().zeros_like()?)?;
     }
     Ok(())
 }
@@ -387,7 +387,6 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             loss: loss_cfg,
             seed: args.seed,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-            ..DecoderTrainConfig::default()
         };
         let ckpt = args.bundle.join("checkpoints").join(
             out.file_stem()
