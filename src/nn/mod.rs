@@ -1,4 +1,7 @@
-//! Candle network modules: FC-LSTM, SpiralConv, MIADNet and the ablation baselines.
+//! Candle network modules: the fused CPU kernels (`ops`), SpiralConv and the mesh hierarchy
+//! (`spiral_conv`), the landmark generators (`landmarks`: FC-LSTM and its `lstm`/`mlp`
+//! baselines), the mesh decoders (`decoders`: MIADNet and its variants, PCA, the linear prior)
+//! and the expression classifier. The layout is in `docs/architecture.md`.
 
 pub mod classifier;
 pub mod decoders;
