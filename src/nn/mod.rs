@@ -1,11 +1,26 @@
-//! Candle network modules: FC-LSTM, SpiralConv, MIADNet and the ablation baselines.
+//! Candle network modules: the fused CPU kernels (`ops`), SpiralConv and the mesh hierarchy
+//! (`spiral_conv`), the landmark generators (`landmarks`: FC-LSTM and its `lstm`/`mlp`
+//! baselines), the mesh decoders (`decoders`: MIADNet and its variants, PCA, the linear prior)
+//! and the expression classifier. The layout is in `docs/architecture.md`.
 
 pub mod classifier;
-pub mod fc_lstm;
-pub mod gather_op;
-pub mod linear_map;
-pub mod lstm_baselines;
-pub mod miadnet;
-pub mod pca;
-pub mod pos_enc;
+pub mod decoders;
+pub mod landmarks;
+pub mod ops;
 pub mod spiral_conv;
+
+/// Old paths still imported by `src/eval/` and `src/cli/eval.rs`, which the `nn/` layout change
+/// left alone; new code imports the real paths (`nn::decoders`, `nn::landmarks`).
+pub mod miadnet {
+    pub use super::decoders::MeshDecoder;
+}
+
+/// Old path of [`landmarks::fc_lstm`], for `src/eval/` and `src/cli/eval.rs`.
+pub mod fc_lstm {
+    pub use super::landmarks::fc_lstm::LandmarkNormalizer;
+}
+
+/// Old path of [`landmarks::model`], for `src/eval/` and `src/cli/eval.rs`.
+pub mod lstm_baselines {
+    pub use super::landmarks::{LandmarkGenerator, LandmarkModel};
+}
