@@ -92,6 +92,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let generator = BundleGenerator::load(&args.bundle)
         .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", args.bundle.display()))?;
     std::fs::create_dir_all(&args.out)?;
+    provenance(&args, &ds);
     if args.tables.contains(&Table::Lstm) {
         lstm_table(&args, &ds, generator.bundle())?;
     }
@@ -109,8 +110,14 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-/// What produced a report: the git commit, the bundle's manifest and the dataset.
+/// What produced a report: the git commit, the bundle's manifest and the dataset, read once
+/// when `eval` starts (a long run's reports all name the tree it started from).
 fn provenance(args: &EvalArgs, ds: &Dataset) -> serde_json::Value {
+    static PROVENANCE: std::sync::OnceLock<serde_json::Value> = std::sync::OnceLock::new();
+    PROVENANCE.get_or_init(|| read_provenance(args, ds)).clone()
+}
+
+fn read_provenance(args: &EvalArgs, ds: &Dataset) -> serde_json::Value {
     let git = |what: &[&str]| {
         std::process::Command::new("git")
             .args(what)
@@ -609,11 +616,12 @@ fn carried_over_rows(path: &Path, fresh: &[CvRow]) -> Vec<(CvRow, String)> {
 }
 
 fn carried_note(carried: &[(CvRow, String)]) -> String {
-    let mut names: Vec<(&str, &str)> = carried
-        .iter()
-        .map(|(r, from)| (r.variant.as_str(), from.as_str()))
-        .collect();
-    names.dedup();
+    let mut names: Vec<(&str, &str)> = Vec::new();
+    for (r, from) in carried {
+        if !names.iter().any(|(v, _)| *v == r.variant) {
+            names.push((r.variant.as_str(), from.as_str()));
+        }
+    }
     if names.is_empty() {
         return String::new();
     }
