@@ -284,21 +284,7 @@ fn median(sorted: &[f64]) -> Option<f64> {
 mod tests {
     use super::*;
 
-    /// An `n x n` grid in the z = 0 plane, two counter-clockwise triangles per cell.
-    fn grid(n: usize) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
-        let v = (0..n * n)
-            .map(|k| [(k % n) as f32, (k / n) as f32, 0.0])
-            .collect();
-        let id = |i: usize, j: usize| (j * n + i) as u32;
-        let mut f = Vec::new();
-        for j in 0..n - 1 {
-            for i in 0..n - 1 {
-                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
-                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
-            }
-        }
-        (v, f)
-    }
+    use crate::mesh::test_grid as grid;
 
     /// A sequence of `frames` frames moving `neutral` along the smooth field `d` with weights `w(t)`.
     fn moving(neutral: &[[f32; 3]], d: &[[f32; 3]], w: &[f32]) -> Vec<Vec<[f32; 3]>> {

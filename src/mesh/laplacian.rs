@@ -129,24 +129,7 @@ pub fn flipped_share(faces: &[[u32; 3]], neutral: &[[f32; 3]], mesh: &[[f32; 3]]
 mod tests {
     use super::*;
 
-    /// An `n x n` grid of vertices in the z = 0 plane, two triangles per cell, counter-clockwise.
-    fn grid(n: usize) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
-        let mut v = Vec::new();
-        for j in 0..n {
-            for i in 0..n {
-                v.push([i as f32, j as f32, 0.0]);
-            }
-        }
-        let id = |i: usize, j: usize| (j * n + i) as u32;
-        let mut f = Vec::new();
-        for j in 0..n - 1 {
-            for i in 0..n - 1 {
-                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
-                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
-            }
-        }
-        (v, f)
-    }
+    use crate::mesh::test_grid as grid;
 
     #[test]
     fn neighbours_of_a_grid() {

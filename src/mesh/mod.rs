@@ -11,6 +11,24 @@ pub mod topology;
 
 pub use io::{MeshIoError, read_mesh, write_mesh};
 
+/// An `n x n` grid of unit spacing in the z = 0 plane, two counter-clockwise triangles per
+/// cell (split along the diagonal from `(i, j)` to `(i + 1, j + 1)`): the shared test mesh.
+#[cfg(test)]
+pub(crate) fn test_grid(n: usize) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
+    let v = (0..n * n)
+        .map(|k| [(k % n) as f32, (k / n) as f32, 0.0])
+        .collect();
+    let id = |i: usize, j: usize| (j * n + i) as u32;
+    let mut f = Vec::new();
+    for j in 0..n.saturating_sub(1) {
+        for i in 0..n - 1 {
+            f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+            f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+        }
+    }
+    (v, f)
+}
+
 /// The points of `points` at `ids` (landmark positions of a mesh, say); ids must be in range.
 pub fn gather_points(points: &[[f32; 3]], ids: &[u32]) -> Vec<[f32; 3]> {
     ids.iter().map(|&i| points[i as usize]).collect()

@@ -220,21 +220,7 @@ mod tests {
 
     /// `n x n` vertex grid in the xy-plane, faces counter-clockwise seen from +z.
     pub(crate) fn grid(n: u32) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
-        let mut v = Vec::new();
-        for y in 0..n {
-            for x in 0..n {
-                v.push([x as f32, y as f32, 0.0]);
-            }
-        }
-        let mut f = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                f.push([a, a + 1, a + n + 1]);
-                f.push([a, a + n + 1, a + n]);
-            }
-        }
-        (v, f)
+        crate::mesh::test_grid(n as usize)
     }
 
     /// Signed angle-sum check: consecutive ring neighbours turn counter-clockwise
