@@ -37,7 +37,7 @@ fn main() -> anyhow::Result<()> {
         let prior = match &decoder {
             fc4dfs::bundle::model::Decoder::Miad(m) => m
                 .prior_only()
-                .map(|p| evaluate_fold(&ds, &bundle.normalizer, 10.0, &p, fold, &cfg))
+                .map(|p| evaluate_fold(&ds, &bundle.normalizer, 10.0, p, fold, &cfg))
                 .transpose()?,
             _ => None,
         };

@@ -446,7 +446,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
         if let fc4dfs::bundle::model::Decoder::Miad(m) = &decoder
             && let Some(prior) = m.prior_only()
         {
-            let result = evaluate_fold(ds, &bundle.normalizer, mm, &prior, *fold, &cfg)?;
+            let result = evaluate_fold(ds, &bundle.normalizer, mm, prior, *fold, &cfg)?;
             table.add(
                 &format!("{variant} (prior only)"),
                 *fold,
@@ -763,7 +763,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
         fc4dfs::bundle::model::Decoder::Miad(m) => m.prior_only(),
         _ => None,
     };
-    if let Some(prior) = &prior {
+    if let Some(prior) = prior {
         pipelines.push(E2ePipeline {
             name: "fc+tl/lp".into(),
             landmarks: LandmarkSource::Generator(&bundle.landmarks),

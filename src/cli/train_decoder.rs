@@ -15,7 +15,7 @@ use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
 use fc4dfs::nn::decoders::MeshDecoder;
 use fc4dfs::nn::decoders::linear_map::LinearMapFit;
-use fc4dfs::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant, install_prior};
+use fc4dfs::nn::decoders::miadnet::{LinearPrior, MiadConfig, MiadNet, Variant, install_prior};
 use fc4dfs::nn::decoders::pca::PcaConfig;
 use fc4dfs::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use fc4dfs::train::decoder::{
@@ -318,39 +318,32 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             None
         };
         let hierarchy = Arc::new(bmodel::hierarchy_of(&topology).map_err(anyhow::Error::msg)?);
-        let mut config = MiadConfig {
-            prior_components: prior
-                .as_ref()
-                .map_or(0, |p| p[1].dims().get(1).copied().unwrap_or(0)),
-            ..MiadConfig::for_variant(variant)
-        };
-        let scales = |source: &mut DatasetFrames, baseline: Option<&dyn MeshDecoder>| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
-            displacement_scales(
-                source,
-                &mut rng,
-                SCALE_BATCHES,
-                args.frames_per_batch,
-                baseline,
-            )
-        };
-        let (input_scale, mut output_scale) = scales(&mut source, None)?;
-        if let Some([a, b, c, d]) = &prior {
-            // the network's output scale is the RMS of the residual over the prior
-            let (probe, probe_vars) = MiadNet::fresh(config.clone(), hierarchy.clone())?;
-            install_prior(&probe_vars, [a, b, c, d])?;
-            let prior_only = probe
-                .prior_only()
-                .ok_or_else(|| anyhow::anyhow!("miad-lp model without a prior"))?;
-            output_scale = scales(&mut source, Some(&prior_only))?.1;
-        }
+        // with a prior, the network's output scale is the RMS of the residual over it
+        let baseline = prior
+            .as_ref()
+            .map(|parts| LinearPrior::from_parts(parts.clone()))
+            .transpose()?;
+        let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
+        let (input_scale, output_scale) = displacement_scales(
+            &mut source,
+            &mut scale_rng,
+            SCALE_BATCHES,
+            args.frames_per_batch,
+            baseline.as_ref().map(|p| p as &dyn MeshDecoder),
+        )?;
         tracing::info!(
             input_scale,
             output_scale,
             "decoder displacement scales (normalised units; output: of the residual over the prior, if any)"
         );
-        config.input_scale = input_scale;
-        config.output_scale = output_scale;
+        let config = MiadConfig {
+            input_scale,
+            output_scale,
+            prior_components: prior
+                .as_ref()
+                .map_or(0, |p| p[1].dims().get(1).copied().unwrap_or(0)),
+            ..MiadConfig::for_variant(variant)
+        };
         let (model, mut varmap) = MiadNet::fresh(config.clone(), hierarchy)?;
         match &prior {
             // the residual starts at exactly zero: a fresh miad-lp is its linear prior

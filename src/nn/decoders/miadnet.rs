@@ -262,13 +262,16 @@ pub struct MiadNet {
 
 /// The frozen linear prior of `miad-lp`: `D = ((delta - mu_L) C) B + mu_M`, the `pca`
 /// decoder's map in factored form (`C` `[3L, K]` the ridge solve, `B` `[K, 3V]` the mesh
-/// block of the basis), stored beside the network's weights under `prior.*`.
+/// block of the basis), stored beside the network's weights under `prior.*`. On its own it
+/// is a decoder too: what the network of a `miad-lp` model improves on.
 #[derive(Debug, Clone)]
 pub struct LinearPrior {
     lm_mean: Tensor,
     coef: Tensor,
     basis: Tensor,
     mesh_mean: Tensor,
+    landmarks: usize,
+    vertices: usize,
 }
 
 /// The variable names of the prior in a decoder's weights file.
@@ -288,6 +291,38 @@ impl LinearPrior {
             coef: vb.get_with_hints((nl, k), "prior.coef", zero)?,
             basis: vb.get_with_hints((k, nv), "prior.basis", zero)?,
             mesh_mean: vb.get_with_hints((1, nv), "prior.mesh_mean", zero)?,
+            landmarks,
+            vertices,
+        })
+    }
+
+    /// A standalone prior from fitted parts `[mu_L [1, 3L], C [3L, K], B [K, 3V], mu_M [1, 3V]]`
+    /// (the [`PRIOR_VARS`] order), shapes checked.
+    pub fn from_parts(parts: [Tensor; 4]) -> Result<Self> {
+        let [lm_mean, coef, basis, mesh_mean] = parts;
+        let (nl, k) = coef.dims2()?;
+        let (k2, nv) = basis.dims2()?;
+        if k != k2
+            || nl % 3 != 0
+            || nv % 3 != 0
+            || lm_mean.dims() != [1, nl]
+            || mesh_mean.dims() != [1, nv]
+        {
+            return Err(DecoderError::Config(format!(
+                "linear prior parts {:?} {:?} {:?} {:?} do not fit together",
+                lm_mean.dims(),
+                coef.dims(),
+                basis.dims(),
+                mesh_mean.dims()
+            )));
+        }
+        Ok(Self {
+            lm_mean,
+            coef,
+            basis,
+            mesh_mean,
+            landmarks: nl / 3,
+            vertices: nv / 3,
         })
     }
 
@@ -456,11 +491,8 @@ impl MiadNet {
     }
 
     /// The linear prior alone as a decoder (`miad-lp` only): what the network improves on.
-    pub fn prior_only(&self) -> Option<PriorOnly<'_>> {
-        self.prior.as_ref().map(|prior| PriorOnly {
-            model: self,
-            prior: prior.as_ref(),
-        })
+    pub fn prior_only(&self) -> Option<&LinearPrior> {
+        self.prior.as_deref()
     }
 
     /// Decodes and also returns the generator's feature map at every level (index = level,
@@ -644,20 +676,21 @@ impl MeshDecoder for MiadNet {
     }
 }
 
-/// The linear prior of a `miad-lp` model as a decoder of its own.
-pub struct PriorOnly<'a> {
-    model: &'a MiadNet,
-    prior: &'a LinearPrior,
-}
-
-impl MeshDecoder for PriorOnly<'_> {
+impl MeshDecoder for LinearPrior {
     fn vertex_count(&self) -> usize {
-        self.model.vertex_count()
+        self.vertices
     }
 
     fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures> {
+        let v = self.vertices;
+        if neutral.elem_count() != 3 * v || neutral.dims().last() != Some(&3) {
+            return Err(DecoderError::Input(format!(
+                "neutral must be [{v}, 3], got {:?}",
+                neutral.dims()
+            )));
+        }
         Ok(IdentityFeatures {
-            neutral: self.model.neutral_tensor(neutral)?,
+            neutral: neutral.reshape((1, v, 3))?,
             levels: Vec::new(),
             skip_parts: Vec::new(),
         })
@@ -669,10 +702,18 @@ impl MeshDecoder for PriorOnly<'_> {
         delta_lm: &Tensor,
         lm0: &Tensor,
     ) -> Result<Tensor> {
-        let (delta, _) = self.model.flatten_landmarks(delta_lm, lm0)?;
-        let frames = delta.dim(0)?;
-        let v = self.model.vertex_count();
-        Ok(self.prior.forward(&delta)?.reshape((frames, v, 3))?)
+        let nl = 3 * self.landmarks;
+        let frames = delta_lm.dims().first().copied().unwrap_or(0);
+        if frames == 0 || delta_lm.elem_count() != frames * nl || lm0.elem_count() != nl {
+            return Err(DecoderError::Input(format!(
+                "landmarks must be [T, {0}, 3] and [{0}, 3], got {1:?} and {2:?}",
+                self.landmarks,
+                delta_lm.dims(),
+                lm0.dims()
+            )));
+        }
+        let delta = delta_lm.reshape((frames, nl))?;
+        Ok(self.forward(&delta)?.reshape((frames, self.vertices, 3))?)
     }
 }
 
@@ -961,6 +1002,18 @@ mod tests {
             .reshape((3, 168, 3))
             .unwrap();
         assert!(diff(&lin, &want) < 1e-4, "{}", diff(&lin, &want));
+        // the same parts as a standalone prior decode the same; parts that do not fit are refused
+        let standalone =
+            LinearPrior::from_parts([mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()])
+                .unwrap();
+        let alone = standalone
+            .decode(&standalone.encode(&neutral).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert_eq!(diff(&alone, &lin), 0.0);
+        assert!(
+            LinearPrior::from_parts([mu_l.clone(), coef.clone(), basis.t().unwrap(), mu_m.clone()])
+                .is_err()
+        );
         assert!(diff(&full, &lin) > 1e-5, "the network adds a residual");
         // the prior is frozen: no gradient reaches it, every other parameter gets one
         let target = Tensor::randn(0f32, 1.0, full.dims(), &dev).unwrap();
