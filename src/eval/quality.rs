@@ -80,8 +80,8 @@ impl QualityContext {
                 .map(|(p, q)| [p[0] - q[0], p[1] - q[1], p[2] - q[2]])
                 .collect()
         };
-        let apex =
-            (1..n).max_by(|&a, &b| norm2(&disp(&truth[a])).total_cmp(&norm2(&disp(&truth[b]))));
+        let moved: Vec<f64> = (0..n).map(|t| norm2(&disp(&truth[t]))).collect();
+        let apex = (1..n).max_by(|&a, &b| moved[a].total_cmp(&moved[b]));
         let noise_ratio = apex.and_then(|t| {
             let gt = self.laplacian.noise(&disp(&truth[t]))?;
             let generated_r = self.laplacian.noise(&disp(&generated[t]))?;
