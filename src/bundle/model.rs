@@ -68,6 +68,8 @@ pub struct DecoderSection {
 }
 
 /// A mesh decoder of any variant.
+// One decoder per loaded bundle: the variants' size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum Decoder {
     Miad(MiadNet),
     Pca(PcaDecoder),

@@ -14,7 +14,7 @@ use fc4dfs::data::{Dataset, Split};
 use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
 use fc4dfs::nn::decoders::MeshDecoder;
-use fc4dfs::nn::decoders::linear_map::LinearMapFit;
+use fc4dfs::nn::decoders::linear_map::{IdentityCode, LinearMapFit, identity_features};
 use fc4dfs::nn::decoders::miadnet::{LinearPrior, MiadConfig, MiadNet, Variant, install_prior};
 use fc4dfs::nn::decoders::pca::PcaConfig;
 use fc4dfs::nn::landmarks::fc_lstm::LandmarkNormalizer;
@@ -139,6 +139,10 @@ pub struct TrainDecoderArgs {
         env = "FC4DFS_DECODER_PRIOR"
     )]
     pub prior: PriorArg,
+    /// `miad-lp` with `--prior regression`: identity modes of the prior (the training
+    /// neutrals' principal directions its map is bilinear in; 0 = one map for every face).
+    #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_PRIOR_IDENTITY_MODES")]
+    pub prior_identity_modes: usize,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
     /// Output weights; default `<bundle>/miadnet.safetensors` for `miad-lp` on the train split,
@@ -213,13 +217,46 @@ fn pca_config(args: &TrainDecoderArgs) -> anyhow::Result<PcaConfig> {
     })
 }
 
+/// A fitted `miad-lp` prior: `[mu_L, C, B, mu_M]` and the identity code its inputs use.
+struct FittedPrior {
+    parts: [candle_core::Tensor; 4],
+    identity: Option<IdentityCode>,
+}
+
+/// The identity code of `--prior-identity-modes` modes over the training identities' neutrals
+/// (normalised), or `None` for 0 modes.
+fn fit_identity_code(
+    args: &TrainDecoderArgs,
+    ds: &Dataset,
+    identities: &[usize],
+    norm: &LandmarkNormalizer,
+) -> anyhow::Result<Option<IdentityCode>> {
+    if args.prior_identity_modes == 0 {
+        return Ok(None);
+    }
+    anyhow::ensure!(
+        args.prior == PriorArg::Regression,
+        "--prior-identity-modes needs --prior regression"
+    );
+    let neutrals = identities
+        .iter()
+        .map(|&id| Ok(norm.normalize_flat(&ds.neutral(id)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(Some(IdentityCode::fit(
+        &neutrals,
+        args.prior_identity_modes,
+    )?))
+}
+
 /// The `miad-lp` linear prior, fitted on `--prior-batches` batches of the run's training
-/// frames drawn with the run's seed, as `[mu_L, C, B, mu_M]` (see `nn::decoders::linear_map`).
+/// frames drawn with the run's seed, as `[mu_L, C, B, mu_M]` (see `nn::decoders::linear_map`),
+/// bilinear in the landmarks and `identity`'s code when given.
 fn fit_prior(
     args: &TrainDecoderArgs,
     source: &mut dyn FrameBatchSource,
     topology: &Topology,
-) -> anyhow::Result<[candle_core::Tensor; 4]> {
+    identity: Option<IdentityCode>,
+) -> anyhow::Result<FittedPrior> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let config = pca_config(args)?;
     let started = std::time::Instant::now();
@@ -236,11 +273,17 @@ fn fit_prior(
         )?
         .linear_parts()?,
         PriorArg::Regression => {
-            let mut fit = LinearMapFit::new(3 * landmarks, 3 * vertices)?;
+            let groups = 1 + identity.as_ref().map_or(0, IdentityCode::modes);
+            let mut fit = LinearMapFit::new(3 * landmarks * groups, 3 * vertices)?;
             for _ in 0..args.prior_batches {
                 let b = source.batch(&mut rng, args.frames_per_batch)?;
                 b.check(vertices, landmarks)?;
-                fit.push(&b.delta_lm, &b.target_disp)?;
+                let delta = b.delta_lm.reshape((b.frames(), 3 * landmarks))?;
+                let x = match &identity {
+                    Some(code) => identity_features(&delta, &code.code(&b.neutral)?)?,
+                    None => delta,
+                };
+                fit.push(&x, &b.target_disp)?;
             }
             fit.fit(config.components, config.ridge)?
         }
@@ -248,10 +291,11 @@ fn fit_prior(
     tracing::info!(
         prior = ?args.prior,
         components = parts[1].dims().get(1).copied().unwrap_or(0),
+        identity_modes = identity.as_ref().map_or(0, IdentityCode::modes),
         seconds = started.elapsed().as_secs_f64(),
         "linear prior fitted"
     );
-    Ok(parts)
+    Ok(FittedPrior { parts, identity })
 }
 
 fn decoder_output(args: &TrainDecoderArgs, variant: Variant) -> PathBuf {
@@ -289,6 +333,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
     let norm = bundle_normalizer(&args.bundle, &ds)?;
     let ids = training_identities(&ds, args.fold);
     let sequences = sequences_of(&ds, &ids);
+    let identity_code = fit_identity_code(&args, &ds, &ids, &norm)?;
     let mut source = DatasetFrames::new(Arc::clone(&ds), sequences, norm);
     let out = decoder_output(&args, variant);
     if let Some(dir) = out.parent() {
@@ -313,7 +358,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         }
     } else {
         let prior = if variant.uses_linear_prior() {
-            Some(fit_prior(&args, &mut source, &topology)?)
+            Some(fit_prior(&args, &mut source, &topology, identity_code)?)
         } else {
             None
         };
@@ -321,7 +366,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         // with a prior, the network's output scale is the RMS of the residual over it
         let baseline = prior
             .as_ref()
-            .map(|parts| LinearPrior::from_parts(parts.clone()))
+            .map(|p| LinearPrior::from_parts(p.parts.clone(), p.identity.clone()))
             .transpose()?;
         let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
         let (input_scale, output_scale) = displacement_scales(
@@ -341,14 +386,21 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             output_scale,
             prior_components: prior
                 .as_ref()
-                .map_or(0, |p| p[1].dims().get(1).copied().unwrap_or(0)),
+                .map_or(0, |p| p.parts[1].dims().get(1).copied().unwrap_or(0)),
+            prior_identity_modes: prior
+                .as_ref()
+                .and_then(|p| p.identity.as_ref())
+                .map_or(0, IdentityCode::modes),
             ..MiadConfig::for_variant(variant)
         };
         let (model, mut varmap) = MiadNet::fresh(config.clone(), hierarchy)?;
         match &prior {
             // the residual starts at exactly zero: a fresh miad-lp is its linear prior
-            Some([a, b, c, d]) => {
-                install_prior(&varmap, [a, b, c, d])?;
+            Some(FittedPrior {
+                parts: [a, b, c, d],
+                identity,
+            }) => {
+                install_prior(&varmap, [a, b, c, d], identity.as_ref())?;
                 shrink_output_layer(&varmap, 0.0)?;
             }
             None => shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?,

@@ -10,6 +10,14 @@
 //! form [`super::miadnet::LinearPrior`] stores. Unlike the `pca` baseline, which fits
 //! a joint PCA to the landmarks and reads the mesh off it, this map minimises the vertex
 //! error directly, and its sufficient statistics stream (no frame-count limit).
+//!
+//! The map is the same for every face, yet the data's displacements are not: deformation
+//! transfer bends each expression to the identity's own triangles. [`IdentityCode`] gives the
+//! prior a first-order identity dependence: a neutral's code `c` (`M` values) is its
+//! projection on the training neutrals' `M` principal directions (unit variance), and the
+//! regression's input becomes `x (x) [1, c]` (`3L (M + 1)` values, [`identity_features`]), so the
+//! fitted map is `D = W_0 x + sum_m c_m W_m x`: bilinear in landmarks and identity, still one
+//! closed-form solve.
 
 use candle_core::{DType, Device, Tensor};
 use faer::{Mat, Side};
@@ -30,6 +38,108 @@ pub enum LinearMapError {
 }
 
 type Result<T> = std::result::Result<T, LinearMapError>;
+
+/// A neutral's identity code: its projection on the training neutrals' principal
+/// directions, each scaled to unit variance over the training identities.
+#[derive(Debug, Clone)]
+pub struct IdentityCode {
+    /// `[1, 3V]` the training neutrals' mean (normalised units).
+    pub mean: Tensor,
+    /// `[3V, M]` the principal directions divided by their standard deviations.
+    pub directions: Tensor,
+}
+
+impl IdentityCode {
+    /// The `modes` strongest directions of `neutrals` (each flattened `[3V]`, normalised
+    /// units). Needs more neutrals than modes.
+    pub fn fit(neutrals: &[Vec<f32>], modes: usize) -> Result<Self> {
+        let n = neutrals.len();
+        let dim = neutrals.first().map_or(0, Vec::len);
+        if modes == 0 || n <= modes || neutrals.iter().any(|v| v.len() != dim) || dim == 0 {
+            return Err(LinearMapError::Shape(format!(
+                "{modes} identity modes need more than {modes} neutrals of one size, got {n}"
+            )));
+        }
+        let mean: Vec<f64> = (0..dim)
+            .map(|j| neutrals.iter().map(|v| f64::from(v[j])).sum::<f64>() / n as f64)
+            .collect();
+        let centred: Vec<Vec<f64>> = neutrals
+            .iter()
+            .map(|v| {
+                v.iter()
+                    .zip(&mean)
+                    .map(|(&a, m)| f64::from(a) - m)
+                    .collect()
+            })
+            .collect();
+        let gram: Vec<Vec<f64>> = centred
+            .iter()
+            .map(|a| centred.iter().map(|b| dot(a, b)).collect())
+            .collect();
+        let (values, vectors) = eigen(&gram)?;
+        let mut directions = vec![0f64; dim * modes];
+        for m in 0..modes {
+            let lambda = values[m];
+            if lambda.is_nan() || lambda <= values[0] * 1e-12 {
+                return Err(LinearMapError::NoVariance);
+            }
+            // unit direction X^T v / sqrt(lambda), then / its standard deviation sqrt(lambda / n)
+            let scale = (n as f64).sqrt() / lambda;
+            for (i, row) in centred.iter().enumerate() {
+                let w = vectors[i][m] * scale;
+                for (j, x) in row.iter().enumerate() {
+                    directions[j * modes + m] += w * x;
+                }
+            }
+        }
+        let dev = Device::Cpu;
+        let mean: Vec<f32> = mean.iter().map(|&x| x as f32).collect();
+        let directions: Vec<f32> = directions.iter().map(|&x| x as f32).collect();
+        Ok(Self {
+            mean: Tensor::from_vec(mean, (1, dim), &dev)?,
+            directions: Tensor::from_vec(directions, (dim, modes), &dev)?,
+        })
+    }
+
+    pub fn modes(&self) -> usize {
+        self.directions.dims().get(1).copied().unwrap_or(0)
+    }
+
+    /// The code `[1, M]` of a neutral (any shape with `3V` values, normalised units).
+    pub fn code(&self, neutral: &Tensor) -> Result<Tensor> {
+        let dim = self.mean.elem_count();
+        if neutral.elem_count() != dim {
+            return Err(LinearMapError::Shape(format!(
+                "a neutral of {} values for an identity code of {dim}",
+                neutral.elem_count()
+            )));
+        }
+        let flat = neutral.reshape((1, dim))?.to_dtype(DType::F32)?;
+        Ok(flat
+            .broadcast_sub(&self.mean.detach())?
+            .matmul(&self.directions.detach())?)
+    }
+}
+
+/// The regression input of landmark displacements `delta` `[T, 3L]` for a face of code `code`
+/// `[1, M]`: `[delta, c_1 delta, ..., c_M delta]` `[T, 3L (M + 1)]` (`delta` itself when `M` = 0).
+pub fn identity_features(delta: &Tensor, code: &Tensor) -> candle_core::Result<Tensor> {
+    let modes = code.elem_count();
+    if modes == 0 {
+        return Ok(delta.clone());
+    }
+    let (t, inputs) = delta.dims2()?;
+    let one = Tensor::ones((1, 1), code.dtype(), code.device())?;
+    let weights = Tensor::cat(&[&one, &code.reshape((1, modes))?], 1)?.to_dtype(delta.dtype())?;
+    delta
+        .unsqueeze(1)?
+        .broadcast_mul(&weights.reshape((1, modes + 1, 1))?)?
+        .reshape((t, inputs * (modes + 1)))
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
 
 /// Streaming sums of the training frames.
 #[derive(Debug, Clone)]
@@ -254,6 +364,95 @@ mod tests {
         let weak_out = probe.matmul(&weak).unwrap();
         let weak_size = max_diff(&weak_out, &weak_out.zeros_like().unwrap());
         assert!(err < 1.5 * weak_size + 1e-3, "{err} vs {weak_size}");
+    }
+
+    #[test]
+    fn identity_codes_have_zero_mean_and_unit_variance_over_the_fitted_neutrals() {
+        let dev = Device::Cpu;
+        let (n, dim) = (12, 30);
+        // neutrals = mean + two strong modes + a weak one
+        let modes = Tensor::randn(0f32, 1.0, (3, dim), &dev).unwrap();
+        let weights = Tensor::randn(0f32, 1.0, (n, 3), &dev)
+            .unwrap()
+            .broadcast_mul(&Tensor::from_slice(&[5f32, 2.0, 0.01], (1, 3), &dev).unwrap())
+            .unwrap();
+        let neutrals: Vec<Vec<f32>> = (weights.matmul(&modes).unwrap() + 0.7)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        let code = IdentityCode::fit(&neutrals, 2).unwrap();
+        assert_eq!(code.modes(), 2);
+        let codes: Vec<Vec<f32>> = neutrals
+            .iter()
+            .map(|v| {
+                let t = Tensor::from_slice(v, (dim / 3, 3), &dev).unwrap();
+                code.code(&t)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            })
+            .collect();
+        for m in 0..2 {
+            let mean: f32 = codes.iter().map(|c| c[m]).sum::<f32>() / n as f32;
+            let var: f32 = codes.iter().map(|c| (c[m] - mean).powi(2)).sum::<f32>() / n as f32;
+            assert!(
+                mean.abs() < 1e-3 && (var - 1.0).abs() < 1e-3,
+                "mode {m}: {mean} {var}"
+            );
+        }
+        // the two codes are uncorrelated
+        let cov: f32 = codes.iter().map(|c| c[0] * c[1]).sum::<f32>() / n as f32;
+        assert!(cov.abs() < 1e-3, "{cov}");
+        // too few neutrals, ragged neutrals and wrong-sized inputs are refused
+        assert!(IdentityCode::fit(&neutrals[..2], 2).is_err());
+        let mut ragged = neutrals.clone();
+        ragged[3].pop();
+        assert!(IdentityCode::fit(&ragged, 2).is_err());
+        let wrong = Tensor::zeros((1, dim + 3), DType::F32, &dev).unwrap();
+        assert!(code.code(&wrong).is_err());
+    }
+
+    #[test]
+    fn identity_features_let_the_fit_recover_a_bilinear_map() {
+        let dev = Device::Cpu;
+        let (inputs, outputs, t) = (6, 20, 40);
+        let w0 = Tensor::randn(0f32, 1.0, (inputs, outputs), &dev).unwrap();
+        let w1 = Tensor::randn(0f32, 1.0, (inputs, outputs), &dev).unwrap();
+        let truth = |x: &Tensor, c: f32| {
+            (x.matmul(&w0).unwrap() + (x.matmul(&w1).unwrap() * f64::from(c)).unwrap()).unwrap()
+        };
+        let mut plain = LinearMapFit::new(inputs, outputs).unwrap();
+        let mut bilinear = LinearMapFit::new(2 * inputs, outputs).unwrap();
+        for i in 0..10 {
+            let c = (i as f32 - 4.5) / 3.0;
+            let code = Tensor::from_slice(&[c], (1, 1), &dev).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (t, inputs), &dev).unwrap();
+            let y = truth(&x, c);
+            let features = identity_features(&x, &code).unwrap();
+            assert_eq!(features.dims(), [t, 2 * inputs]);
+            // [x, c x]
+            let second = features.narrow(1, inputs, inputs).unwrap();
+            assert!(max_diff(&second, &(&x * f64::from(c)).unwrap()) < 1e-6);
+            plain.push(&x, &y).unwrap();
+            bilinear.push(&features, &y).unwrap();
+        }
+        let (c, code) = (0.9f32, Tensor::from_slice(&[0.9f32], (1, 1), &dev).unwrap());
+        let probe = Tensor::randn(0f32, 1.0, (5, inputs), &dev).unwrap();
+        let want = truth(&probe, c);
+        let parts = bilinear.fit(2 * inputs, 0.0).unwrap();
+        let got = apply(&parts, &identity_features(&probe, &code).unwrap());
+        assert!(max_diff(&got, &want) < 1e-2, "{}", max_diff(&got, &want));
+        // one map for every face cannot: its error is of the size of the identity term
+        let flat = apply(&plain.fit(inputs, 0.0).unwrap(), &probe);
+        assert!(max_diff(&flat, &want) > 0.1);
+        // no modes: the features are the displacements themselves
+        let none = Tensor::zeros((1, 0), DType::F32, &dev).unwrap();
+        assert_eq!(
+            max_diff(&identity_features(&probe, &none).unwrap(), &probe),
+            0.0
+        );
     }
 
     #[test]

@@ -35,6 +35,7 @@ use candle_core::{DType, Device, Result as CandleResult, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::nn::ops::cross_attention;
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
@@ -142,6 +143,9 @@ pub struct MiadConfig {
     pub output_scale: f32,
     /// Components of the linear prior (`miad-lp` only; 0 = no prior).
     pub prior_components: usize,
+    /// Identity modes of the linear prior (`miad-lp` only; 0 = the same map for every face;
+    /// see `linear_map::IdentityCode`).
+    pub prior_identity_modes: usize,
 }
 
 impl Default for MiadConfig {
@@ -157,6 +161,7 @@ impl Default for MiadConfig {
             input_scale: 1.0,
             output_scale: 1.0,
             prior_components: 0,
+            prior_identity_modes: 0,
         }
     }
 }
@@ -203,6 +208,12 @@ impl MiadConfig {
                 ));
             }
             _ => {}
+        }
+        if self.prior_identity_modes > 0 && self.prior_components == 0 {
+            return bad(format!(
+                "prior_identity_modes {} given without a linear prior",
+                self.prior_identity_modes
+            ));
         }
         let positive = |x: f32| x.is_finite() && x > 0.0;
         if !positive(self.input_scale) || !positive(self.output_scale) {
@@ -260,16 +271,19 @@ pub struct MiadNet {
     prior: Option<Box<LinearPrior>>,
 }
 
-/// The frozen linear prior of `miad-lp`: `D = ((delta - mu_L) C) B + mu_M`, the `pca`
-/// decoder's map in factored form (`C` `[3L, K]` the ridge solve, `B` `[K, 3V]` the mesh
-/// block of the basis), stored beside the network's weights under `prior.*`. On its own it
-/// is a decoder too: what the network of a `miad-lp` model improves on.
+/// The frozen linear prior of `miad-lp`: `D = ((x - mu_L) C) B + mu_M`, a reduced-rank
+/// linear map in factored form (`C` `[3L', K]` the ridge solve, `B` `[K, 3V]` the output
+/// directions), stored beside the network's weights under `prior.*`. `x` is the landmark
+/// displacement `delta` (`3L' = 3L`) or, with identity modes, `delta (x) [1, c]` for the
+/// neutral's identity code `c` (`3L' = 3L (M + 1)`, `prior.id_*`). On its own it is a decoder
+/// too: what the network of a `miad-lp` model improves on.
 #[derive(Debug, Clone)]
 pub struct LinearPrior {
     lm_mean: Tensor,
     coef: Tensor,
     basis: Tensor,
     mesh_mean: Tensor,
+    identity: Option<IdentityCode>,
     landmarks: usize,
     vertices: usize,
 }
@@ -282,38 +296,62 @@ pub const PRIOR_VARS: [&str; 4] = [
     "prior.mesh_mean",
 ];
 
+/// The variable names of the prior's identity code (with identity modes only).
+pub const PRIOR_IDENTITY_VARS: [&str; 2] = ["prior.id_mean", "prior.id_directions"];
+
 impl LinearPrior {
-    fn new(vb: &VarBuilder, landmarks: usize, vertices: usize, k: usize) -> Result<Self> {
+    fn new(
+        vb: &VarBuilder,
+        landmarks: usize,
+        vertices: usize,
+        k: usize,
+        modes: usize,
+    ) -> Result<Self> {
         let zero = candle_nn::Init::Const(0.0);
-        let (nl, nv) = (3 * landmarks, 3 * vertices);
+        let (nl, nv) = (3 * landmarks * (modes + 1), 3 * vertices);
+        let identity = match modes {
+            0 => None,
+            m => Some(IdentityCode {
+                mean: vb.get_with_hints((1, nv), PRIOR_IDENTITY_VARS[0], zero)?,
+                directions: vb.get_with_hints((nv, m), PRIOR_IDENTITY_VARS[1], zero)?,
+            }),
+        };
         Ok(Self {
             lm_mean: vb.get_with_hints((1, nl), "prior.lm_mean", zero)?,
             coef: vb.get_with_hints((nl, k), "prior.coef", zero)?,
             basis: vb.get_with_hints((k, nv), "prior.basis", zero)?,
             mesh_mean: vb.get_with_hints((1, nv), "prior.mesh_mean", zero)?,
+            identity,
             landmarks,
             vertices,
         })
     }
 
-    /// A standalone prior from fitted parts `[mu_L [1, 3L], C [3L, K], B [K, 3V], mu_M [1, 3V]]`
-    /// (the [`PRIOR_VARS`] order), shapes checked.
-    pub fn from_parts(parts: [Tensor; 4]) -> Result<Self> {
+    /// A standalone prior from fitted parts `[mu_L [1, 3L'], C [3L', K], B [K, 3V], mu_M [1, 3V]]`
+    /// (the [`PRIOR_VARS`] order) and the identity code the inputs were built with (`3L' = 3L
+    /// (M + 1)`), shapes checked.
+    pub fn from_parts(parts: [Tensor; 4], identity: Option<IdentityCode>) -> Result<Self> {
         let [lm_mean, coef, basis, mesh_mean] = parts;
         let (nl, k) = coef.dims2()?;
         let (k2, nv) = basis.dims2()?;
+        let groups = 1 + identity.as_ref().map_or(0, IdentityCode::modes);
+        let code_fits = identity
+            .as_ref()
+            .is_none_or(|c| c.mean.dims() == [1, nv] && c.directions.dims() == [nv, groups - 1]);
         if k != k2
-            || nl % 3 != 0
+            || nl % (3 * groups) != 0
             || nv % 3 != 0
             || lm_mean.dims() != [1, nl]
             || mesh_mean.dims() != [1, nv]
+            || !code_fits
         {
             return Err(DecoderError::Config(format!(
-                "linear prior parts {:?} {:?} {:?} {:?} do not fit together",
+                "linear prior parts {:?} {:?} {:?} {:?} (identity modes {}) do not fit together",
                 lm_mean.dims(),
                 coef.dims(),
                 basis.dims(),
-                mesh_mean.dims()
+                mesh_mean.dims(),
+                groups - 1
             )));
         }
         Ok(Self {
@@ -321,20 +359,34 @@ impl LinearPrior {
             coef,
             basis,
             mesh_mean,
-            landmarks: nl / 3,
+            identity,
+            landmarks: nl / (3 * groups),
             vertices: nv / 3,
         })
     }
 
-    /// `[T, 3L]` landmark displacements (normalised units) -> `[T, 3V]` vertex displacements.
-    /// The prior is frozen: its tensors are detached, so no gradient reaches them.
-    fn forward(&self, delta: &Tensor) -> CandleResult<Tensor> {
-        delta
-            .broadcast_sub(&self.lm_mean.detach())?
+    /// Identity modes of the prior's input (0: the same map for every face).
+    pub fn identity_modes(&self) -> usize {
+        self.identity.as_ref().map_or(0, IdentityCode::modes)
+    }
+
+    /// `[T, 3L]` landmark displacements of the face `neutral` (`[1, V, 3]`, normalised units)
+    /// -> `[T, 3V]` vertex displacements. The prior is frozen: its tensors are detached, so no
+    /// gradient reaches them.
+    fn forward(&self, delta: &Tensor, neutral: &Tensor) -> Result<Tensor> {
+        let x = match &self.identity {
+            None => delta.clone(),
+            Some(code) => identity_features(delta, &code.code(neutral).map_err(prior_err)?)?,
+        };
+        Ok(x.broadcast_sub(&self.lm_mean.detach())?
             .matmul(&self.coef.detach())?
             .matmul(&self.basis.detach())?
-            .broadcast_add(&self.mesh_mean.detach())
+            .broadcast_add(&self.mesh_mean.detach())?)
     }
+}
+
+fn prior_err(e: LinearMapError) -> DecoderError {
+    DecoderError::Input(format!("linear prior: {e}"))
 }
 
 impl MiadNet {
@@ -412,6 +464,7 @@ impl MiadNet {
                 config.landmark_count,
                 hierarchy.level(0).vertex_count(),
                 k,
+                config.prior_identity_modes,
             )?)),
         };
         Ok(Self {
@@ -486,7 +539,8 @@ impl MiadNet {
         let mlps = if self.mlp_n.is_some() { mlps } else { mlps / 2 };
         let prior = self.config.prior_components
             * 2
-            * (lm_dim + 3 * self.hierarchy.level(0).vertex_count());
+            * (lm_dim * (self.config.prior_identity_modes + 1)
+                + 3 * self.hierarchy.level(0).vertex_count());
         convs + attention + mlps + prior
     }
 
@@ -515,7 +569,7 @@ impl MiadNet {
         }
         let frames = delta.dim(0)?;
         let prior = match &self.prior {
-            Some(p) => Some(p.forward(&delta)?),
+            Some(p) => Some(p.forward(&delta, &features.neutral)?),
             None => None,
         };
         let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
@@ -698,7 +752,7 @@ impl MeshDecoder for LinearPrior {
 
     fn decode(
         &self,
-        _features: &IdentityFeatures,
+        features: &IdentityFeatures,
         delta_lm: &Tensor,
         lm0: &Tensor,
     ) -> Result<Tensor> {
@@ -713,18 +767,34 @@ impl MeshDecoder for LinearPrior {
             )));
         }
         let delta = delta_lm.reshape((frames, nl))?;
-        Ok(self.forward(&delta)?.reshape((frames, self.vertices, 3))?)
+        Ok(self
+            .forward(&delta, &features.neutral)?
+            .reshape((frames, self.vertices, 3))?)
     }
 }
 
 /// Writes the parts of a fitted linear map into a `miad-lp` model's `prior.*` variables
-/// (`parts` in [`PRIOR_VARS`] order; shapes must match the model's).
-pub fn install_prior(varmap: &VarMap, parts: [&Tensor; 4]) -> Result<()> {
+/// (`parts` in [`PRIOR_VARS`] order, then the identity code's; shapes must match the model's).
+pub fn install_prior(
+    varmap: &VarMap,
+    parts: [&Tensor; 4],
+    identity: Option<&IdentityCode>,
+) -> Result<()> {
     let vars = varmap
         .data()
         .lock()
         .map_err(|_| DecoderError::Config("decoder variables are poisoned".into()))?;
-    for (name, value) in PRIOR_VARS.iter().zip(parts) {
+    let code = identity.map(|c| [&c.mean, &c.directions]);
+    let named = PRIOR_VARS.iter().zip(parts).chain(
+        code.into_iter()
+            .flat_map(|c| PRIOR_IDENTITY_VARS.iter().zip(c)),
+    );
+    if identity.is_none() && PRIOR_IDENTITY_VARS.iter().any(|n| vars.contains_key(*n)) {
+        return Err(DecoderError::Config(
+            "the decoder's prior has identity modes, none were fitted".into(),
+        ));
+    }
+    for (name, value) in named {
         let var = vars.get(*name).ok_or_else(|| {
             DecoderError::Config(format!("the decoder has no {name} (not miad-lp?)"))
         })?;
@@ -978,9 +1048,9 @@ mod tests {
         let coef = Tensor::randn(0f32, 1.0, (nl, 2), &dev).unwrap();
         let basis = Tensor::randn(0f32, 1.0, (2, nv), &dev).unwrap();
         let mu_m = Tensor::randn(0f32, 0.1, (1, nv), &dev).unwrap();
-        install_prior(&vars, [&mu_l, &coef, &basis, &mu_m]).unwrap();
+        install_prior(&vars, [&mu_l, &coef, &basis, &mu_m], None).unwrap();
         let wrong = Tensor::zeros((nl, 3), DType::F32, &dev).unwrap();
-        assert!(install_prior(&vars, [&mu_l, &wrong, &basis, &mu_m]).is_err());
+        assert!(install_prior(&vars, [&mu_l, &wrong, &basis, &mu_m], None).is_err());
         let (neutral, lm0, delta) = inputs(3, &pos);
         let feats = model.encode(&neutral).unwrap();
         let full = model.decode(&feats, &delta, &lm0).unwrap();
@@ -1003,16 +1073,21 @@ mod tests {
             .unwrap();
         assert!(diff(&lin, &want) < 1e-4, "{}", diff(&lin, &want));
         // the same parts as a standalone prior decode the same; parts that do not fit are refused
-        let standalone =
-            LinearPrior::from_parts([mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()])
-                .unwrap();
+        let standalone = LinearPrior::from_parts(
+            [mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()],
+            None,
+        )
+        .unwrap();
         let alone = standalone
             .decode(&standalone.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
         assert_eq!(diff(&alone, &lin), 0.0);
         assert!(
-            LinearPrior::from_parts([mu_l.clone(), coef.clone(), basis.t().unwrap(), mu_m.clone()])
-                .is_err()
+            LinearPrior::from_parts(
+                [mu_l.clone(), coef.clone(), basis.t().unwrap(), mu_m.clone()],
+                None
+            )
+            .is_err()
         );
         assert!(diff(&full, &lin) > 1e-5, "the network adds a residual");
         // the prior is frozen: no gradient reaches it, every other parameter gets one
@@ -1056,6 +1131,97 @@ mod tests {
             ..small_config(Variant::Miad)
         };
         assert!(MiadNet::fresh(lp_miad, h).is_err());
+    }
+
+    #[test]
+    fn an_identity_prior_is_bilinear_in_landmarks_and_the_neutral_code_and_reloads() {
+        let (h, pos) = hierarchy();
+        let cfg = MiadConfig {
+            prior_components: 2,
+            prior_identity_modes: 1,
+            ..small_config(Variant::MiadLp)
+        };
+        let (model, vars) = MiadNet::fresh(cfg.clone(), h.clone()).unwrap();
+        let dev = Device::Cpu;
+        let (nl, nv) = (15, 168 * 3);
+        let mu_l = Tensor::zeros((1, 2 * nl), DType::F32, &dev).unwrap();
+        let coef = Tensor::randn(0f32, 1.0, (2 * nl, 2), &dev).unwrap();
+        let basis = Tensor::randn(0f32, 1.0, (2, nv), &dev).unwrap();
+        let mu_m = Tensor::zeros((1, nv), DType::F32, &dev).unwrap();
+        let (neutral, lm0, delta) = inputs(2, &pos);
+        // the code direction is the neutral itself over its squared norm: code 1 for `neutral`,
+        // 3 for the neutral scaled by 3
+        let flat = neutral.reshape((1, nv)).unwrap();
+        let sq = flat
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let code = IdentityCode {
+            mean: Tensor::zeros((1, nv), DType::F32, &dev).unwrap(),
+            directions: (flat.t().unwrap() / f64::from(sq)).unwrap(),
+        };
+        // the shapes must match the model's: no code, or a code of the wrong size, is refused
+        assert!(install_prior(&vars, [&mu_l, &coef, &basis, &mu_m], None).is_err());
+        install_prior(&vars, [&mu_l, &coef, &basis, &mu_m], Some(&code)).unwrap();
+        let prior = model.prior_only().unwrap();
+        assert_eq!(prior.identity_modes(), 1);
+        let decode = |n: &Tensor| {
+            prior
+                .decode(&prior.encode(n).unwrap(), &delta, &lm0)
+                .unwrap()
+        };
+        // D = delta W_0 + c delta W_1 with [W_0; W_1] = coef basis
+        let w = coef.matmul(&basis).unwrap();
+        let d = delta.reshape((2, nl)).unwrap();
+        let want = |c: f64| {
+            let w0 = w.narrow(0, 0, nl).unwrap();
+            let w1 = w.narrow(0, nl, nl).unwrap();
+            (d.matmul(&w0).unwrap() + (d.matmul(&w1).unwrap() * c).unwrap())
+                .unwrap()
+                .reshape((2, 168, 3))
+                .unwrap()
+        };
+        assert!(diff(&decode(&neutral), &want(1.0)) < 1e-3);
+        let big = (&neutral * 3.0).unwrap();
+        assert!(diff(&decode(&big), &want(3.0)) < 1e-3);
+        assert!(diff(&decode(&big), &decode(&neutral)) > 1e-3);
+        // the full model adds the same prior, and a saved model reloads to the same outputs
+        let full = model
+            .decode(&model.encode(&big).unwrap(), &delta, &lm0)
+            .unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("miad_lp_id.safetensors");
+        MiadNet::save(&vars, &path).unwrap();
+        let (loaded, _) = MiadNet::load(cfg, h.clone(), &path).unwrap();
+        let again = loaded
+            .decode(&loaded.encode(&big).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert_eq!(diff(&full, &again), 0.0);
+        // standalone: parts and code must agree
+        let standalone = LinearPrior::from_parts(
+            [mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()],
+            Some(code.clone()),
+        )
+        .unwrap();
+        let alone = standalone
+            .decode(&standalone.encode(&big).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert!(diff(&alone, &decode(&big)) < 1e-6);
+        let short = IdentityCode {
+            mean: code.mean.clone(),
+            directions: code.directions.narrow(0, 0, nv - 3).unwrap(),
+        };
+        assert!(LinearPrior::from_parts([mu_l, coef, basis, mu_m], Some(short)).is_err());
+        // identity modes need a prior
+        let bad = MiadConfig {
+            prior_components: 0,
+            prior_identity_modes: 2,
+            ..small_config(Variant::Miad)
+        };
+        assert!(MiadNet::fresh(bad, h).is_err());
     }
 
     #[test]
