@@ -155,6 +155,28 @@ pub struct BenchReport {
     pub encoding: Encoding,
     pub http: Http,
     pub breakdown: BTreeMap<String, Breakdown>,
+    /// The ARKit curves (when the bundle ships an ARKit basis).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arkit: Option<ArkitBench>,
+}
+
+/// The ARKit rig: building a new neutral's basis, and the per-frame solve.
+#[derive(Debug, Clone, Serialize)]
+pub struct ArkitBench {
+    /// Frames of the generated sequence the solve is timed on.
+    pub frames: usize,
+    pub runs: usize,
+    /// Deformation transfer of the 53 ICT shapes onto a new neutral, plus its Gram matrix (median).
+    pub basis_build_ms: f64,
+    /// Per frame, projection `B^T D` and bounded solve, frames solved one by one (warm-started).
+    pub solve_us_per_frame: f64,
+    /// Per frame, the same with the sequence's projections done in one matrix product.
+    pub solve_sequence_us_per_frame: f64,
+    /// Per frame, the bounded solve alone on precomputed projections (warm-started).
+    pub bounded_solve_us_per_frame: f64,
+    /// Mean and worst per-frame residual (mm) of the timed sequence.
+    pub residual_mm_mean: f64,
+    pub residual_mm_max: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -361,6 +383,14 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
     tracing::info!(encode_ms = decoder.encode_ms, "bench: decoder");
     let pipeline = bench_pipeline(&generator, &label, plan.request_reps)?;
     tracing::info!(total_ms = pipeline.total_ms, "bench: in-process pipeline");
+    let arkit = bench_arkit(&generator, &label, plan.reps)?;
+    if let Some(a) = &arkit {
+        tracing::info!(
+            basis_build_ms = a.basis_build_ms,
+            solve_us_per_frame = a.solve_us_per_frame,
+            "bench: ARKit curves"
+        );
+    }
 
     let server_config = ServerConfig {
         addr: SocketAddr::from(([127, 0, 0, 1], 0)),
@@ -463,7 +493,83 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         encoding,
         http,
         breakdown,
+        arkit,
     })
+}
+
+/// Time the ARKit basis build for a new neutral (the template, scaled and sheared a little, so
+/// that the cache does not answer) and the per-frame solve on a generated sequence.
+fn bench_arkit(
+    generator: &BundleGenerator,
+    label: &str,
+    runs: usize,
+) -> Result<Option<ArkitBench>, BenchError> {
+    let Some(basis) = generator.arkit() else {
+        return Ok(None);
+    };
+    let runs = runs.max(1);
+    let template = &generator.template().vertices;
+    let mut build = Vec::new();
+    for run in 0..runs.min(5) {
+        let k = 1.0 + 0.01 * (run + 1) as f32;
+        let neutral: Vec<[f32; 3]> = template
+            .iter()
+            .map(|v| [v[0] * k + 0.02 * v[1], v[1] * k, v[2] * k])
+            .collect();
+        let t0 = Instant::now();
+        std::hint::black_box(basis.build_rig(&neutral).map_err(model_err("arkit"))?);
+        build.push(ms(t0.elapsed()));
+    }
+    let mut p = params(label);
+    p.output = crate::core::OutputKind::Displacements;
+    let frames = generator.generate_all(&p).map_err(model_err("arkit"))?;
+    let rig = basis.template_rig();
+    let displacements: Vec<&[[f32; 3]]> = frames.iter().map(|f| f.values.as_slice()).collect();
+    let n = displacements.len().max(1) as f64;
+    let (mut one, mut seq, mut bounded) = (Vec::new(), Vec::new(), Vec::new());
+    let mut solved = Vec::new();
+    let projections: Vec<(Vec<f64>, f64)> = displacements
+        .iter()
+        .map(|d| rig.projection(d))
+        .collect::<Result<_, _>>()
+        .map_err(model_err("arkit"))?;
+    for _ in 0..runs {
+        let t0 = Instant::now();
+        let mut previous: Option<Vec<f32>> = None;
+        for d in &displacements {
+            let f = rig
+                .solve(d, previous.as_deref())
+                .map_err(model_err("arkit"))?;
+            previous = Some(f.weights);
+        }
+        one.push(t0.elapsed().as_secs_f64() * 1e6 / n);
+        let t0 = Instant::now();
+        solved = rig
+            .solve_sequence(&displacements)
+            .map_err(model_err("arkit"))?;
+        seq.push(t0.elapsed().as_secs_f64() * 1e6 / n);
+        let t0 = Instant::now();
+        let mut warm: Option<Vec<f64>> = None;
+        for (b, norm) in &projections {
+            let f = rig.solve_projected(b, *norm, warm.as_deref());
+            warm = Some(f.weights.iter().map(|&w| f64::from(w)).collect());
+        }
+        bounded.push(t0.elapsed().as_secs_f64() * 1e6 / n);
+    }
+    let residuals: Vec<f64> = solved.iter().map(|f| f64::from(f.residual_mm)).collect();
+    if residuals.is_empty() {
+        return Err(model_err("arkit")("no frames were solved"));
+    }
+    Ok(Some(ArkitBench {
+        frames: displacements.len(),
+        runs,
+        basis_build_ms: median(&build),
+        solve_us_per_frame: median(&one),
+        solve_sequence_us_per_frame: median(&seq),
+        bounded_solve_us_per_frame: median(&bounded),
+        residual_mm_mean: residuals.iter().sum::<f64>() / residuals.len() as f64,
+        residual_mm_max: residuals.iter().copied().fold(0.0, f64::max),
+    }))
 }
 
 /// `high_smile` when the model has it, else its first label.
@@ -1386,6 +1492,19 @@ pub fn render_table(report: &BenchReport) -> String {
             parts.join(", "),
             b.dominant,
             100.0 * b.dominant_share
+        );
+    }
+    if let Some(a) = &report.arkit {
+        let _ = writeln!(
+            out,
+            "arkit: basis build {:.1} ms per new neutral; solve {:.1} us/frame ({:.1} us/frame over a sequence, bounded solve alone {:.1} us/frame); residual mean {:.4} mm, worst {:.4} mm over {} frames",
+            a.basis_build_ms,
+            a.solve_us_per_frame,
+            a.solve_sequence_us_per_frame,
+            a.bounded_solve_us_per_frame,
+            a.residual_mm_mean,
+            a.residual_mm_max,
+            a.frames
         );
     }
     out

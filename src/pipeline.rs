@@ -2,12 +2,14 @@
 //! bundle ([`BundleGenerator`], the real [`Generator`]). The request vocabulary and its one
 //! validation live in [`crate::core`].
 
+use crate::arkit::{ArkitBasis, DEFAULT_CACHE_CAPACITY};
 use crate::core::validate::check_label;
-use crate::core::{Frame, GenerateError, Generator, ModelInfo, Profile};
+use crate::core::{Frame, GenerateError, Generator, ModelInfo, Profile, RigProvider};
 use crate::mesh::Mesh;
 use crate::nn::decoders::{DecoderError, IdentityFeatures, MeshDecoder};
 use candle_core::Tensor;
 use std::ops::ControlFlow;
+use std::sync::Arc;
 
 // Re-exported from the vocabulary's old home for `cli/eval.rs`, which still imports them here.
 pub use crate::core::{GenerateParams, OutputKind};
@@ -19,10 +21,16 @@ pub const DECODE_CHUNK: usize = 8;
 pub struct BundleGenerator {
     bundle: crate::bundle::model::ModelBundle,
     info: ModelInfo,
+    /// The ARKit rig's basis (template rig built, custom neutrals cached), if the bundle has one.
+    arkit: Option<Arc<ArkitBasis>>,
 }
 
 impl BundleGenerator {
-    pub fn new(bundle: crate::bundle::model::ModelBundle) -> Self {
+    /// Wrap a loaded bundle; its ARKit basis (if any) is set up now: the transfer's factorisation
+    /// and the template's rig.
+    pub fn new(
+        bundle: crate::bundle::model::ModelBundle,
+    ) -> Result<Self, crate::bundle::model::BundleError> {
         let template = &bundle.topology.template;
         let info = ModelInfo {
             name: bundle.manifest.name.clone(),
@@ -38,12 +46,22 @@ impl BundleGenerator {
             fps_max: bundle.limits.fps_max,
             max_frames: bundle.limits.max_frames,
         };
-        Self { bundle, info }
+        let arkit = arkit_basis_of(&bundle)?.map(Arc::new);
+        Ok(Self {
+            bundle,
+            info,
+            arkit,
+        })
     }
 
     /// Load a bundle directory and wrap it.
     pub fn load(dir: &std::path::Path) -> Result<Self, crate::bundle::model::BundleError> {
-        crate::bundle::model::ModelBundle::load(dir).map(Self::new)
+        Self::new(crate::bundle::model::ModelBundle::load(dir)?)
+    }
+
+    /// The ARKit basis, when the bundle ships one.
+    pub fn arkit(&self) -> Option<&Arc<ArkitBasis>> {
+        self.arkit.as_ref()
     }
 
     pub fn bundle(&self) -> &crate::bundle::model::ModelBundle {
@@ -63,6 +81,37 @@ impl BundleGenerator {
     fn landmarks_of(&self, mesh: &[[f32; 3]]) -> Vec<[f32; 3]> {
         crate::mesh::gather_points(mesh, &self.bundle.topology.landmarks)
     }
+}
+
+/// The bundle's ARKit basis over its template's topology.
+fn arkit_basis_of(
+    bundle: &crate::bundle::model::ModelBundle,
+) -> Result<Option<ArkitBasis>, crate::bundle::model::BundleError> {
+    let Some(file) = &bundle.arkit_basis else {
+        return Ok(None);
+    };
+    let template = &bundle.topology.template;
+    let generic = Mesh::new(file.neutral.clone(), template.faces.clone());
+    let started = std::time::Instant::now();
+    let basis = ArkitBasis::new(
+        &generic,
+        &file.names,
+        &file.shapes,
+        &template.vertices,
+        &bundle.manifest.units,
+        DEFAULT_CACHE_CAPACITY,
+    )
+    .map_err(|e| crate::bundle::model::BundleError::Invalid {
+        file: bundle
+            .dir
+            .join(crate::bundle::arkit_basis::ARKIT_BASIS_FILE),
+        message: e.to_string(),
+    })?;
+    tracing::info!(
+        seconds = started.elapsed().as_secs_f64(),
+        "ARKit basis ready (template rig built)"
+    );
+    Ok(Some(basis))
 }
 
 fn internal(e: impl std::fmt::Display) -> GenerateError {
@@ -131,6 +180,13 @@ impl Generator for BundleGenerator {
 
     fn template(&self) -> &Mesh {
         &self.bundle.topology.template
+    }
+
+    fn rigs(&self) -> Vec<Arc<dyn RigProvider>> {
+        self.arkit
+            .iter()
+            .map(|a| a.clone() as Arc<dyn RigProvider>)
+            .collect()
     }
 
     fn generate(

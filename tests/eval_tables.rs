@@ -6,7 +6,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use fc4dfs::bundle::model::write_random_bundle;
+use fc4dfs::bundle::arkit_basis::ARKIT_BASIS_FILE;
+use fc4dfs::bundle::model::{Limits, pack, write_random_bundle};
 use serde_json::Value;
 
 const TOPOLOGY: &str = "models/default/topology.safetensors";
@@ -69,6 +70,13 @@ fn eval_writes_the_lstm_and_decoder_tables() {
         .map(|l| l.as_str().unwrap().to_string())
         .collect();
     write_random_bundle(&bundle, Path::new(TOPOLOGY), &labels, 1).unwrap();
+    // the shipped ARKit basis, so that Table 1 reports the ARKit fit residual
+    std::fs::copy(
+        Path::new("models/default").join(ARKIT_BASIS_FILE),
+        bundle.join(ARKIT_BASIS_FILE),
+    )
+    .unwrap();
+    pack(&bundle, labels.clone(), Limits::default()).unwrap();
     fc4dfs(&[
         "train",
         "lstm",
@@ -221,6 +229,10 @@ fn eval_writes_the_lstm_and_decoder_tables() {
     );
     for row in decoded {
         assert_quality(row);
+        let mean = row["arkit_residual_mm"].as_f64().unwrap_or(f64::NAN);
+        let worst = row["arkit_residual_mm_worst"].as_f64().unwrap_or(f64::NAN);
+        assert!(mean.is_finite() && mean >= 0.0 && worst >= mean, "{row}");
+        assert!(row["arkit_residual_worst_label"].is_string(), "{row}");
     }
     let gt = rows.iter().find(|r| r["pipeline"] == "gt").unwrap();
     assert!(gt.get("noise_ratio_median").is_none(), "{gt}");

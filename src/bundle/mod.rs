@@ -1,5 +1,6 @@
 //! Model bundles: manifest, topology file, weights, checksums, load/save.
 
+pub mod arkit_basis;
 pub mod manifest;
 pub mod template;
 pub mod tensors;

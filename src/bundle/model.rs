@@ -1,5 +1,6 @@
 //! A loaded model bundle: manifest, checksums, topology and the networks, all checked at load.
 
+use super::arkit_basis::{ARKIT_BASIS_FILE, ArkitBasisFile};
 use super::manifest::{Manifest, ManifestError};
 use super::topology::{Topology, TopologyError};
 use crate::nn::classifier::{ClassifierConfig, ExpressionClassifier};
@@ -93,6 +94,8 @@ pub struct ModelBundle {
     pub landmarks: LandmarkGenerator,
     pub decoder: Decoder,
     pub classifier: Option<ExpressionClassifier>,
+    /// The generic shapes of the ARKit rig, when the bundle ships `arkit_basis.safetensors`.
+    pub arkit_basis: Option<ArkitBasisFile>,
 }
 
 impl ModelBundle {
@@ -143,6 +146,7 @@ impl ModelBundle {
         let landmarks = load_landmarks(dir, &manifest_path, &manifest, labels.len())?;
         let decoder = load_decoder(dir, &manifest_path, &manifest, &topology)?;
         let classifier = load_classifier(dir, &manifest_path, &manifest)?;
+        let arkit_basis = load_arkit_basis(dir, &manifest, topology.template.vertices.len())?;
         Ok(Self {
             dir: dir.to_path_buf(),
             manifest,
@@ -153,8 +157,24 @@ impl ModelBundle {
             landmarks,
             decoder,
             classifier,
+            arkit_basis,
         })
     }
+}
+
+/// The ARKit basis, if the manifest lists it (checksummed with the other files).
+fn load_arkit_basis(
+    dir: &Path,
+    manifest: &Manifest,
+    vertex_count: usize,
+) -> Result<Option<ArkitBasisFile>, BundleError> {
+    if !manifest.files.contains_key(ARKIT_BASIS_FILE) {
+        return Ok(None);
+    }
+    let path = dir.join(ARKIT_BASIS_FILE);
+    ArkitBasisFile::load(&path, vertex_count)
+        .map(Some)
+        .map_err(|e| invalid(&path, e.to_string()))
 }
 
 fn invalid(file: &Path, message: String) -> BundleError {
@@ -351,6 +371,9 @@ pub fn pack(dir: &Path, labels: Vec<String>, limits: Limits) -> Result<Manifest,
     extra.insert(KEY_DECODER.into(), decoder);
     extra.insert(KEY_LIMITS.into(), json(&limits, &manifest_path)?);
     let mut files = vec![TOPOLOGY_FILE, FC_LSTM_FILE, MIADNET_FILE];
+    if dir.join(ARKIT_BASIS_FILE).exists() {
+        files.push(ARKIT_BASIS_FILE);
+    }
     if dir.join(CLASSIFIER_FILE).exists() {
         let cls = read_json("classifier.json")?;
         let cfg = cls

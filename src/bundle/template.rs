@@ -1,5 +1,6 @@
 //! `template build`: a bundle's topology file and manifest from the face model.
 
+use super::arkit_basis::{ARKIT_BASIS_FILE, ArkitBasisError, ArkitBasisFile};
 use super::manifest::{
     MANIFEST_FORMAT_VERSION, Manifest, ManifestError, TopologySection, sha256_file,
 };
@@ -29,6 +30,8 @@ pub enum TemplateError {
     Topology(#[from] TopologyError),
     #[error(transparent)]
     Manifest(#[from] ManifestError),
+    #[error(transparent)]
+    ArkitBasis(#[from] ArkitBasisError),
 }
 
 /// What `template build` writes.
@@ -85,6 +88,8 @@ pub fn write_template_bundle(
     })?;
     let topo_path = out.join(TOPOLOGY_FILE);
     topo.save(&topo_path)?;
+    let basis_path = out.join(ARKIT_BASIS_FILE);
+    ArkitBasisFile::from_model(model).save(&basis_path, &model_source(model))?;
     let manifest_path = out.join(MANIFEST_FILE);
     let mut manifest = if manifest_path.exists() {
         Manifest::load(&manifest_path)?
@@ -94,14 +99,25 @@ pub fn write_template_bundle(
     update_manifest(&mut manifest, model, topo, opts)?;
     let old = manifest.files.get(TOPOLOGY_FILE).cloned();
     manifest.record_file(out, TOPOLOGY_FILE)?;
+    manifest.record_file(out, ARKIT_BASIS_FILE)?;
     if old.is_some()
         && old != manifest.files.get(TOPOLOGY_FILE).cloned()
-        && manifest.files.len() > 1
+        && manifest.files.len() > 2
     {
         tracing::warn!("the topology changed: networks trained on the old one must be retrained");
     }
     manifest.save(&manifest_path)?;
     Ok(manifest)
+}
+
+/// Where the ARKit basis came from: the face model's file name and region.
+fn model_source(model: &FaceModel) -> String {
+    let name = model
+        .path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!("{name}, region {}", model.region.as_str())
 }
 
 fn new_manifest(model: &FaceModel, topo: &Topology, opts: &TemplateOptions) -> Manifest {

@@ -706,6 +706,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
         mesh_identities: args.mesh_identities,
         mesh_lengths: args.mesh_lengths.clone(),
         fps: 30.0,
+        arkit: generator.arkit().cloned(),
     };
     let lstm_path = args
         .bundle
@@ -796,7 +797,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
             "provenance": provenance(args, ds)}),
     )?;
     let md = format!(
-        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. The `*/s2d` rows use the ablation models `ablations/lm_lstm_tw0p3` and `{}` (trained on the same identities as the bundle); `fc+tl/lp` decodes with the linear prior of the bundle's `miad-lp` decoder alone (what its network improves on); compare each pipeline with the label-mean row of its decoder. Quality (docs/metrics.md): noise ratio `r(gen)/r(gt)` at the apex frame, per label, its median and worst label (1 = as smooth as the data); extra flipped triangles, worst frame, generated minus ground truth, worst label; LVE, the largest lip-vertex error per frame; jerk ratio, generated over ground truth.\n\n{}\n![ground truth above generated](e2e.png)\n",
+        "# End-to-end evaluation (paper Table 1 on ICT-4D)\n\nBundle `{}`, test identities of `{}`. {note}. Errors in mm. The `*/s2d` rows use the ablation models `ablations/lm_lstm_tw0p3` and `{}` (trained on the same identities as the bundle); `fc+tl/lp` decodes with the linear prior of the bundle's `miad-lp` decoder alone (what its network improves on); compare each pipeline with the label-mean row of its decoder. Quality (docs/metrics.md): noise ratio `r(gen)/r(gt)` at the apex frame, per label, its median and worst label (1 = as smooth as the data); extra flipped triangles, worst frame, generated minus ground truth, worst label; LVE, the largest lip-vertex error per frame; jerk ratio, generated over ground truth; ARKit fit, the RMS residual (mm) of the decoded frames' ARKit-52 solve on the test neutral's rig (docs/formats.md), per label averaged over its frames, then the mean and the worst of the labels.\n\n{}\n![ground truth above generated](e2e.png)\n",
         bundle.manifest.name,
         args.data.display(),
         s2d_path

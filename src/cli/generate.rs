@@ -1,5 +1,6 @@
 //! `fc4dfs generate`: offline generation through the same pipeline as the server, to OBJ
-//! frames, GLB, NDJSON or FC4D.
+//! frames, GLB, NDJSON or FC4D, or as ARKit-52 curves (`arkit` JSON, Live Link Face CSV, a GLB of
+//! the neutral's 52 ARKit morph targets with `--rig arkit`).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -7,7 +8,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 
-use fc4dfs::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
+use fc4dfs::arkit::ARKIT_NAMES;
+use fc4dfs::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec, RigFrame};
+use fc4dfs::export::arkit::{self, ArkitDocument, CurveHeader, live_link_csv};
 use fc4dfs::export::{SequenceHeader, fc4d, glb, ndjson, obj_dir, output_kind_name};
 use fc4dfs::pipeline::BundleGenerator;
 
@@ -19,6 +22,18 @@ pub enum FormatArg {
     Glb,
     Ndjson,
     Fc4d,
+    /// ARKit-52 curves, one JSON document.
+    Arkit,
+    /// Live Link Face's CSV of the ARKit curves (Unreal's Live Link Face import).
+    #[value(name = "livelink-csv")]
+    LivelinkCsv,
+}
+
+/// What the frames are delivered as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RigArg {
+    Vertex,
+    Arkit,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -56,9 +71,13 @@ pub struct GenerateArgs {
     pub include_landmarks: bool,
     #[arg(long, env = "FC4DFS_OUT")]
     pub out: PathBuf,
-    /// Output format; default from the extension of --out (.glb, .ndjson, .fc4d), else obj-dir.
+    /// Output format; default from the extension of --out (.glb, .ndjson, .fc4d, .csv), else obj-dir.
     #[arg(long, value_enum, env = "FC4DFS_FORMAT")]
     pub format: Option<FormatArg>,
+    /// `arkit`: a GLB of the neutral's 52 ARKit morph targets and their weight curves (glb), or
+    /// the curves as NDJSON lines (ndjson); `arkit` and `livelink-csv` imply it.
+    #[arg(long, value_enum, default_value = "vertex", env = "FC4DFS_RIG")]
+    pub rig: RigArg,
     /// Model bundle directory.
     #[arg(long, default_value = "models/default", env = "FC4DFS_MODEL")]
     pub model: PathBuf,
@@ -70,6 +89,7 @@ fn format_of(args: &GenerateArgs) -> FormatArg {
             Some("glb") => FormatArg::Glb,
             Some("ndjson") => FormatArg::Ndjson,
             Some("fc4d") => FormatArg::Fc4d,
+            Some("csv") => FormatArg::LivelinkCsv,
             _ => FormatArg::ObjDir,
         })
 }
@@ -83,7 +103,16 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
         Some(path) => Some(fc4dfs::mesh::read_mesh(path)?.vertices),
         None => None,
     };
-    let output = if args.displacements && matches!(format, FormatArg::Ndjson | FormatArg::Fc4d) {
+    let curves =
+        args.rig == RigArg::Arkit || matches!(format, FormatArg::Arkit | FormatArg::LivelinkCsv);
+    if curves && matches!(format, FormatArg::ObjDir | FormatArg::Fc4d) {
+        anyhow::bail!(
+            "--rig arkit works with --format glb, ndjson, arkit or livelink-csv, not {format:?}"
+        );
+    }
+    let output = if curves
+        || (args.displacements && matches!(format, FormatArg::Ndjson | FormatArg::Fc4d))
+    {
         OutputKind::Displacements
     } else {
         OutputKind::Positions
@@ -111,13 +140,97 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
         .neutral
         .clone()
         .unwrap_or_else(|| generator.template().vertices.clone());
-    write_output(&generator, &params, &base, &frames, format, &args.out)?;
+    if curves {
+        write_curves(&generator, &params, &base, &frames, format, &args.out)?;
+    } else {
+        write_output(&generator, &params, &base, &frames, format, &args.out)?;
+    }
     tracing::info!(
         frames = frames.len(),
         seconds = started.elapsed().as_secs_f64(),
         out = %args.out.display(),
         "generated"
     );
+    Ok(())
+}
+
+/// The ARKit curve outputs: solve every frame's displacement on the neutral's rig, then write.
+fn write_curves(
+    generator: &BundleGenerator,
+    params: &GenerateParams,
+    neutral: &[[f32; 3]],
+    frames: &[Frame],
+    format: FormatArg,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let basis = generator.arkit().ok_or_else(|| {
+        anyhow::anyhow!("this bundle has no ARKit basis (arkit_basis.safetensors); rebuild it with `fc4dfs template build`")
+    })?;
+    let started = std::time::Instant::now();
+    let rig = basis.rig_for(neutral)?;
+    let basis_seconds = started.elapsed().as_secs_f64();
+    let displacements: Vec<&[[f32; 3]]> = frames.iter().map(|f| f.values.as_slice()).collect();
+    let started = std::time::Instant::now();
+    let solved: Vec<RigFrame> = rig
+        .solve_sequence(&displacements)?
+        .into_iter()
+        .map(|f| RigFrame {
+            weights: f.weights,
+            residual_mm: f.residual_mm,
+        })
+        .collect();
+    let residuals: Vec<f32> = solved.iter().map(|f| f.residual_mm).collect();
+    tracing::info!(
+        basis_seconds,
+        solve_seconds = started.elapsed().as_secs_f64(),
+        residual_mm_mean = residuals.iter().sum::<f32>() / residuals.len().max(1) as f32,
+        residual_mm_max = residuals.iter().copied().fold(0.0f32, f32::max),
+        "ARKit curves solved"
+    );
+    let info = generator.info();
+    let header = CurveHeader {
+        rig: "arkit".into(),
+        model: info.name.clone(),
+        label: params.label.clone(),
+        profile: params.profile.as_str().to_string(),
+        fps: params.fps,
+        names: ARKIT_NAMES.iter().map(|n| n.to_string()).collect(),
+    };
+    let write = |bytes: &[u8]| {
+        std::fs::write(out, bytes).with_context(|| format!("cannot write {}", out.display()))
+    };
+    match format {
+        FormatArg::Arkit => write(&serde_json::to_vec(&ArkitDocument::new(header, &solved))?)?,
+        FormatArg::LivelinkCsv => {
+            write(live_link_csv(&ARKIT_NAMES, params.fps, &solved)?.as_bytes())?
+        }
+        FormatArg::Ndjson => {
+            let mut text = arkit::header_line(&header)?;
+            for (i, f) in solved.iter().enumerate() {
+                text.extend(arkit::frame_line(i, params.fps, f)?);
+            }
+            text.extend(ndjson::done_line(solved.len()));
+            write(&text)?
+        }
+        FormatArg::Glb => {
+            let targets = rig.shapes();
+            let weights: Vec<Vec<f32>> = solved.iter().map(|f| f.weights.clone()).collect();
+            let bytes = glb::write_rig_glb(&glb::RigGlbInput {
+                name: &params.label,
+                neutral,
+                faces: &generator.template().faces,
+                target_names: &ARKIT_NAMES,
+                targets: &targets,
+                weights: &weights,
+                fps: params.fps,
+                interpolation: glb::Interpolation::Linear,
+            })?;
+            write(&bytes)?
+        }
+        FormatArg::ObjDir | FormatArg::Fc4d => {
+            anyhow::bail!("{format:?} carries vertex data only")
+        }
+    }
     Ok(())
 }
 
@@ -189,6 +302,9 @@ fn write_output(
                 w.write_frame(f)?;
             }
             w.finish()?.flush()?;
+        }
+        FormatArg::Arkit | FormatArg::LivelinkCsv => {
+            anyhow::bail!("{format:?} is an ARKit curve format")
         }
     }
     Ok(())

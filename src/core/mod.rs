@@ -6,9 +6,11 @@
 //! command line are two faces on it (see `docs/architecture.md`).
 
 pub mod observe;
+pub mod rig;
 pub mod validate;
 
 pub use observe::{GenerationObserver, observe, report_decode_batch};
+pub use rig::{Rig, RigFrame, RigProvider, RigSolver};
 pub use validate::{RequestSpec, resolve};
 
 use crate::mesh::Mesh;
@@ -152,4 +154,12 @@ pub trait Generator: Send + Sync {
         params: &GenerateParams,
         sink: &mut dyn FnMut(Frame) -> ControlFlow<()>,
     ) -> Result<usize, GenerateError>;
+    /// The blendshape rigs this generator can answer in besides vertices (none by default).
+    fn rigs(&self) -> Vec<std::sync::Arc<dyn RigProvider>> {
+        Vec::new()
+    }
+    /// The provider of `rig`, if this generator has it.
+    fn rig(&self, rig: Rig) -> Option<std::sync::Arc<dyn RigProvider>> {
+        self.rigs().into_iter().find(|p| p.rig() == rig)
+    }
 }

@@ -4,10 +4,12 @@
 //! label-and-profile's mean training landmark trajectory added to the test neutral's
 //! landmarks, then decoded) and `fc+tl/<decoder>` (the bundle's FC-LSTM rollout, decoded).
 //! Beside E_mesh, every decoded row reports the surface and motion quality of
-//! [`super::quality`] (noise ratio, extra flipped triangles, LVE, jerk ratio).
+//! [`super::quality`] (noise ratio, extra flipped triangles, LVE, jerk ratio) and, when the
+//! bundle has an ARKit basis, the residual of the decoded frames' ARKit-52 fit.
 
 use super::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
 use super::quality::{QualityAcc, QualityContext, QualitySummary};
+use crate::arkit::ArkitBasis;
 use crate::bundle::model::ModelBundle;
 use crate::data::{DataError, Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
@@ -53,6 +55,14 @@ pub struct E2eRow {
     /// Surface and motion quality of the decoded meshes (rows with E_mesh only).
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     pub quality: Option<QualitySummary>,
+    /// The ARKit fit residual (mm) of the decoded frames: per label the mean over its frames,
+    /// then the mean over the labels, the worst label and its name.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arkit_residual_mm: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arkit_residual_mm_worst: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub arkit_residual_worst_label: Option<String>,
 }
 
 /// Settings of [`evaluate_e2e`].
@@ -64,6 +74,8 @@ pub struct E2eConfig {
     /// ... and at these of `lengths` only (empty: all of them).
     pub mesh_lengths: Vec<usize>,
     pub fps: f32,
+    /// Fit the decoded frames with this ARKit basis and report the residual (`None`: skip).
+    pub arkit: Option<std::sync::Arc<ArkitBasis>>,
 }
 
 impl E2eConfig {
@@ -140,6 +152,49 @@ struct Acc {
 struct MeshAcc {
     stats: MeanStd,
     sequences: usize,
+    /// Per label: the ARKit fit residuals' sum (mm) and frame count.
+    arkit: BTreeMap<usize, (f64, usize)>,
+}
+
+impl MeshAcc {
+    /// Mean over labels of each label's mean residual, and the worst label.
+    fn arkit_summary(&self) -> Option<(f64, f64, usize)> {
+        let means: Vec<(usize, f64)> = self
+            .arkit
+            .iter()
+            .filter(|(_, (_, n))| *n > 0)
+            .map(|(&l, (sum, n))| (l, sum / *n as f64))
+            .collect();
+        let worst = means.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1))?;
+        let mean = means.iter().map(|m| m.1).sum::<f64>() / means.len() as f64;
+        Some((mean, worst.1, worst.0))
+    }
+}
+
+/// Each decoded frame's ARKit fit residual (mm) on `neutral`'s rig (frame 0, the neutral, skipped).
+fn arkit_residuals(
+    basis: &ArkitBasis,
+    neutral: &[[f32; 3]],
+    meshes: &[Vec<[f32; 3]>],
+) -> Result<Vec<f64>, EvalError> {
+    let rig = basis.rig_for(neutral).map_err(model_err)?;
+    let displacements: Vec<Vec<[f32; 3]>> = meshes
+        .iter()
+        .skip(1)
+        .map(|m| {
+            m.iter()
+                .zip(neutral)
+                .map(|(p, n)| std::array::from_fn(|c| p[c] - n[c]))
+                .collect()
+        })
+        .collect();
+    let refs: Vec<&[[f32; 3]]> = displacements.iter().map(Vec::as_slice).collect();
+    Ok(rig
+        .solve_sequence(&refs)
+        .map_err(model_err)?
+        .iter()
+        .map(|f| f64::from(f.residual_mm))
+        .collect())
 }
 
 impl Acc {
@@ -370,6 +425,12 @@ pub fn evaluate_pipelines(
                     a.quality
                         .push(info.label, &quality.sequence(&meshes, gt_m, mm));
                     a.mesh.sequences += 1;
+                    if let Some(basis) = &cfg.arkit {
+                        let r = arkit_residuals(basis, &neutral, &meshes)?;
+                        let e = a.mesh.arkit.entry(info.label).or_insert((0.0, 0));
+                        e.0 += r.iter().sum::<f64>();
+                        e.1 += r.len();
+                    }
                 }
             }
             // identities' sequences are contiguous: drop a face's cache once it is done
@@ -380,6 +441,7 @@ pub fn evaluate_pipelines(
         }
         for ((p, profile), a) in acc {
             let learned = !matches!(pipelines[p].landmarks, LandmarkSource::GroundTruth);
+            let arkit = a.mesh.arkit_summary();
             rows.push(E2eRow {
                 pipeline: pipelines[p].name.clone(),
                 profile: profile.as_str().into(),
@@ -392,6 +454,9 @@ pub fn evaluate_pipelines(
                 sequences: a.total.max(if learned { 1 } else { 0 }),
                 mesh_sequences: a.mesh.sequences,
                 quality: (learned && a.mesh.sequences > 0).then(|| a.quality.summary(ds.labels())),
+                arkit_residual_mm: arkit.map(|a| a.0),
+                arkit_residual_mm_worst: arkit.map(|a| a.1),
+                arkit_residual_worst_label: arkit.and_then(|a| ds.labels().get(a.2).cloned()),
             });
         }
         tracing::info!(frames = n, "e2e length done");
@@ -403,12 +468,12 @@ pub fn evaluate_pipelines(
 pub fn e2e_markdown(rows: &[E2eRow]) -> String {
     let f = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |v| format!("{v:.d$}"));
     let mut s = String::from(
-        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio | CA |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio | ARKit fit (mm) mean / worst | CA |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let q = r.quality.as_ref();
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.pipeline,
             r.profile,
             r.frames,
@@ -427,6 +492,11 @@ pub fn e2e_markdown(rows: &[E2eRow]) -> String {
             )),
             f(q.and_then(|q| q.lve_mm), 3),
             f(q.and_then(|q| q.jerk_ratio), 2),
+            r.arkit_residual_mm.map_or("-".into(), |m| format!(
+                "{m:.4} / {} ({})",
+                f(r.arkit_residual_mm_worst, 4),
+                r.arkit_residual_worst_label.as_deref().unwrap_or("-")
+            )),
             r.ca.map_or("-".into(), |c| format!("{:.1}%", c * 100.0))
         ));
     }

@@ -74,13 +74,122 @@ pub fn write_glb(input: &GlbInput<'_>) -> Result<Vec<u8>, ExportError> {
     let input_accessor = builder.scalar_accessor(&times, true);
     let output_accessor = builder.scalar_accessor(&one_hot_weights(input.frames.len()), false);
     let (root, bin) = builder.into_root(
-        input,
+        &Animated {
+            name: input.name,
+            interpolation: input.interpolation,
+            target_names: None,
+        },
         [positions, normals, indices],
         targets,
         [input_accessor, output_accessor],
-    );
+    )?;
     let json_bytes = root.to_vec()?;
     Ok(glb_container(&json_bytes, &bin))
+}
+
+/// A GLB of a blendshape rig: the neutral, one morph target per named shape (`mesh.extras.targetNames`,
+/// which three.js, Blender and the Khronos validator read), and one animation of the `weights`
+/// path keyed per frame. Its size grows by one weight per shape and frame.
+#[derive(Debug, Clone, Copy)]
+pub struct RigGlbInput<'a> {
+    pub name: &'a str,
+    pub neutral: &'a [[f32; 3]],
+    pub faces: &'a [[u32; 3]],
+    pub target_names: &'a [&'a str],
+    /// Per shape, its offsets from `neutral`.
+    pub targets: &'a [Vec<[f32; 3]>],
+    /// Per frame, one weight per shape.
+    pub weights: &'a [Vec<f32>],
+    pub fps: f32,
+    pub interpolation: Interpolation,
+}
+
+/// Write a rig GLB into memory. Targets are stored as sparse accessors of the vertices they move.
+pub fn write_rig_glb(input: &RigGlbInput<'_>) -> Result<Vec<u8>, ExportError> {
+    check_rig_input(input)?;
+    let mut builder = Builder::default();
+    let positions =
+        builder.vec3_accessor(input.neutral, Some(json::buffer::Target::ArrayBuffer), true);
+    let normals = builder.vec3_accessor(
+        &vertex_normals(input.neutral, input.faces),
+        Some(json::buffer::Target::ArrayBuffer),
+        false,
+    );
+    let indices = builder.index_accessor(input.faces);
+    let targets = input
+        .targets
+        .iter()
+        .map(|offsets| json::mesh::MorphTarget {
+            positions: Some(builder.sparse_vec3_accessor(offsets)),
+            normals: None,
+            tangents: None,
+        })
+        .collect::<Vec<_>>();
+    let times: Vec<f32> = (0..input.weights.len())
+        .map(|i| i as f32 / input.fps)
+        .collect();
+    let flat: Vec<f32> = input.weights.iter().flatten().copied().collect();
+    let input_accessor = builder.scalar_accessor(&times, true);
+    let output_accessor = builder.scalar_accessor(&flat, false);
+    let (root, bin) = builder.into_root(
+        &Animated {
+            name: input.name,
+            interpolation: input.interpolation,
+            target_names: Some(input.target_names),
+        },
+        [positions, normals, indices],
+        targets,
+        [input_accessor, output_accessor],
+    )?;
+    let json_bytes = root.to_vec()?;
+    Ok(glb_container(&json_bytes, &bin))
+}
+
+fn check_rig_input(input: &RigGlbInput<'_>) -> Result<(), ExportError> {
+    let v = input.neutral.len();
+    let n = input.target_names.len();
+    if v == 0 || input.faces.is_empty() || input.weights.is_empty() || n == 0 {
+        return Err(ExportError::Invalid(
+            "a rig GLB needs vertices, faces, shapes and at least one frame".into(),
+        ));
+    }
+    if !(input.fps.is_finite() && input.fps > 0.0) {
+        return Err(ExportError::Invalid(format!(
+            "fps {} is not positive",
+            input.fps
+        )));
+    }
+    if input.faces.iter().flatten().any(|&i| i as usize >= v) {
+        return Err(ExportError::Invalid(format!(
+            "a face refers past {v} vertices"
+        )));
+    }
+    if input.targets.len() != n || input.targets.iter().any(|t| t.len() != v) {
+        return Err(ExportError::Invalid(format!(
+            "{} targets for {n} names and {v} vertices",
+            input.targets.len()
+        )));
+    }
+    if let Some(i) = input.weights.iter().position(|w| w.len() != n) {
+        return Err(ExportError::Invalid(format!(
+            "frame {i} has {} weights for {n} shapes",
+            input.weights[i].len()
+        )));
+    }
+    let finite = input.neutral.iter().flatten().all(|x| x.is_finite())
+        && input
+            .targets
+            .iter()
+            .flatten()
+            .flatten()
+            .all(|x| x.is_finite())
+        && input.weights.iter().flatten().all(|x| x.is_finite());
+    if !finite {
+        return Err(ExportError::Invalid(
+            "a rig GLB input holds non-finite values".into(),
+        ));
+    }
+    Ok(())
 }
 
 fn check_input(input: &GlbInput<'_>) -> Result<(), ExportError> {
@@ -262,6 +371,61 @@ impl Builder {
         )
     }
 
+    /// A morph target's POSITION accessor holding only the vertices it moves. A target that
+    /// moves none still lists vertex 0 (as zero): importers such as the `gltf` crate want a
+    /// buffer view or a sparse part on every accessor.
+    fn sparse_vec3_accessor(&mut self, data: &[[f32; 3]]) -> json::Index<json::Accessor> {
+        let mut moved: Vec<u32> = (0..data.len() as u32)
+            .filter(|&i| data[i as usize] != [0.0; 3])
+            .collect();
+        if moved.is_empty() {
+            moved.push(0);
+        }
+        let (lo, hi) = vec3_bounds(data);
+        let sparse = Some({
+            let values: Vec<[f32; 3]> = moved.iter().map(|&i| data[i as usize]).collect();
+            let indices_view = self.push_view(bytemuck::cast_slice(&moved), None);
+            let values_view = self.push_view(bytemuck::cast_slice(&values), None);
+            json::accessor::sparse::Sparse {
+                count: USize64(moved.len() as u64),
+                indices: json::accessor::sparse::Indices {
+                    buffer_view: indices_view,
+                    byte_offset: USize64(0),
+                    component_type: Valid(json::accessor::IndexComponentType(
+                        json::accessor::ComponentType::U32,
+                    )),
+                    extensions: None,
+                    extras: Default::default(),
+                },
+                values: json::accessor::sparse::Values {
+                    buffer_view: values_view,
+                    byte_offset: USize64(0),
+                    extensions: None,
+                    extras: Default::default(),
+                },
+                extensions: None,
+                extras: Default::default(),
+            }
+        });
+        self.accessors.push(json::Accessor {
+            buffer_view: None,
+            byte_offset: None,
+            count: USize64(data.len() as u64),
+            component_type: Valid(json::accessor::GenericComponentType(
+                json::accessor::ComponentType::F32,
+            )),
+            extensions: None,
+            extras: Default::default(),
+            type_: Valid(json::accessor::Type::Vec3),
+            min: Some(lo),
+            max: Some(hi),
+            name: None,
+            normalized: false,
+            sparse,
+        });
+        json::Index::new(self.accessors.len() as u32 - 1)
+    }
+
     fn scalar_accessor(&mut self, data: &[f32], bounds: bool) -> json::Index<json::Accessor> {
         let view = self.push_view(bytemuck::cast_slice(data), None);
         let bounds = bounds.then(|| {
@@ -309,11 +473,11 @@ impl Builder {
     /// The glTF document over the accumulated views and accessors, and the BIN chunk's data.
     fn into_root(
         self,
-        input: &GlbInput<'_>,
+        input: &Animated<'_>,
         [positions, normals, indices]: [json::Index<json::Accessor>; 3],
         targets: Vec<json::mesh::MorphTarget>,
         [times, weights]: [json::Index<json::Accessor>; 2],
-    ) -> (json::Root, Vec<u8>) {
+    ) -> Result<(json::Root, Vec<u8>), ExportError> {
         let mut root = json::Root {
             asset: json::Asset {
                 generator: Some(format!("fc4dfs {}", env!("CARGO_PKG_VERSION"))),
@@ -335,9 +499,15 @@ impl Builder {
             (Valid(json::mesh::Semantic::Positions), positions),
             (Valid(json::mesh::Semantic::Normals), normals),
         ]);
+        let extras = match input.target_names {
+            Some(names) => Some(serde_json::value::to_raw_value(
+                &serde_json::json!({ "targetNames": names }),
+            )?),
+            None => Default::default(),
+        };
         let mesh = root.push(json::Mesh {
             extensions: None,
-            extras: Default::default(),
+            extras,
             name: Some(input.name.to_string()),
             primitives: vec![json::mesh::Primitive {
                 attributes,
@@ -364,12 +534,20 @@ impl Builder {
         root.scene = Some(scene);
         root.animations
             .push(weights_animation(input, node, times, weights));
-        (root, self.bin)
+        Ok((root, self.bin))
     }
 }
 
+/// What the document around the morph targets needs: names and the animation's interpolation.
+struct Animated<'a> {
+    name: &'a str,
+    interpolation: Interpolation,
+    /// `mesh.extras.targetNames`, when the targets have names.
+    target_names: Option<&'a [&'a str]>,
+}
+
 fn weights_animation(
-    input: &GlbInput<'_>,
+    input: &Animated<'_>,
     node: json::Index<json::Node>,
     times: json::Index<json::Accessor>,
     weights: json::Index<json::Accessor>,

@@ -1,6 +1,7 @@
 //! Sequence exporters: NDJSON lines, the FC4D binary stream, one JSON document, GLB with morph-target
 //! animation, and a folder of OBJ files. Shared by the server and the offline `generate` command.
 
+pub mod arkit;
 pub mod fc4d;
 pub mod glb;
 pub mod json;

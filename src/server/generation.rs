@@ -4,8 +4,9 @@
 
 use super::error::ApiError;
 use super::metrics::Metrics;
-use super::request::{Format, Interpolation, Precision, Prepared};
-use crate::core::{Frame, GenerateParams, Generator, OutputKind};
+use super::request::{Format, Interpolation, Precision, Prepared, RigHandle};
+use crate::core::{Frame, GenerateParams, Generator, OutputKind, RigFrame, RigSolver};
+use crate::export::arkit::{self, CurveHeader};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::export::{SequenceHeader, glb, json, ndjson};
 use axum::body::Bytes;
@@ -42,6 +43,9 @@ pub trait Encoder: Send {
 
 /// The encoder of a prepared request's format; `faces` are the template's (GLB only).
 pub fn encoder_for(prepared: &Prepared, faces: &[[u32; 3]]) -> Box<dyn Encoder> {
+    if let Some(rig) = &prepared.rig {
+        return Box::new(CurveEncoder::new(prepared, rig, faces));
+    }
     let header = prepared.header.clone();
     match prepared.format {
         Format::Ndjson => Box::new(NdjsonEncoder { header }),
@@ -57,6 +61,11 @@ pub fn encoder_for(prepared: &Prepared, faces: &[[u32; 3]]) -> Box<dyn Encoder> 
             frames: 0,
         }),
         Format::Json => Box::new(JsonEncoder {
+            header,
+            frames: Vec::new(),
+        }),
+        // without a rig (refused at preparation), curve formats fall back to the JSON document
+        Format::Arkit | Format::LivelinkCsv => Box::new(JsonEncoder {
             header,
             frames: Vec::new(),
         }),
@@ -185,6 +194,143 @@ impl Encoder for GlbEncoder {
     }
     fn fail(&mut self, _error: &ApiError) -> Option<Bytes> {
         None
+    }
+}
+
+/// The curve formats (`rig: arkit`): each frame's displacement is solved for the rig's weights on
+/// the worker as it comes; the rig of the request's neutral is fetched (or built) at `begin`.
+struct CurveEncoder {
+    provider: RigHandle,
+    /// The request's neutral in model units (`None`: the template).
+    neutral: Option<Vec<[f32; 3]>>,
+    solver: Option<Arc<dyn RigSolver>>,
+    /// Model units to response units (frames arrive scaled).
+    output_scale: f32,
+    format: Format,
+    header: CurveHeader,
+    neutral_out: Vec<[f32; 3]>,
+    faces: Vec<[u32; 3]>,
+    interpolation: glb::Interpolation,
+    frames: Vec<RigFrame>,
+}
+
+impl CurveEncoder {
+    fn new(prepared: &Prepared, rig: &RigHandle, faces: &[[u32; 3]]) -> Self {
+        let h = &prepared.header;
+        Self {
+            provider: rig.clone(),
+            neutral: prepared.params.neutral.clone(),
+            solver: None,
+            output_scale: prepared.output_scale,
+            format: prepared.format,
+            header: CurveHeader {
+                rig: rig.0.rig().as_str().to_string(),
+                model: h.model.clone(),
+                label: h.label.clone(),
+                profile: h.profile.clone(),
+                fps: h.fps,
+                names: rig.0.names().iter().map(|n| n.to_string()).collect(),
+            },
+            neutral_out: prepared.neutral_out.clone(),
+            faces: if prepared.format == Format::Glb {
+                faces.to_vec()
+            } else {
+                Vec::new()
+            },
+            interpolation: match prepared.interpolation {
+                Interpolation::Linear => glb::Interpolation::Linear,
+                Interpolation::Step => glb::Interpolation::Step,
+            },
+            frames: Vec::new(),
+        }
+    }
+
+    fn solver(&self) -> Result<&Arc<dyn RigSolver>, ApiError> {
+        self.solver
+            .as_ref()
+            .ok_or_else(|| ApiError::internal("the rig was not set up"))
+    }
+
+    fn document(&self) -> Result<Bytes, ApiError> {
+        let names: Vec<&str> = self.header.names.iter().map(String::as_str).collect();
+        match self.format {
+            Format::LivelinkCsv => arkit::live_link_csv(&names, self.header.fps, &self.frames)
+                .map(Bytes::from)
+                .map_err(encode_error),
+            Format::Glb => {
+                let solver = self.solver()?;
+                let s = self.output_scale;
+                let targets: Vec<Vec<[f32; 3]>> = (0..names.len())
+                    .map(|j| {
+                        let mut t = solver.shape(j);
+                        t.iter_mut().flatten().for_each(|x| *x *= s);
+                        t
+                    })
+                    .collect();
+                let weights: Vec<Vec<f32>> =
+                    self.frames.iter().map(|f| f.weights.clone()).collect();
+                glb::write_rig_glb(&glb::RigGlbInput {
+                    name: &self.header.label,
+                    neutral: &self.neutral_out,
+                    faces: &self.faces,
+                    target_names: &names,
+                    targets: &targets,
+                    weights: &weights,
+                    fps: self.header.fps,
+                    interpolation: self.interpolation,
+                })
+                .map(Bytes::from)
+                .map_err(encode_error)
+            }
+            _ => serde_json::to_vec(&arkit::ArkitDocument::new(
+                self.header.clone(),
+                &self.frames,
+            ))
+            .map(Bytes::from)
+            .map_err(encode_error),
+        }
+    }
+}
+
+impl Encoder for CurveEncoder {
+    fn begin(&mut self) -> Result<Option<Bytes>, ApiError> {
+        self.solver = Some(self.provider.0.solver(self.neutral.as_deref())?);
+        if self.format == Format::Ndjson {
+            return arkit::header_line(&self.header)
+                .map(|b| Some(b.into()))
+                .map_err(encode_error);
+        }
+        Ok(None)
+    }
+
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError> {
+        let unscale = 1.0 / self.output_scale;
+        let displacement: Vec<[f32; 3]> = frame
+            .values
+            .iter()
+            .map(|v| v.map(|x| x * unscale))
+            .collect();
+        let previous = self.frames.last().map(|f| f.weights.as_slice());
+        let solved = self.solver()?.solve(&displacement, previous)?;
+        if self.format == Format::Ndjson {
+            let line = arkit::frame_line(frame.index, self.header.fps, &solved);
+            self.frames.clear();
+            self.frames.push(solved);
+            return line.map(|b| Some(b.into())).map_err(encode_error);
+        }
+        self.frames.push(solved);
+        Ok(None)
+    }
+
+    fn finish(&mut self, frames: usize) -> Result<Bytes, ApiError> {
+        if self.format == Format::Ndjson {
+            return Ok(ndjson::done_line(frames).into());
+        }
+        self.document()
+    }
+
+    fn fail(&mut self, error: &ApiError) -> Option<Bytes> {
+        (self.format == Format::Ndjson).then(|| ndjson::error_line(&error.detail()).into())
     }
 }
 

@@ -8,12 +8,11 @@ use super::request::{
     parse_json_request, parse_raw_request, prepare,
 };
 use super::schema::{
-    BatchLine, BinaryBody, HealthResponse, ModelLimits, ModelResponse, NdjsonLine, ReadyResponse,
-    TemplateJson,
+    BatchLine, BinaryBody, HealthResponse, JsonAnswer, ModelLimits, ModelResponse, NdjsonLine,
+    ReadyResponse, RigInfo, TemplateJson,
 };
 use super::state::{AppState, InFlight};
 use crate::core::Generator;
-use crate::export::json::SequenceDocument;
 use crate::mesh::obj::obj_string;
 use axum::Json;
 use axum::body::{Body, Bytes};
@@ -96,6 +95,15 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
         max_frames: info.max_frames.min(config.max_frames),
         formats: Format::ALL.iter().map(|f| f.as_str().to_string()).collect(),
         outputs: vec!["positions".into(), "displacements".into()],
+        rigs: std::iter::once(RigInfo {
+            name: "vertex".into(),
+            names: Vec::new(),
+        })
+        .chain(generator.rigs().iter().map(|p| RigInfo {
+            name: p.rig().as_str().to_string(),
+            names: p.names().iter().map(|n| n.to_string()).collect(),
+        }))
+        .collect(),
         limits: ModelLimits {
             max_frames: info.max_frames.min(config.max_frames),
             max_batch_items: config.max_batch_items,
@@ -171,10 +179,11 @@ pub async fn template(
         )),
     responses(
         (status = 200, description = "The sequence in the chosen format", content(
-            (SequenceDocument = "application/json"),
+            (JsonAnswer = "application/json"),
             (NdjsonLine = "application/x-ndjson"),
             (BinaryBody = "application/octet-stream"),
             (BinaryBody = "model/gltf-binary"),
+            (String = "text/csv"),
         )),
         (status = 400, description = "Malformed JSON or query string", body = ErrorResponse),
         (status = 401, description = "API key missing or wrong", body = ErrorResponse),
@@ -404,10 +413,13 @@ fn prepare_batch_item(
     state: &AppState,
 ) -> Result<Prepared, ApiError> {
     let fields: RequestFields = parse_json_request(item)?;
-    if fields.format.is_some_and(|f| f != Format::Json) {
+    if fields
+        .format
+        .is_some_and(|f| !matches!(f, Format::Json | Format::Arkit | Format::LivelinkCsv))
+    {
         return Err(ApiError::validation(
             "format",
-            "batch items answer JSON documents; omit `format` or use `json`",
+            "batch items answer JSON documents; omit `format` or use `json`, `arkit` or `livelink-csv`",
         ));
     }
     prepare(fields, generator, state.request_limits(), Format::Json)
@@ -458,11 +470,23 @@ async fn run_batch_item(
         }
     };
     match tokio::time::timeout_at(deadline.into(), receiver.recv()).await {
+        Ok(Some(Chunk::Data(document))) if prepared.format == Format::LivelinkCsv => {
+            csv_as_json(&document)
+        }
         Ok(Some(Chunk::Data(document))) => Ok(document),
         Ok(Some(Chunk::Failed(error))) => Err(error),
         Ok(None) => Err(ApiError::internal("generation ended without a result")),
         Err(_) => Err(ApiError::unavailable("the request timed out")),
     }
+}
+
+/// A CSV document as a JSON string, so that it fits a batch line's `result`.
+fn csv_as_json(document: &[u8]) -> Result<Bytes, ApiError> {
+    let text =
+        std::str::from_utf8(document).map_err(|_| ApiError::internal("the CSV is not UTF-8"))?;
+    serde_json::to_vec(text)
+        .map(Bytes::from)
+        .map_err(|e| ApiError::internal(format!("could not encode the CSV: {e}")))
 }
 
 fn batch_line(index: usize, result: Result<Bytes, ApiError>) -> Bytes {

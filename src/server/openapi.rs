@@ -7,12 +7,13 @@ use super::error::ErrorResponse;
 use super::handlers;
 use super::request::{
     BatchRequest, Format, GenerateRequest, Interpolation, NeutralInput, OutputName, Precision,
-    ProfileName, Units,
+    ProfileName, RigName, Units,
 };
 use super::schema::{
-    BatchLine, BinaryBody, HealthResponse, ModelLimits, ModelResponse, NdjsonLine, ReadyResponse,
-    TemplateJson,
+    BatchLine, BinaryBody, HealthResponse, JsonAnswer, ModelLimits, ModelResponse, NdjsonLine,
+    ReadyResponse, RigInfo, TemplateJson,
 };
+use crate::export::arkit::{ArkitDocument, CurveHeader, CurveLine};
 use crate::export::json::SequenceDocument;
 use crate::export::ndjson::{DoneLine, ErrorLine};
 use crate::export::{ErrorDetail, FrameRecord, SequenceHeader};
@@ -41,7 +42,7 @@ use utoipa::{Modify, OpenApi};
         ErrorResponse, ErrorDetail, GenerateRequest, NeutralInput, BatchRequest, BatchLine, Format, Units,
         Precision, Interpolation, ProfileName, OutputName, SequenceHeader, FrameRecord, SequenceDocument,
         DoneLine, ErrorLine, NdjsonLine, BinaryBody, HealthResponse, ReadyResponse, ModelResponse, ModelLimits,
-        TemplateJson,
+        TemplateJson, RigName, RigInfo, JsonAnswer, ArkitDocument, CurveHeader, CurveLine,
     )),
     modifiers(&BearerAuth),
     tags(

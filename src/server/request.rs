@@ -3,7 +3,7 @@
 //! core's one validation ([`crate::core::resolve`]) into [`GenerateParams`].
 
 use super::error::ApiError;
-use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec};
+use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec, Rig, RigProvider};
 use crate::export::{SequenceHeader, output_kind_name};
 use axum::http::{HeaderMap, header};
 use base64::Engine as _;
@@ -24,12 +24,25 @@ pub enum Format {
     Ndjson,
     /// The FC4D binary stream (`application/octet-stream`).
     Fc4d,
-    /// Binary glTF with morph-target animation (`model/gltf-binary`).
+    /// Binary glTF with morph-target animation (`model/gltf-binary`); with `rig: arkit`, the
+    /// neutral's 52 ARKit morph targets and their weight curves.
     Glb,
+    /// ARKit-52 blendshape curves, one JSON document (`application/json`; implies `rig: arkit`).
+    Arkit,
+    /// Live Link Face's CSV of the ARKit curves (`text/csv`; implies `rig: arkit`).
+    #[serde(rename = "livelink-csv")]
+    LivelinkCsv,
 }
 
 impl Format {
-    pub const ALL: [Format; 4] = [Format::Json, Format::Ndjson, Format::Fc4d, Format::Glb];
+    pub const ALL: [Format; 6] = [
+        Format::Json,
+        Format::Ndjson,
+        Format::Fc4d,
+        Format::Glb,
+        Format::Arkit,
+        Format::LivelinkCsv,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -37,7 +50,14 @@ impl Format {
             Format::Ndjson => "ndjson",
             Format::Fc4d => "fc4d",
             Format::Glb => "glb",
+            Format::Arkit => "arkit",
+            Format::LivelinkCsv => "livelink-csv",
         }
+    }
+
+    /// Formats that only carry rig curves (no vertex data).
+    pub fn is_curves(self) -> bool {
+        matches!(self, Format::Arkit | Format::LivelinkCsv)
     }
 
     pub fn content_type(self) -> &'static str {
@@ -46,6 +66,8 @@ impl Format {
             Format::Ndjson => "application/x-ndjson",
             Format::Fc4d => "application/octet-stream",
             Format::Glb => "model/gltf-binary",
+            Format::Arkit => "application/json",
+            Format::LivelinkCsv => "text/csv",
         }
     }
 
@@ -63,6 +85,7 @@ impl Format {
                 "application/x-ndjson" | "application/ndjson" => Some(Format::Ndjson),
                 "application/octet-stream" | "application/vnd.fc4d" => Some(Format::Fc4d),
                 "model/gltf-binary" => Some(Format::Glb),
+                "text/csv" => Some(Format::LivelinkCsv),
                 "application/json" => Some(Format::Json),
                 _ => None,
             })
@@ -114,6 +137,17 @@ impl Units {
             Units::M => 1000.0,
         }
     }
+}
+
+/// What the frames are delivered as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum RigName {
+    /// Per-frame vertex data (default).
+    Vertex,
+    /// ARKit's 52 blendshape weights per frame (`json`, `ndjson`, `glb`; `arkit` and
+    /// `livelink-csv` imply it).
+    Arkit,
 }
 
 /// FC4D value precision.
@@ -196,6 +230,10 @@ pub struct GenerateRequest {
     pub precision: Option<Precision>,
     /// GLB animation interpolation (`linear` default, or `step`).
     pub interpolation: Option<Interpolation>,
+    /// `vertex` (default) or `arkit`: ARKit-52 curves instead of vertices (see `/v1/model`'s
+    /// `rigs`); `json` then answers the `arkit` document, `ndjson` one line of 52 weights per
+    /// frame, `glb` the neutral with 52 named morph targets.
+    pub rig: Option<RigName>,
 }
 
 /// Query parameters of the raw binary form (`Content-Type: application/octet-stream`, body = the
@@ -215,12 +253,14 @@ pub struct GenerateQuery {
     pub format: Option<Format>,
     pub precision: Option<Precision>,
     pub interpolation: Option<Interpolation>,
+    pub rig: Option<RigName>,
 }
 
 /// `POST /v1/batch` body.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct BatchRequest {
-    /// The items; each is answered by one NDJSON line, in completion order. Items answer JSON documents.
+    /// The items; each is answered by one NDJSON line, in completion order. Items answer JSON
+    /// documents (`json` or `arkit`; `livelink-csv` answers the CSV text as a JSON string).
     pub requests: Vec<GenerateRequest>,
 }
 
@@ -233,6 +273,7 @@ pub struct RequestFields {
     pub format: Option<Format>,
     pub precision: Option<Precision>,
     pub interpolation: Option<Interpolation>,
+    pub rig: Option<RigName>,
 }
 
 const SCALAR_FIELDS: &[&str] = &[
@@ -248,6 +289,7 @@ const SCALAR_FIELDS: &[&str] = &[
     "format",
     "precision",
     "interpolation",
+    "rig",
 ];
 
 /// Parse a JSON request body's value.
@@ -335,6 +377,7 @@ fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError>
         format: field(object, "format")?,
         precision: field(object, "precision")?,
         interpolation: field(object, "interpolation")?,
+        rig: field(object, "rig")?,
     })
 }
 
@@ -461,6 +504,58 @@ pub struct Prepared {
     pub header: SequenceHeader,
     /// The neutral in the response's units (the base of GLB morph targets; empty for other formats).
     pub neutral_out: Vec<[f32; 3]>,
+    /// The rig the frames are delivered as; `Some` for `rig: arkit`.
+    pub rig: Option<RigHandle>,
+}
+
+/// A request's rig provider (the generator's), resolved at preparation.
+#[derive(Clone)]
+pub struct RigHandle(pub std::sync::Arc<dyn RigProvider>);
+
+impl std::fmt::Debug for RigHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.0.rig().as_str())
+    }
+}
+
+/// The rig a request asks for, checked against its format and the generator's rigs.
+fn rig_of(
+    requested: Option<RigName>,
+    format: Format,
+    generator: &dyn Generator,
+) -> Result<Option<RigHandle>, ApiError> {
+    let rig = match (requested, format) {
+        (Some(RigName::Vertex), f) if f.is_curves() => {
+            return Err(ApiError::validation(
+                "rig",
+                format!(
+                    "format `{}` carries ARKit curves: use rig `arkit` or omit `rig`",
+                    f.as_str()
+                ),
+            ));
+        }
+        (Some(RigName::Arkit), _) => Rig::Arkit,
+        (None, f) if f.is_curves() => Rig::Arkit,
+        _ => return Ok(None),
+    };
+    if format == Format::Fc4d {
+        return Err(ApiError::validation(
+            "rig",
+            "the fc4d stream carries vertex data only; use rig `vertex`, or format `ndjson`, `json`, `glb`, `arkit` or `livelink-csv`",
+        ));
+    }
+    generator
+        .rig(rig)
+        .map(|p| Some(RigHandle(p)))
+        .ok_or_else(|| {
+            ApiError::validation(
+                "rig",
+                format!(
+                    "this model has no `{}` rig (its bundle ships no ARKit basis)",
+                    rig.as_str()
+                ),
+            )
+        })
 }
 
 /// Check a request against the model and limits; `fallback_format` applies when the request has no `format`.
@@ -474,7 +569,12 @@ pub fn prepare(
     let (units, to_model, output_scale) = unit_factor(fields.units, &info.units)?;
     let template = generator.template();
     let format = fields.format.unwrap_or(fallback_format);
+    let rig = rig_of(fields.rig, format, generator)?;
     let mut spec = fields.spec;
+    if rig.is_some() {
+        // the solve fits displacements; curves carry no vertices to give positions of
+        spec.output = Some(OutputKind::Displacements);
+    }
     let neutral_out = match (&spec.neutral, format) {
         (_, f) if f != Format::Glb => Vec::new(),
         (Some(vertices), _) => vertices.clone(),
@@ -507,6 +607,7 @@ pub fn prepare(
         output_scale,
         header,
         neutral_out,
+        rig,
     })
 }
 

@@ -1,5 +1,6 @@
 //! Response types of the small routes and the schema-only types of the OpenAPI document.
 
+use crate::export::arkit::{ArkitDocument, CurveHeader, CurveLine};
 use crate::export::json::SequenceDocument;
 use crate::export::ndjson::{DoneLine, ErrorLine};
 use crate::export::{ErrorDetail, FrameRecord, SequenceHeader};
@@ -49,7 +50,19 @@ pub struct ModelResponse {
     /// Response formats of `/v1/generate`.
     pub formats: Vec<String>,
     pub outputs: Vec<String>,
+    /// What frames can be delivered as (`rig` of a request): `vertex` always, `arkit` when the
+    /// bundle ships an ARKit basis, each with its shape names in weight order.
+    pub rigs: Vec<RigInfo>,
     pub limits: ModelLimits,
+}
+
+/// A rig of `GET /v1/model`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct RigInfo {
+    /// `vertex` or `arkit`.
+    pub name: String,
+    /// The rig's shape names in weight order (the 52 ARKit names, camelCase; empty for `vertex`).
+    pub names: Vec<String>,
 }
 
 /// `GET /v1/template?format=json`.
@@ -88,6 +101,19 @@ pub struct BinaryBody(pub Vec<u8>);
 pub enum NdjsonLine {
     Header(SequenceHeader),
     Frame(FrameRecord),
+    /// The header line of `rig: arkit`.
+    CurveHeader(CurveHeader),
+    /// A frame line of `rig: arkit`: the frame's 52 weights and its residual.
+    CurveFrame(CurveLine),
     Done(DoneLine),
     Error(ErrorLine),
+}
+
+/// The JSON answer of `/v1/generate`: the vertex sequence (`json`), or the ARKit curves (`arkit`,
+/// or `json` with `rig: arkit`).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum JsonAnswer {
+    Sequence(SequenceDocument),
+    Curves(ArkitDocument),
 }
