@@ -285,12 +285,8 @@ mod tests {
         }
         let d = rig.displacement(&truth);
         let f = rig.solve(&d, None).unwrap();
-        for j in 0..ARKIT_COUNT {
-            assert!(
-                (f.weights[j] - truth[j]).abs() < 1e-4,
-                "{j}: {}",
-                f.weights[j]
-            );
+        for (j, (got, want)) in f.weights.iter().zip(&truth).enumerate() {
+            assert!((got - want).abs() < 1e-4, "{j}: {got}");
         }
         assert_eq!(f.weights[51], 0.0);
         assert!(f.residual_mm < 1e-3, "{}", f.residual_mm);

@@ -298,10 +298,10 @@ mod tests {
             let mut digits = code;
             let mut w = vec![0.0; n];
             let mut free = Vec::new();
-            for j in 0..n {
+            for (j, wj) in w.iter_mut().enumerate() {
                 match digits % 3 {
                     0 => {}
-                    1 => w[j] = 1.0,
+                    1 => *wj = 1.0,
                     _ => free.push(j),
                 }
                 digits /= 3;
@@ -371,12 +371,10 @@ mod tests {
             for start in [None, Some(warm.as_slice())] {
                 let got = qp.solve(&b, start);
                 assert!(got.converged, "trial {trial}");
-                for j in 0..n {
+                for (j, (g, e)) in got.weights.iter().zip(&expected).enumerate() {
                     assert!(
-                        (got.weights[j] - expected[j]).abs() < 1e-8,
-                        "trial {trial} weight {j}: {} vs brute force {}",
-                        got.weights[j],
-                        expected[j]
+                        (g - e).abs() < 1e-8,
+                        "trial {trial} weight {j}: {g} vs brute force {e}"
                     );
                 }
             }
