@@ -164,8 +164,12 @@ impl SpiralConv {
             let own = self.linear_part(x, 0..c_x)?;
             return self.finish(&own.broadcast_add(identity_part)?);
         }
-        let bias = identity_part.squeeze(0)?.broadcast_add(&self.bias)?; // [V, C_out]
-        self.fused(x, 0..c_x, &bias, self.activation())
+        self.fused(
+            x,
+            0..c_x,
+            &self.joined_bias(identity_part)?,
+            self.activation(),
+        )
     }
 
     /// `conv(up(coarse))` (or, with `identity_part`, the joined conv of
@@ -192,10 +196,16 @@ impl SpiralConv {
         }
         let weight = self.weight_columns(0..c_x)?;
         let bias = match identity_part {
-            Some(part) => part.squeeze(0)?.broadcast_add(&self.bias)?,
+            Some(part) => self.joined_bias(part)?,
             None => self.bias.clone(),
         };
         up_spiral.apply(coarse, &weight, &bias, self.activation())
+    }
+
+    /// The per-vertex bias `[V, C_out]` of a joined conv: a per-sequence `identity_part`
+    /// `[1, V, C_out]` plus the conv's own bias.
+    fn joined_bias(&self, identity_part: &Tensor) -> Result<Tensor> {
+        identity_part.squeeze(0)?.broadcast_add(&self.bias)
     }
 
     fn activation(&self) -> Activation {
@@ -240,10 +250,7 @@ impl SpiralConv {
     /// `finish(linear_part(a, 0..ca) + linear_part(b, ca..ca+cb))`, which lets a caller
     /// compute a per-sequence term once and broadcast it over frames.
     pub fn linear_part(&self, x: &Tensor, channels: Range<usize>) -> Result<Tensor> {
-        self.check_input(x, &channels)?;
-        let weight = self.weight_columns(channels)?; // [C_out, L*c_in]
-        let zero = self.bias.zeros_like()?;
-        self.index.linear.apply(x, &weight, &zero, Activation::None)
+        self.fused(x, channels, &self.bias.zeros_like()?, Activation::None)
     }
 
     /// Adds the bias and applies the activation (if any) to a [`Self::linear_part`] result.

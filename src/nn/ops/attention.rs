@@ -1,10 +1,11 @@
 //! Fused cross-attention whose values are its keys (MIADNet's identity join).
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
+use super::f32_inputs;
 use super::gemm::{MatView, sgemm};
-use super::{GRAD_GROUPS, f32_slice};
+use super::softmax::softmax_rows;
+use super::tiles::{Tile, for_each_tile, grouped_sum};
 
 /// Query rows per attention block.
 const ATTENTION_BLOCK: usize = 64;
@@ -17,6 +18,11 @@ pub fn cross_attention(q: &Tensor, k: &Tensor) -> Result<Tensor> {
 }
 
 struct CrossAttention;
+
+/// The query rows of a block, `[rows, d]`.
+fn block_rows(data: &[f32], tile: Tile, d: usize) -> &[f32] {
+    &data[tile.first * d..(tile.first + tile.rows) * d]
+}
 
 /// Scores of one block: `p[rows, V] = softmax(q_blk k^T * scale)`.
 fn attention_probs(
@@ -35,16 +41,7 @@ fn attention_probs(
         MatView::contiguous(q_blk, rows, d),
         MatView::transposed(k, v, d),
     )?;
-    for row in p.chunks_exact_mut(v) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
-        let mut sum = 0f32;
-        for x in row.iter_mut() {
-            *x = (*x * scale - max).exp();
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        row.iter_mut().for_each(|x| *x *= inv);
-    }
+    softmax_rows(p, v, scale);
     Ok(())
 }
 
@@ -74,28 +71,27 @@ impl CustomOp2 for CrossAttention {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let q = f32_slice(self.name(), s1, l1)?;
-        let k = f32_slice(self.name(), s2, l2)?;
+        let [q, k] = f32_inputs(self.name(), [(s1, l1), (s2, l2)])?;
         let (n, d, v) = attention_dims(l1, l2)?;
         let scale = 1.0 / (d as f32).sqrt();
         let mut out = vec![0f32; n * d];
-        out.par_chunks_mut(ATTENTION_BLOCK * d)
-            .zip(q.par_chunks(ATTENTION_BLOCK * d))
-            .try_for_each_init(
-                || vec![0f32; ATTENTION_BLOCK * v],
-                |p, (o, q_blk)| {
-                    let rows = q_blk.len() / d;
-                    let p = &mut p[..rows * v];
-                    attention_probs(q_blk, k, v, d, scale, p)?;
-                    sgemm(
-                        o,
-                        d,
-                        false,
-                        MatView::contiguous(p, rows, v),
-                        MatView::contiguous(k, v, d),
-                    )
-                },
-            )?;
+        for_each_tile(
+            &mut out,
+            d,
+            ATTENTION_BLOCK,
+            || vec![0f32; ATTENTION_BLOCK * v],
+            |p, tile, o| {
+                let p = &mut p[..tile.rows * v];
+                attention_probs(block_rows(q, tile, d), k, v, d, scale, p)?;
+                sgemm(
+                    o,
+                    d,
+                    false,
+                    MatView::contiguous(p, tile.rows, v),
+                    MatView::contiguous(k, v, d),
+                )
+            },
+        )?;
         Ok((CpuStorage::F32(out), (n, d).into()))
     }
 
@@ -130,9 +126,7 @@ impl CustomOp3 for CrossAttentionBackward {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let q = f32_slice(self.name(), s1, l1)?;
-        let k = f32_slice(self.name(), s2, l2)?;
-        let g = f32_slice(self.name(), s3, l3)?;
+        let [q, k, g] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
         let (n, d, v) = attention_dims(l1, l2)?;
         if l3.dims() != [n, d] {
             candle_core::bail!(
@@ -141,70 +135,66 @@ impl CustomOp3 for CrossAttentionBackward {
             );
         }
         let scale = 1.0 / (d as f32).sqrt();
-        let blocks = n.div_ceil(ATTENTION_BLOCK);
-        let per_group = blocks.div_ceil(GRAD_GROUPS).max(1);
-        let group_rows = per_group * ATTENTION_BLOCK;
         let mut dq = vec![0f32; n * d];
-        let partials: Vec<Vec<f32>> = dq
-            .par_chunks_mut(group_rows * d)
-            .enumerate()
-            .map(|(group, dq_group)| -> Result<Vec<f32>> {
-                let mut dk = vec![0f32; v * d];
-                let mut p = vec![0f32; ATTENTION_BLOCK * v];
-                let mut dp = vec![0f32; ATTENTION_BLOCK * v];
-                for (b, dq_blk) in dq_group.chunks_mut(ATTENTION_BLOCK * d).enumerate() {
-                    let first = group * group_rows + b * ATTENTION_BLOCK;
-                    let rows = dq_blk.len() / d;
-                    let q_blk = &q[first * d..(first + rows) * d];
-                    let g_blk = &g[first * d..(first + rows) * d];
-                    let (p, dp) = (&mut p[..rows * v], &mut dp[..rows * v]);
-                    attention_probs(q_blk, k, v, d, scale, p)?;
-                    // dk += P^T dO (the value path)
-                    sgemm(
-                        &mut dk,
-                        d,
-                        true,
-                        MatView::transposed(p, rows, v),
-                        MatView::contiguous(g_blk, rows, d),
-                    )?;
-                    // dP = dO k^T; dS = P * (dP - rowsum(dP * P)) * scale (into dp)
-                    sgemm(
-                        dp,
-                        v,
-                        false,
-                        MatView::contiguous(g_blk, rows, d),
-                        MatView::transposed(k, v, d),
-                    )?;
-                    for (pr, dr) in p.chunks_exact(v).zip(dp.chunks_exact_mut(v)) {
-                        let dot: f32 = pr.iter().zip(dr.iter()).map(|(a, b)| a * b).sum();
-                        for (x, &pv) in dr.iter_mut().zip(pr) {
-                            *x = pv * (*x - dot) * scale;
-                        }
+        let scratch = || {
+            (
+                vec![0f32; ATTENTION_BLOCK * v],
+                vec![0f32; ATTENTION_BLOCK * v],
+            )
+        };
+        // dq block by block; dk summed over the blocks in fixed groups
+        let dk = grouped_sum(
+            n,
+            ATTENTION_BLOCK,
+            &mut dq,
+            d,
+            v * d,
+            scratch,
+            |dk, (p, dp), tile, dq_blk| {
+                let rows = tile.rows;
+                let (q_blk, g_blk) = (block_rows(q, tile, d), block_rows(g, tile, d));
+                let (p, dp) = (&mut p[..rows * v], &mut dp[..rows * v]);
+                attention_probs(q_blk, k, v, d, scale, p)?;
+                // dk += P^T dO (the value path)
+                sgemm(
+                    dk,
+                    d,
+                    true,
+                    MatView::transposed(p, rows, v),
+                    MatView::contiguous(g_blk, rows, d),
+                )?;
+                // dP = dO k^T; dS = P * (dP - rowsum(dP * P)) * scale (into dp)
+                sgemm(
+                    dp,
+                    v,
+                    false,
+                    MatView::contiguous(g_blk, rows, d),
+                    MatView::transposed(k, v, d),
+                )?;
+                for (pr, dr) in p.chunks_exact(v).zip(dp.chunks_exact_mut(v)) {
+                    let dot: f32 = pr.iter().zip(dr.iter()).map(|(a, b)| a * b).sum();
+                    for (x, &pv) in dr.iter_mut().zip(pr) {
+                        *x = pv * (*x - dot) * scale;
                     }
-                    // dq = dS k; dk += dS^T q (the key path)
-                    sgemm(
-                        dq_blk,
-                        d,
-                        false,
-                        MatView::contiguous(dp, rows, v),
-                        MatView::contiguous(k, v, d),
-                    )?;
-                    sgemm(
-                        &mut dk,
-                        d,
-                        true,
-                        MatView::transposed(dp, rows, v),
-                        MatView::contiguous(q_blk, rows, d),
-                    )?;
                 }
-                Ok(dk)
-            })
-            .collect::<Result<_>>()?;
+                // dq = dS k; dk += dS^T q (the key path)
+                sgemm(
+                    dq_blk,
+                    d,
+                    false,
+                    MatView::contiguous(dp, rows, v),
+                    MatView::contiguous(k, v, d),
+                )?;
+                sgemm(
+                    dk,
+                    d,
+                    true,
+                    MatView::transposed(dp, rows, v),
+                    MatView::contiguous(q_blk, rows, d),
+                )
+            },
+        )?;
         let mut out = dq;
-        let mut dk = vec![0f32; v * d];
-        for part in partials {
-            dk.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
-        }
         out.extend_from_slice(&dk);
         Ok((CpuStorage::F32(out), (n + v, d).into()))
     }

@@ -23,7 +23,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::FLOATS_PER_TASK;
+use super::{FLOATS_PER_TASK, batch_rows_width, f32_slice};
 
 /// One term of a [`RowMap`] output row: `out[dst_slot] += weight * in[src_row, src_slot]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -128,24 +128,7 @@ impl RowMap {
         rows: usize,
         len: usize,
     ) -> std::result::Result<Self, RowMapError> {
-        let table = spiral_rows(spirals, rows, len)?;
-        let lists = table
-            .iter()
-            .map(|ids| {
-                ids.iter()
-                    .enumerate()
-                    .filter_map(|(k, id)| {
-                        id.map(|id| MapEntry {
-                            src_row: id,
-                            src_slot: 0,
-                            dst_slot: k as u32,
-                            weight: 1.0,
-                        })
-                    })
-                    .collect()
-            })
-            .collect();
-        Self::from_rows(rows, 1, len, lists)
+        Self::spiral_map(spirals, rows, len, SpiralSlots::Output)
     }
 
     /// The "matmul first" SpiralConv reduction: output row `v` = sum over spiral positions `k`
@@ -155,24 +138,44 @@ impl RowMap {
         rows: usize,
         len: usize,
     ) -> std::result::Result<Self, RowMapError> {
+        Self::spiral_map(spirals, rows, len, SpiralSlots::Input)
+    }
+
+    /// The map of a spiral table whose spiral positions are the output slots (the gather) or
+    /// the input slots (the slot sum).
+    fn spiral_map(
+        spirals: &[u32],
+        rows: usize,
+        len: usize,
+        positions: SpiralSlots,
+    ) -> std::result::Result<Self, RowMapError> {
         let table = spiral_rows(spirals, rows, len)?;
+        let entry = |k: usize, id: u32| {
+            let (src_slot, dst_slot) = match positions {
+                SpiralSlots::Output => (0, k as u32),
+                SpiralSlots::Input => (k as u32, 0),
+            };
+            MapEntry {
+                src_row: id,
+                src_slot,
+                dst_slot,
+                weight: 1.0,
+            }
+        };
         let lists = table
             .iter()
             .map(|ids| {
                 ids.iter()
                     .enumerate()
-                    .filter_map(|(k, id)| {
-                        id.map(|id| MapEntry {
-                            src_row: id,
-                            src_slot: k as u32,
-                            dst_slot: 0,
-                            weight: 1.0,
-                        })
-                    })
+                    .filter_map(|(k, id)| id.map(|id| entry(k, id)))
                     .collect()
             })
             .collect();
-        Self::from_rows(rows, len, 1, lists)
+        let (slots_in, slots_out) = match positions {
+            SpiralSlots::Output => (1, len),
+            SpiralSlots::Input => (len, 1),
+        };
+        Self::from_rows(rows, slots_in, slots_out, lists)
     }
 
     /// Weighted gather: output row `r` = sum of `weights[r][j] * input[ids[r][j]]` (up-sampling).
@@ -367,7 +370,6 @@ impl RowMap {
 
     /// Applies the map to contiguous `[batch, rows_in, slots_in * channels]` data.
     pub fn apply_slice(&self, src: &[f32], batch: usize, channels: usize) -> Vec<f32> {
-        let width_in = self.slots_in * channels;
         let width_out = self.slots_out * channels;
         let mut out = vec![0f32; batch * self.rows_out * width_out];
         if out.is_empty() {
@@ -377,18 +379,8 @@ impl RowMap {
         out.par_chunks_mut(rows_per_task * width_out)
             .enumerate()
             .for_each(|(task, chunk)| {
-                let first = task * rows_per_task;
-                for (j, dst) in chunk.chunks_exact_mut(width_out).enumerate() {
-                    let global = first + j;
-                    let (b, row) = (global / self.rows_out, global % self.rows_out);
-                    let base = b * self.rows_in * width_in;
-                    self.fill_row(
-                        row,
-                        &src[base..base + self.rows_in * width_in],
-                        channels,
-                        dst,
-                    );
-                }
+                let rows = chunk.len() / width_out;
+                self.gather_rows(src, channels, task * rows_per_task, rows, chunk);
             });
         out
     }
@@ -406,6 +398,13 @@ fn axpy(w: f32, src: &[f32], dst: &mut [f32]) {
             *d += w * *s;
         }
     }
+}
+
+/// Which side of a spiral map holds the spiral positions as slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SpiralSlots {
+    Input,
+    Output,
 }
 
 /// Validates a `[rows, len]` spiral table; padding (`id == rows`) becomes `None`.
@@ -480,19 +479,9 @@ impl CustomOp1 for Gather {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let src = match (storage, layout.contiguous_offsets()) {
-            (CpuStorage::F32(data), Some((a, b))) => &data[a..b],
-            (CpuStorage::F32(_), None) => {
-                candle_core::bail!("row gather: input must be contiguous")
-            }
-            _ => candle_core::bail!("row gather: only f32 is supported"),
-        };
+        let src = f32_slice("row gather", storage, layout)?;
         let dims = layout.dims();
-        let (batch, rows, width) = match *dims {
-            [r, w] => (1, r, w),
-            [b, r, w] => (b, r, w),
-            _ => candle_core::bail!("row gather: expected rank 2 or 3, got {dims:?}"),
-        };
+        let (batch, rows, width) = batch_rows_width("row gather", layout)?;
         let map = &self.map;
         if rows != map.rows_in || width % map.slots_in != 0 {
             candle_core::bail!(

@@ -15,7 +15,8 @@ use rayon::prelude::*;
 
 use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
-use super::{FLOATS_PER_TASK, GRAD_GROUPS, batch_rows_width, f32_slice};
+use super::tiles::{for_each_tile, grouped_sum};
+use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice};
 
 /// Target size (f32 values) of one gathered tile: a few hundred KiB, inside L2.
 const TILE_FLOATS: usize = 48 * 1024;
@@ -43,30 +44,26 @@ fn gather_matmul_with(
     batch: usize,
     channels: usize,
     k: MatView,
-    epilogue: impl Fn(usize, &mut [f32]) + Sync,
+    epilogue: impl Fn(usize, &mut [f32]) + Sync + Send,
 ) -> Result<Vec<f32>> {
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
     let mut y = vec![0f32; total * n];
-    if total == 0 || n == 0 {
-        return Ok(y);
-    }
     let rows_per_tile = tile_rows(width, total);
-    y.par_chunks_mut(rows_per_tile * n)
-        .enumerate()
-        .try_for_each_init(
-            || vec![0f32; rows_per_tile * width],
-            |buf, (tile, dst)| {
-                let first = tile * rows_per_tile;
-                let rows = dst.len() / n;
-                let buf = &mut buf[..rows * width];
-                map.gather_rows(x, channels, first, rows, buf);
-                sgemm(dst, n, false, MatView::contiguous(buf, rows, width), k)?;
-                epilogue(first, dst);
-                Ok::<(), candle_core::Error>(())
-            },
-        )?;
+    for_each_tile(
+        &mut y,
+        n,
+        rows_per_tile,
+        || vec![0f32; rows_per_tile * width],
+        |buf, tile, dst| {
+            let buf = &mut buf[..tile.rows * width];
+            map.gather_rows(x, channels, tile.first, tile.rows, buf);
+            sgemm(dst, n, false, MatView::contiguous(buf, tile.rows, width), k)?;
+            epilogue(tile.first, dst);
+            Ok(())
+        },
+    )?;
     Ok(y)
 }
 
@@ -82,29 +79,21 @@ fn gather_outer(
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
     let rows_per_tile = tile_rows(width, total);
-    let tiles = total.div_ceil(rows_per_tile);
-    let per_group = tiles.div_ceil(GRAD_GROUPS).max(1);
-    let partials: Vec<Vec<f32>> = (0..tiles.div_ceil(per_group))
-        .into_par_iter()
-        .map(|group| -> Result<Vec<f32>> {
-            let mut acc = vec![0f32; width * n];
-            let mut buf = vec![0f32; rows_per_tile * width];
-            for tile in group * per_group..((group + 1) * per_group).min(tiles) {
-                let first = tile * rows_per_tile;
-                let rows = rows_per_tile.min(total - first);
-                map.gather_rows(x, channels, first, rows, &mut buf[..rows * width]);
-                let lhs = MatView::transposed(&buf[..rows * width], rows, width);
-                let rhs = MatView::contiguous(&g[first * n..(first + rows) * n], rows, n);
-                sgemm(&mut acc, n, true, lhs, rhs)?;
-            }
-            Ok(acc)
-        })
-        .collect::<Result<_>>()?;
-    let mut total_acc = vec![0f32; width * n];
-    for p in partials {
-        total_acc.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
-    }
-    Ok(total_acc)
+    grouped_sum(
+        total,
+        rows_per_tile,
+        &mut [],
+        0,
+        width * n,
+        || vec![0f32; rows_per_tile * width],
+        |acc, buf, tile, _| {
+            let (first, rows) = (tile.first, tile.rows);
+            map.gather_rows(x, channels, first, rows, &mut buf[..rows * width]);
+            let lhs = MatView::transposed(&buf[..rows * width], rows, width);
+            let rhs = MatView::contiguous(&g[first * n..(first + rows) * n], rows, n);
+            sgemm(acc, n, true, lhs, rhs)
+        },
+    )
 }
 
 /// The activation applied in [`GatherLinear`]'s epilogue.
@@ -234,9 +223,7 @@ impl CustomOp3 for GatherLinearOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(self.name(), s1, l1)?;
-        let w = f32_slice(self.name(), s2, l2)?;
-        let bias = f32_slice(self.name(), s3, l3)?;
+        let [x, w, bias] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
         let (batch, mut rows, channels) = batch_rows_width(self.name(), l1)?;
         let (n, width) = l2.shape().dims2()?;
         let map = &self.map;
@@ -319,8 +306,10 @@ impl CustomOp3 for GatherLinearOp {
             .permute((1, 0, 2))?
             .contiguous()?
             .reshape((slots * n, c))?;
-        let dx =
-            grad_pre.apply_op2_no_bwd(&regrouped, &GatherMatmulKernel(self.adjoint.clone()))?;
+        let dx = grad_pre.apply_op2_no_bwd(
+            &regrouped,
+            &GatherProductKernel::new(&self.adjoint, GatherProduct::Matmul),
+        )?;
         let dx = match &self.pre {
             Some((pre, pre_t)) => dx.apply_op1_no_bwd(&Gather {
                 map: pre_t.clone(),
@@ -328,9 +317,10 @@ impl CustomOp3 for GatherLinearOp {
             })?,
             None => dx,
         };
-        let dw_t = self
-            .pre_input(x)?
-            .apply_op2_no_bwd(&grad_pre, &GatherOuterKernel(self.map.clone()))?;
+        let dw_t = self.pre_input(x)?.apply_op2_no_bwd(
+            &grad_pre,
+            &GatherProductKernel::new(&self.map, GatherProduct::Outer),
+        )?;
         let db = grad_pre.apply_op1_no_bwd(&BiasGrad {
             rows: self.map.rows_out(),
             per_row: bias.dims().len() == 2,
@@ -401,8 +391,7 @@ impl CustomOp2 for EluBackward {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = f32_slice(self.name(), s1, l1)?;
-        let y = f32_slice(self.name(), s2, l2)?;
+        let [g, y] = f32_inputs(self.name(), [(s1, l1), (s2, l2)])?;
         if g.len() != y.len() {
             candle_core::bail!("elu-backward: {:?} vs {:?}", l1.dims(), l2.dims());
         }
@@ -420,53 +409,37 @@ impl CustomOp2 for EluBackward {
     }
 }
 
-/// `(x, k)` -> `M(x) @ k`, `k` `[slots_out * C, N]` contiguous (no backward).
-struct GatherMatmulKernel(Arc<RowMap>);
+/// The two products of a gather with a dense matrix that [`GatherLinearOp`]'s backward runs
+/// (neither has a backward of its own).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum GatherProduct {
+    /// `(x, k)` -> `M(x) @ k`, `k` `[slots_out * C, N]` contiguous.
+    Matmul,
+    /// `(x, g)` -> `sum_r M(x)[r]^T g[r]`: `[slots_out * C, N]`, `g` `[B, rows_out, N]`.
+    Outer,
+}
 
-impl CustomOp2 for GatherMatmulKernel {
-    fn name(&self) -> &'static str {
-        "fc4dfs-gather-matmul"
-    }
+/// A [`GatherProduct`] over one map, as a candle op.
+struct GatherProductKernel {
+    map: Arc<RowMap>,
+    product: GatherProduct,
+}
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(self.name(), s1, l1)?;
-        let k = f32_slice(self.name(), s2, l2)?;
-        let (batch, rows, width_in) = batch_rows_width(self.name(), l1)?;
-        let (kr, n) = l2.shape().dims2()?;
-        let map = &self.0;
-        let channels = width_in / map.slots_in().max(1);
-        if rows != map.rows_in()
-            || width_in % map.slots_in() != 0
-            || kr != map.slots_out() * channels
-        {
-            candle_core::bail!(
-                "gather-matmul: x {:?} and k {:?} do not fit the map",
-                l1.dims(),
-                l2.dims()
-            );
+impl GatherProductKernel {
+    fn new(map: &Arc<RowMap>, product: GatherProduct) -> Self {
+        Self {
+            map: map.clone(),
+            product,
         }
-        let y = gather_matmul(map, x, batch, channels, MatView::contiguous(k, kr, n))?;
-        let shape: Shape = if l1.dims().len() == 2 {
-            (map.rows_out(), n).into()
-        } else {
-            (batch, map.rows_out(), n).into()
-        };
-        Ok((CpuStorage::F32(y), shape))
     }
 }
 
-/// `(x, g)` -> `sum_r M(x)[r]^T g[r]`: `[slots_out * C, N]` (no backward).
-struct GatherOuterKernel(Arc<RowMap>);
-
-impl CustomOp2 for GatherOuterKernel {
+impl CustomOp2 for GatherProductKernel {
     fn name(&self) -> &'static str {
-        "fc4dfs-gather-outer"
+        match self.product {
+            GatherProduct::Matmul => "fc4dfs-gather-matmul",
+            GatherProduct::Outer => "fc4dfs-gather-outer",
+        }
     }
 
     fn cpu_fwd(
@@ -476,24 +449,46 @@ impl CustomOp2 for GatherOuterKernel {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(self.name(), s1, l1)?;
-        let g = f32_slice(self.name(), s2, l2)?;
+        let [x, other] = f32_inputs(self.name(), [(s1, l1), (s2, l2)])?;
         let (batch, rows, width_in) = batch_rows_width(self.name(), l1)?;
-        let (gb, g_rows, n) = batch_rows_width(self.name(), l2)?;
-        let map = &self.0;
+        let map = &self.map;
         let channels = width_in / map.slots_in().max(1);
-        if rows != map.rows_in()
-            || gb != batch
-            || g_rows != map.rows_out()
-            || width_in % map.slots_in() != 0
-        {
+        let x_fits = rows == map.rows_in() && width_in % map.slots_in() == 0;
+        let (other_fits, n) = match self.product {
+            GatherProduct::Matmul => {
+                let (kr, n) = l2.shape().dims2()?;
+                (kr == map.slots_out() * channels, n)
+            }
+            GatherProduct::Outer => {
+                let (gb, g_rows, n) = batch_rows_width(self.name(), l2)?;
+                (gb == batch && g_rows == map.rows_out(), n)
+            }
+        };
+        if !x_fits || !other_fits {
             candle_core::bail!(
-                "gather-outer: x {:?} and g {:?} do not fit the map",
+                "{}: x {:?} and {:?} do not fit the map",
+                self.name(),
                 l1.dims(),
                 l2.dims()
             );
         }
-        let acc = gather_outer(map, x, batch, channels, g, n)?;
-        Ok((CpuStorage::F32(acc), (map.slots_out() * channels, n).into()))
+        let width = map.slots_out() * channels;
+        let (data, shape): (Vec<f32>, Shape) = match self.product {
+            GatherProduct::Matmul => {
+                let k = MatView::contiguous(other, width, n);
+                let y = gather_matmul(map, x, batch, channels, k)?;
+                let shape = if l1.dims().len() == 2 {
+                    (map.rows_out(), n).into()
+                } else {
+                    (batch, map.rows_out(), n).into()
+                };
+                (y, shape)
+            }
+            GatherProduct::Outer => (
+                gather_outer(map, x, batch, channels, other, n)?,
+                (width, n).into(),
+            ),
+        };
+        Ok((CpuStorage::F32(data), shape))
     }
 }

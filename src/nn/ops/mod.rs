@@ -6,9 +6,13 @@
 //!   differentiable op with a race-free, deterministic backward (its precomputed transpose).
 //! - [`gather_linear`]: [`GatherLinear`], a gather fused with the linear layer, bias and
 //!   activation that follow it (the SpiralConv), forward and backward tile-fused.
-//! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
 //! - [`attention`]: [`cross_attention`], fused per block of query rows.
-//! - [`softmax`]: [`softmax_last_dim`] with a backward pass.
+//! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
+//! - `tiles`: the two drivers the fused kernels share (a parallel pass over output tiles, a
+//!   deterministic grouped sum over tiles): `GatherLinear` and `cross_attention` are one kernel
+//!   family whose variants are the closures they pass.
+//! - [`softmax`]: [`softmax_last_dim`] with a backward pass, and the row softmax the attention
+//!   uses.
 //!
 //! The helpers shared by the ops (storage access, task sizes) live here.
 
@@ -19,6 +23,7 @@ pub mod gather;
 pub mod gather_linear;
 pub mod gemm;
 pub mod softmax;
+mod tiles;
 
 pub use attention::cross_attention;
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
@@ -38,6 +43,18 @@ fn f32_slice<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&
         (CpuStorage::F32(_), None) => candle_core::bail!("{op}: input must be contiguous"),
         _ => candle_core::bail!("{op}: only f32 is supported"),
     }
+}
+
+/// The contiguous f32 data of each of an op's inputs (see [`f32_slice`]).
+fn f32_inputs<'a, const N: usize>(
+    op: &str,
+    inputs: [(&'a CpuStorage, &Layout); N],
+) -> Result<[&'a [f32]; N]> {
+    let mut out: [&'a [f32]; N] = [&[]; N];
+    for (slot, (storage, layout)) in out.iter_mut().zip(inputs) {
+        *slot = f32_slice(op, storage, layout)?;
+    }
+    Ok(out)
 }
 
 /// `(batch, rows, width)` of a rank-2 or rank-3 layout.

@@ -3,7 +3,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::FLOATS_PER_TASK;
+use super::{FLOATS_PER_TASK, f32_slice};
 
 /// Softmax over the last dimension (f32, CPU, parallel over rows) with a backward pass.
 ///
@@ -14,32 +14,33 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 
 struct SoftmaxLastDim;
 
+/// `softmax(scale * row)` in place for every row of `width` values of `data` (the max is
+/// subtracted first, so large scores do not overflow).
+pub(super) fn softmax_rows(data: &mut [f32], width: usize, scale: f32) {
+    for row in data.chunks_exact_mut(width) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
+        let mut sum = 0f32;
+        for x in row.iter_mut() {
+            *x = (*x * scale - max).exp();
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|x| *x *= inv);
+    }
+}
+
 impl CustomOp1 for SoftmaxLastDim {
     fn name(&self) -> &'static str {
         "fc4dfs-softmax-last-dim"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let src = match (storage, layout.contiguous_offsets()) {
-            (CpuStorage::F32(data), Some((a, b))) => &data[a..b],
-            (CpuStorage::F32(_), None) => candle_core::bail!("softmax: input must be contiguous"),
-            _ => candle_core::bail!("softmax: only f32 is supported"),
-        };
+        let src = f32_slice("softmax", storage, layout)?;
         let width = layout.dims().last().copied().unwrap_or(1).max(1);
         let mut out = src.to_vec();
         let rows_per_task = (FLOATS_PER_TASK / width).max(1);
-        out.par_chunks_mut(rows_per_task * width).for_each(|chunk| {
-            for row in chunk.chunks_exact_mut(width) {
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0f32;
-                for v in row.iter_mut() {
-                    *v = (*v - max).exp();
-                    sum += *v;
-                }
-                let inv = 1.0 / sum;
-                row.iter_mut().for_each(|v| *v *= inv);
-            }
-        });
+        out.par_chunks_mut(rows_per_task * width)
+            .for_each(|chunk| softmax_rows(chunk, width, 1.0));
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 
