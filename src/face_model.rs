@@ -11,11 +11,11 @@ mod transfer;
 pub use transfer::{DeformationTransfer, TransferError};
 
 use crate::mesh::Mesh;
+use crate::tensors::{TensorFile, TensorFileError};
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use safetensors::{Dtype, SafeTensors};
 use std::path::{Path, PathBuf};
 
 /// Identity coefficients are drawn from N(0, 1) truncated to `[-2.5, 2.5]`.
@@ -87,14 +87,14 @@ impl FaceModel {
 
     /// Parse a model from bytes already in memory; `path` is only for messages.
     pub fn from_bytes(path: &Path, bytes: &[u8], region: Region) -> Result<Self, FaceModelError> {
-        let r = Reader::new(path, bytes)?;
+        let r = TensorFile::parse(path, bytes)?;
         let neutral_flat = r.f32s("neutral", &[None, Some(3)])?;
         let v_full = neutral_flat.0[0];
         let faces_flat = r.u32s("faces", &[None, Some(3)])?;
         let id_flat = r.f32s("identity_basis", &[None, Some(v_full), Some(3)])?;
         let ex_flat = r.f32s("expression_basis", &[None, Some(v_full), Some(3)])?;
         let lm = r.u32s("landmarks68", &[Some(68)])?;
-        let meta = r.metadata();
+        let meta = r.metadata().clone();
         let units = meta
             .get("units")
             .cloned()
@@ -108,11 +108,13 @@ impl FaceModel {
             })?
             .ok_or_else(|| r.format_err("metadata has no expression_names".to_string()))?;
         if expression_names.len() != ex_flat.0[0] {
-            return Err(r.format_err(format!(
-                "{} expression names for {} expression shapes",
-                expression_names.len(),
-                ex_flat.0[0]
-            )));
+            return Err(r
+                .format_err(format!(
+                    "{} expression names for {} expression shapes",
+                    expression_names.len(),
+                    ex_flat.0[0]
+                ))
+                .into());
         }
         let (v_keep, f_keep) = match region {
             Region::Full => (v_full, faces_flat.0[0]),
@@ -122,10 +124,12 @@ impl FaceModel {
             ),
         };
         if v_keep > v_full || f_keep > faces_flat.0[0] {
-            return Err(r.format_err(format!(
-                "region {} ({v_keep} vertices, {f_keep} triangles) exceeds the model",
-                region.as_str()
-            )));
+            return Err(r
+                .format_err(format!(
+                    "region {} ({v_keep} vertices, {f_keep} triangles) exceeds the model",
+                    region.as_str()
+                ))
+                .into());
         }
         let vertices = to_vec3(&neutral_flat.1[..v_keep * 3]);
         let faces: Vec<[u32; 3]> = faces_flat.1[..f_keep * 3]
@@ -133,16 +137,20 @@ impl FaceModel {
             .map(|c| [c[0], c[1], c[2]])
             .collect();
         if let Some(bad) = faces.iter().flatten().find(|&&i| i as usize >= v_keep) {
-            return Err(r.tensor_err(
-                "faces",
-                format!("references vertex {bad} outside the region"),
-            ));
+            return Err(r
+                .tensor_err(
+                    "faces",
+                    format!("references vertex {bad} outside the region"),
+                )
+                .into());
         }
         if let Some(bad) = lm.1.iter().find(|&&i| i as usize >= v_keep) {
-            return Err(r.tensor_err(
-                "landmarks68",
-                format!("holds vertex {bad} outside the region"),
-            ));
+            return Err(r
+                .tensor_err(
+                    "landmarks68",
+                    format!("holds vertex {bad} outside the region"),
+                )
+                .into());
         }
         let crop_basis = |flat: &[f32], k: usize| -> Vec<Vec<[f32; 3]>> {
             (0..k)
@@ -279,110 +287,32 @@ fn to_vec3(flat: &[f32]) -> Vec<[f32; 3]> {
 }
 
 fn meta_usize(
-    r: &Reader<'_>,
-    meta: &std::collections::HashMap<String, String>,
+    r: &TensorFile<'_>,
+    meta: &std::collections::BTreeMap<String, String>,
     key: &str,
 ) -> Result<usize, FaceModelError> {
     meta.get(key)
         .and_then(|s| s.trim().parse().ok())
-        .ok_or_else(|| r.format_err(format!("metadata `{key}` missing or not a number")))
+        .ok_or_else(|| {
+            r.format_err(format!("metadata `{key}` missing or not a number"))
+                .into()
+        })
 }
 
-/// Typed, shape-checked access to the tensors of one safetensors file.
-struct Reader<'a> {
-    path: &'a Path,
-    st: SafeTensors<'a>,
-    meta: std::collections::HashMap<String, String>,
-}
-
-impl<'a> Reader<'a> {
-    fn new(path: &'a Path, bytes: &'a [u8]) -> Result<Self, FaceModelError> {
-        let (_, header) =
-            SafeTensors::read_metadata(bytes).map_err(|e| FaceModelError::Format {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            })?;
-        let meta = header.metadata().clone().unwrap_or_default();
-        let st = SafeTensors::deserialize(bytes).map_err(|e| FaceModelError::Format {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        Ok(Self { path, st, meta })
-    }
-
-    fn metadata(&self) -> std::collections::HashMap<String, String> {
-        self.meta.clone()
-    }
-
-    fn format_err(&self, message: String) -> FaceModelError {
-        FaceModelError::Format {
-            path: self.path.to_path_buf(),
-            message,
-        }
-    }
-
-    fn tensor_err(&self, name: &str, message: String) -> FaceModelError {
-        FaceModelError::Tensor {
-            path: self.path.to_path_buf(),
-            name: name.to_string(),
-            message,
-        }
-    }
-
-    fn raw(
-        &self,
-        name: &str,
-        dtype: Dtype,
-        shape: &[Option<usize>],
-    ) -> Result<(Vec<usize>, &'a [u8]), FaceModelError> {
-        let view = self
-            .st
-            .tensor(name)
-            .map_err(|_| self.tensor_err(name, "is missing".to_string()))?;
-        if view.dtype() != dtype {
-            return Err(self.tensor_err(
+impl From<TensorFileError> for FaceModelError {
+    fn from(e: TensorFileError) -> Self {
+        match e {
+            TensorFileError::Format { path, message } => FaceModelError::Format { path, message },
+            TensorFileError::Tensor {
+                path,
                 name,
-                format!("has dtype {:?}, expected {dtype:?}", view.dtype()),
-            ));
+                message,
+            } => FaceModelError::Tensor {
+                path,
+                name,
+                message,
+            },
         }
-        let got = view.shape().to_vec();
-        let ok = got.len() == shape.len()
-            && got
-                .iter()
-                .zip(shape)
-                .all(|(g, s)| s.is_none_or(|s| s == *g));
-        if !ok {
-            return Err(self.tensor_err(name, format!("has shape {got:?}, expected {shape:?}")));
-        }
-        Ok((got, view.data()))
-    }
-
-    fn f32s(
-        &self,
-        name: &str,
-        shape: &[Option<usize>],
-    ) -> Result<(Vec<usize>, Vec<f32>), FaceModelError> {
-        let (s, d) = self.raw(name, Dtype::F32, shape)?;
-        Ok((
-            s,
-            d.chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ))
-    }
-
-    fn u32s(
-        &self,
-        name: &str,
-        shape: &[Option<usize>],
-    ) -> Result<(Vec<usize>, Vec<u32>), FaceModelError> {
-        let (s, d) = self.raw(name, Dtype::U32, shape)?;
-        Ok((
-            s,
-            d.chunks_exact(4)
-                .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ))
     }
 }
 
@@ -466,6 +396,7 @@ mod tests {
 
     /// A tiny model file: 4 vertices, 2 triangles, `v_expr` vertices in the expression basis.
     fn tiny_model(v_expr: usize, names: &[&str]) -> Vec<u8> {
+        use safetensors::Dtype;
         use safetensors::tensor::TensorView;
         let f32b = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let u32b = |v: &[u32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();

@@ -16,6 +16,7 @@ pub mod nn;
 pub mod pipeline;
 pub mod render;
 pub mod server;
+pub mod tensors;
 pub mod train;
 
 /// Default path of the ICT Face Model Light, relative to the repository root.

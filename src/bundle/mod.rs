@@ -2,7 +2,6 @@
 
 pub mod manifest;
 pub mod template;
-pub mod tensors;
 pub mod topology;
 
 pub use manifest::{Manifest, ManifestError, TopologySection, sha256_file, sha256_hex};

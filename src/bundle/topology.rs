@@ -9,11 +9,11 @@
 //! `format`, `format_version`, `spiral_lengths`, `spiral_dilations`,
 //! `level_vertex_counts`, `level_reference_vertices` (JSON lists).
 
-use super::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
 use crate::mesh::Mesh;
 use crate::mesh::decimate::{DecimateError, DecimateOptions, Decimation, decimate_levels, quarter};
 use crate::mesh::sampling::{SamplingError, down_sample, up_sampling};
 use crate::mesh::spiral::{SpiralError, spirals};
+use crate::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;

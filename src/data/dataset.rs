@@ -16,7 +16,7 @@ use super::store::{
 };
 use crate::face_model::{DeformationTransfer, FaceModel, FaceModelError, TransferError};
 use crate::mesh::Mesh;
-use safetensors::{Dtype, SafeTensors};
+use crate::tensors::{TensorFile, TensorFileError};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -271,9 +271,9 @@ impl Dataset {
         let template_path = dir.join(&m.template);
         let tbytes = read_file(&template_path)?;
         let st = parse_safetensors(&template_path, &tbytes)?;
-        let (tshape, tverts) = tensor_f32(&template_path, &st, "vertices")?;
-        let (fshape, tfaces) = tensor_u32(&template_path, &st, "faces")?;
-        let (_, landmark_ids) = tensor_u32(&template_path, &st, "landmarks")?;
+        let (tshape, tverts) = tensor_f32(&st, "vertices")?;
+        let (fshape, tfaces) = tensor_u32(&st, "faces")?;
+        let (_, landmark_ids) = tensor_u32(&st, "landmarks")?;
         let bad = |path: &Path, message: String| DataError::Format {
             path: path.to_path_buf(),
             message,
@@ -296,7 +296,7 @@ impl Dataset {
         let neutrals_path = dir.join(&m.neutrals);
         let nbytes = read_file(&neutrals_path)?;
         let nst = parse_safetensors(&neutrals_path, &nbytes)?;
-        let (nshape, nvals) = tensor_f32(&neutrals_path, &nst, "neutrals")?;
+        let (nshape, nvals) = tensor_f32(&nst, "neutrals")?;
         if nshape != [m.subjects.len(), v, 3] {
             return Err(bad(
                 &neutrals_path,
@@ -326,7 +326,7 @@ impl Dataset {
                     format!("sequence {index} has {} frames", seq.frames),
                 ));
             }
-            let (shape, vals) = tensor_f32(&lm_path, &lst, &format!("seq{index}"))?;
+            let (shape, vals) = tensor_f32(&lst, &format!("seq{index}"))?;
             if shape != [seq.frames, l, 3] {
                 return Err(bad(&lm_path, format!("seq{index} has shape {shape:?}")));
             }
@@ -620,7 +620,7 @@ impl Meshes {
         let path = dir.join(&entry.file);
         let bytes = read_file(&path)?;
         let st = parse_safetensors(&path, &bytes)?;
-        let (shape, vals) = tensor_f32(&path, &st, "displacements")?;
+        let (shape, vals) = tensor_f32(&st, "displacements")?;
         if shape != [entry.frames, v, 3] {
             return Err(DataError::Format {
                 path,
@@ -790,66 +790,35 @@ fn read_file(path: &Path) -> Result<Vec<u8>, DataError> {
     })
 }
 
-fn parse_safetensors<'a>(path: &Path, bytes: &'a [u8]) -> Result<SafeTensors<'a>, DataError> {
-    SafeTensors::deserialize(bytes).map_err(|e| DataError::Format {
-        path: path.to_path_buf(),
-        message: format!("not a valid safetensors file: {e}"),
-    })
+fn parse_safetensors<'a>(path: &Path, bytes: &'a [u8]) -> Result<TensorFile<'a>, DataError> {
+    Ok(TensorFile::parse(path, bytes)?)
 }
 
-fn tensor_bytes<'a>(
-    path: &Path,
-    st: &SafeTensors<'a>,
-    name: &str,
-    dtype: Dtype,
-) -> Result<(Vec<usize>, &'a [u8]), DataError> {
-    let view = st.tensor(name).map_err(|_| DataError::Format {
-        path: path.to_path_buf(),
-        message: format!("tensor `{name}` is missing"),
-    })?;
-    if view.dtype() != dtype {
-        return Err(DataError::Format {
-            path: path.to_path_buf(),
-            message: format!(
-                "tensor `{name}` has dtype {:?}, expected {dtype:?}",
-                view.dtype()
-            ),
-        });
+impl From<TensorFileError> for DataError {
+    fn from(e: TensorFileError) -> Self {
+        match e {
+            TensorFileError::Format { path, message } => DataError::Format {
+                path,
+                message: format!("not a valid safetensors file: {message}"),
+            },
+            TensorFileError::Tensor {
+                path,
+                name,
+                message,
+            } => DataError::Format {
+                path,
+                message: format!("tensor `{name}` {message}"),
+            },
+        }
     }
-    Ok((view.shape().to_vec(), view.data()))
 }
 
-pub(crate) fn tensor_f32(
-    path: &Path,
-    st: &SafeTensors<'_>,
-    name: &str,
-) -> Result<(Vec<usize>, Vec<f32>), DataError> {
-    let (shape, data) = tensor_bytes(path, st, name, Dtype::F32)?;
-    let vals: Vec<f32> = data
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect();
-    if !vals.iter().all(|x| x.is_finite()) {
-        return Err(DataError::Format {
-            path: path.to_path_buf(),
-            message: format!("tensor `{name}` holds NaN or infinite values"),
-        });
-    }
-    Ok((shape, vals))
+fn tensor_f32(st: &TensorFile<'_>, name: &str) -> Result<(Vec<usize>, Vec<f32>), DataError> {
+    Ok(st.f32s_any_shape(name)?)
 }
 
-pub(crate) fn tensor_u32(
-    path: &Path,
-    st: &SafeTensors<'_>,
-    name: &str,
-) -> Result<(Vec<usize>, Vec<u32>), DataError> {
-    let (shape, data) = tensor_bytes(path, st, name, Dtype::U32)?;
-    Ok((
-        shape,
-        data.chunks_exact(4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect(),
-    ))
+fn tensor_u32(st: &TensorFile<'_>, name: &str) -> Result<(Vec<usize>, Vec<u32>), DataError> {
+    Ok(st.u32s_any_shape(name)?)
 }
 
 pub(crate) fn to_vec3(flat: &[f32]) -> Vec<[f32; 3]> {

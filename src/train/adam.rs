@@ -5,12 +5,14 @@
 //! decoupled weight decay) and exposes its state as named tensors `m.<var>`, `v.<var>` plus a
 //! `step` counter.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use serde::{Deserialize, Serialize};
+
+use crate::tensors::{NamedTensor, TensorFile, serialize};
 
 /// Adam hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -126,22 +128,28 @@ impl Adam {
         Ok(())
     }
 
-    /// Saves moments (`m.<name>`, `v.<name>`) and the step counter (`step`, u32 pair hi/lo).
+    /// Saves moments (`m.<name>`, `v.<name>`, f32) and the step counter (`step`, u32 pair
+    /// hi/lo) with the crate's one safetensors writer ([`crate::tensors`]).
     pub fn save_state(&self, path: &Path) -> Result<(), AdamError> {
-        let mut map: HashMap<String, Tensor> = HashMap::new();
+        let mut tensors = Vec::with_capacity(2 * self.slots.len() + 1);
         for slot in &self.slots {
-            map.insert(format!("m.{}", slot.name), slot.m.clone());
-            map.insert(format!("v.{}", slot.name), slot.v.clone());
+            for (prefix, t) in [("m", &slot.m), ("v", &slot.v)] {
+                let values = t.flatten_all()?.to_vec1::<f32>()?;
+                tensors.push(NamedTensor::f32(
+                    format!("{prefix}.{}", slot.name),
+                    t.dims().to_vec(),
+                    values,
+                ));
+            }
         }
-        let device = self
-            .slots
-            .first()
-            .map(|s| s.m.device().clone())
-            .unwrap_or(candle_core::Device::Cpu);
-        let step = [(self.step >> 32) as u32, self.step as u32];
-        map.insert("step".into(), Tensor::new(&step, &device)?);
-        candle_core::safetensors::save(&map, path)?;
-        Ok(())
+        let step = vec![(self.step >> 32) as u32, self.step as u32];
+        tensors.push(NamedTensor::u32("step", vec![2], step));
+        let bad = |message: String| AdamError::State {
+            path: path.display().to_string(),
+            message,
+        };
+        let bytes = serialize(&tensors, &BTreeMap::new()).map_err(bad)?;
+        std::fs::write(path, bytes).map_err(|e| bad(e.to_string()))
     }
 
     /// Restores state written by [`Adam::save_state`] for the same variables.
@@ -150,31 +158,32 @@ impl Adam {
             path: path.display().to_string(),
             message,
         };
-        let device = self
-            .slots
-            .first()
-            .map(|s| s.m.device().clone())
-            .unwrap_or(candle_core::Device::Cpu);
-        let map = candle_core::safetensors::load(path, &device).map_err(|e| bad(e.to_string()))?;
-        let step = map
-            .get("step")
-            .ok_or_else(|| bad("no step counter".into()))?
-            .to_vec1::<u32>()
+        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+        let file = TensorFile::parse(path, &bytes).map_err(|e| bad(e.to_string()))?;
+        let (_, step) = file
+            .u32s("step", &[Some(2)])
             .map_err(|e| bad(e.to_string()))?;
-        let [hi, lo] = step[..] else {
-            return Err(bad("step counter must hold 2 values".into()));
+        let moment = |slot: &Slot, prefix: &str| -> Result<Tensor, AdamError> {
+            let shape: Vec<Option<usize>> = slot.var.dims().iter().map(|&d| Some(d)).collect();
+            let key = format!("{prefix}.{}", slot.name);
+            let (_, values) = file.f32s(&key, &shape).map_err(|e| bad(e.to_string()))?;
+            Ok(Tensor::from_vec(
+                values,
+                slot.var.dims(),
+                slot.var.device(),
+            )?)
         };
-        for slot in &mut self.slots {
-            for (prefix, target) in [("m", &mut slot.m), ("v", &mut slot.v)] {
-                let key = format!("{prefix}.{}", slot.name);
-                let t = map.get(&key).ok_or_else(|| bad(format!("missing {key}")))?;
-                if t.dims() != slot.var.dims() {
-                    return Err(bad(format!("{key} has shape {:?}", t.dims())));
-                }
-                *target = t.clone();
-            }
+        // everything is read before anything is replaced: a bad file leaves the state as it was
+        let restored = self
+            .slots
+            .iter()
+            .map(|slot| Ok((moment(slot, "m")?, moment(slot, "v")?)))
+            .collect::<Result<Vec<_>, AdamError>>()?;
+        for (slot, (m, v)) in self.slots.iter_mut().zip(restored) {
+            slot.m = m;
+            slot.v = v;
         }
-        self.step = ((hi as u64) << 32) | lo as u64;
+        self.step = ((step[0] as u64) << 32) | step[1] as u64;
         Ok(())
     }
 }

@@ -1,8 +1,11 @@
-//! Deterministic safetensors writing and shape-checked reading of bundle files.
+//! The crate's one safetensors reader and writer: deterministic writing, and typed,
+//! shape-checked reading whose errors name the file and the tensor. The bundle's topology, the
+//! face model, the dataset's tensor files and the optimiser state of the training checkpoints
+//! all go through it (the formats are in `docs/formats.md`).
 //!
 //! The writer orders tensors by name and metadata by key, so the same tensors
 //! always give the same bytes (the `safetensors` crate keeps metadata in a
-//! `HashMap`, whose order varies). Files are read back with the crate.
+//! `HashMap`, whose order varies). Files are parsed with the crate.
 
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
@@ -197,11 +200,12 @@ impl<'a> TensorFile<'a> {
         }
     }
 
+    /// The tensor's shape and bytes; the shape is checked against `shape` unless `None`.
     fn raw(
         &self,
         name: &str,
         dtype: Dtype,
-        shape: &[Option<usize>],
+        shape: Option<&[Option<usize>]>,
     ) -> Result<(Vec<usize>, &'a [u8]), TensorFileError> {
         let view = self
             .st
@@ -214,6 +218,9 @@ impl<'a> TensorFile<'a> {
             ));
         }
         let got = view.shape().to_vec();
+        let Some(shape) = shape else {
+            return Ok((got, view.data()));
+        };
         let ok = got.len() == shape.len()
             && got
                 .iter()
@@ -238,6 +245,19 @@ impl<'a> TensorFile<'a> {
         name: &str,
         shape: &[Option<usize>],
     ) -> Result<(Vec<usize>, Vec<f32>), TensorFileError> {
+        self.f32s_checked(name, Some(shape))
+    }
+
+    /// An F32 tensor of any shape (the caller checks it); values must be finite.
+    pub fn f32s_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), TensorFileError> {
+        self.f32s_checked(name, None)
+    }
+
+    fn f32s_checked(
+        &self,
+        name: &str,
+        shape: Option<&[Option<usize>]>,
+    ) -> Result<(Vec<usize>, Vec<f32>), TensorFileError> {
         let (s, d) = self.raw(name, Dtype::F32, shape)?;
         let v: Vec<f32> = d
             .chunks_exact(4)
@@ -254,6 +274,19 @@ impl<'a> TensorFile<'a> {
         &self,
         name: &str,
         shape: &[Option<usize>],
+    ) -> Result<(Vec<usize>, Vec<u32>), TensorFileError> {
+        self.u32s_checked(name, Some(shape))
+    }
+
+    /// A U32 tensor of any shape (the caller checks it).
+    pub fn u32s_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<u32>), TensorFileError> {
+        self.u32s_checked(name, None)
+    }
+
+    fn u32s_checked(
+        &self,
+        name: &str,
+        shape: Option<&[Option<usize>]>,
     ) -> Result<(Vec<usize>, Vec<u32>), TensorFileError> {
         let (s, d) = self.raw(name, Dtype::U32, shape)?;
         Ok((
