@@ -379,7 +379,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             lr_min_ratio: args.lr_min_ratio,
             loss: loss_cfg,
             seed: args.seed,
-            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            progress: fc4dfs::train::progress::on_terminal(),
         };
         let ckpt = args.bundle.join("checkpoints").join(
             out.file_stem()
@@ -405,14 +405,14 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             "seconds": report.seconds,
             "train": train_cfg,
         });
-        std::fs::write(&history, serde_json::to_string_pretty(&record)?)?;
+        fc4dfs::files::write_json(&history, &record)?;
         DecoderSection {
             variant,
             config: Some(config),
         }
     };
     let spec_path = out.with_extension("json");
-    std::fs::write(&spec_path, serde_json::to_string_pretty(&section)?)?;
+    fc4dfs::files::write_json(&spec_path, &section)?;
     tracing::info!(
         out = %out.display(),
         seconds = started.elapsed().as_secs_f64(),
@@ -487,15 +487,15 @@ pub fn run_classifier(args: TrainClassifierArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.bundle)?;
     let out = args.bundle.join(bmodel::CLASSIFIER_FILE);
     varmap.save(&out)?;
-    std::fs::write(
-        out.with_extension("json"),
-        serde_json::to_string_pretty(&serde_json::json!({
+    fc4dfs::files::write_json(
+        &out.with_extension("json"),
+        &serde_json::json!({
             "config": cfg,
             "train": train_cfg,
             "seed": args.seed,
             "final_loss": losses.last(),
             "seconds": started.elapsed().as_secs_f64(),
-        }))?,
+        }),
     )?;
     tracing::info!(out = %out.display(), seconds = started.elapsed().as_secs_f64(), "classifier trained");
     Ok(())

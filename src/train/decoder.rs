@@ -29,7 +29,6 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -39,6 +38,8 @@ use crate::nn::decoders::miadnet::{MiadNet, PRIOR_VARS};
 use crate::nn::decoders::pca::{PcaConfig, PcaDecoder, PcaError, PcaFitData};
 use crate::nn::decoders::{DecoderError, MeshDecoder};
 use crate::train::adam::{Adam, AdamError, AdamParams};
+use crate::train::checkpoint::{CheckpointDir, CheckpointError};
+use crate::train::progress::Progress;
 
 /// Errors of decoder training.
 #[derive(Debug, thiserror::Error)]
@@ -635,9 +636,11 @@ pub fn train_decoder(
         history: Vec::new(),
     };
     let mut resumed_from_epoch = None;
-    if let Some(dir) = checkpoint_dir {
-        std::fs::create_dir_all(dir).map_err(|e| checkpoint_error(dir, e))?;
-        if let Some(saved) = load_checkpoint(dir, varmap)? {
+    let checkpoint = checkpoint_dir
+        .map(|dir| CheckpointDir::create(dir, CHECKPOINT_STATE))
+        .transpose()?;
+    if let Some(ckpt) = &checkpoint {
+        if let Some(saved) = load_checkpoint_from(ckpt, varmap)? {
             tracing::info!(
                 epoch = saved.epochs_done,
                 "resuming decoder training from checkpoint"
@@ -647,17 +650,16 @@ pub fn train_decoder(
         }
     }
     let mut optimizer = new_adam(varmap, state.learning_rate)?;
-    if let (Some(dir), Some(_)) = (checkpoint_dir, resumed_from_epoch) {
-        let path = dir.join(CHECKPOINT_ADAM);
-        if path.exists() {
-            optimizer.load_state(&path)?;
-        } else {
+    if let (Some(ckpt), Some(_)) = (&checkpoint, resumed_from_epoch) {
+        if !ckpt.load_optimizer(CHECKPOINT_ADAM, &mut optimizer)? {
+            let path = ckpt.path(CHECKPOINT_ADAM);
             tracing::warn!(path = %path.display(), "no optimizer state in the checkpoint: Adam restarts");
         }
     }
     let vertices = model.vertex_count();
     let landmarks = model.config().landmark_count;
-    let bar = progress_bar(config, state.epochs_done);
+    let total_steps = config.epochs.saturating_sub(state.epochs_done) * config.steps_per_epoch;
+    let progress = Progress::new(total_steps as u64, Some(config.progress));
     for epoch in state.epochs_done..config.epochs {
         let epoch_start = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(
@@ -682,13 +684,14 @@ pub fn train_decoder(
             sum_d += parts.displacement as f64;
             sum_l += parts.laplacian as f64;
             frames += groups.iter().map(FrameBatch::frames).sum::<usize>();
-            bar.set_message(format!(
-                "epoch {}/{} loss {:.5}",
-                epoch + 1,
-                config.epochs,
-                sum / (step + 1) as f64
-            ));
-            bar.inc(1);
+            progress.step(|| {
+                format!(
+                    "epoch {}/{} loss {:.5}",
+                    epoch + 1,
+                    config.epochs,
+                    sum / (step + 1) as f64
+                )
+            });
         }
         let steps = config.steps_per_epoch as f64;
         let record = EpochRecord {
@@ -701,13 +704,15 @@ pub fn train_decoder(
             seconds: epoch_start.elapsed().as_secs_f64(),
             frames,
         };
-        tracing::info!(
-            epoch,
-            loss = record.mean_loss,
-            lr = record.learning_rate,
-            seconds = record.seconds,
-            "decoder epoch"
-        );
+        progress.log(|| {
+            tracing::info!(
+                epoch,
+                loss = record.mean_loss,
+                lr = record.learning_rate,
+                seconds = record.seconds,
+                "decoder epoch"
+            )
+        });
         state.history.push(record);
         state.epochs_done = epoch + 1;
         state.learning_rate = match config.lr_schedule {
@@ -715,11 +720,11 @@ pub fn train_decoder(
             LrSchedule::Cosine => config.cosine_lr((epoch + 1) * config.steps_per_epoch),
         };
         optimizer.set_lr(state.learning_rate);
-        if let Some(dir) = checkpoint_dir {
-            save_checkpoint(dir, varmap, &optimizer, &state)?;
+        if let Some(ckpt) = &checkpoint {
+            save_checkpoint_to(ckpt, varmap, &optimizer, &state)?;
         }
     }
-    bar.finish_and_clear();
+    progress.finish();
     Ok(TrainReport {
         history: state.history,
         resumed_from_epoch,
@@ -786,23 +791,22 @@ pub fn fit_pca(
     Ok(PcaDecoder::fit(config, &data)?)
 }
 
-fn progress_bar(config: &DecoderTrainConfig, epochs_done: usize) -> ProgressBar {
-    let total = (config.epochs.saturating_sub(epochs_done) * config.steps_per_epoch) as u64;
-    if !config.progress {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
-    if let Ok(style) =
-        ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}")
-    {
-        bar.set_style(style);
-    }
-    bar
-}
-
 impl From<crate::files::FileError> for DecoderTrainError {
     fn from(e: crate::files::FileError) -> Self {
         checkpoint_error(&e.path, e.source)
+    }
+}
+
+impl From<CheckpointError> for DecoderTrainError {
+    fn from(e: CheckpointError) -> Self {
+        match e {
+            CheckpointError::File(e) => e.into(),
+            CheckpointError::Json { path, source } => checkpoint_error(&path, source),
+            CheckpointError::Tensors { path, message } => {
+                DecoderTrainError::Checkpoint { path, message }
+            }
+            CheckpointError::Optimizer(e) => DecoderTrainError::Optimizer(e),
+        }
     }
 }
 
@@ -845,35 +849,38 @@ pub fn save_checkpoint(
     optimizer: &Adam,
     state: &CheckpointState,
 ) -> Result<()> {
-    use crate::files::replace_with;
-    replace_with::<DecoderTrainError, _>(&dir.join(CHECKPOINT_WEIGHTS), |tmp| {
-        varmap.save(tmp).map_err(|e| checkpoint_error(tmp, e))
-    })?;
-    replace_with::<DecoderTrainError, _>(&dir.join(CHECKPOINT_ADAM), |tmp| {
-        Ok(optimizer.save_state(tmp)?)
-    })?;
-    let history =
-        serde_json::to_string_pretty(&state.history).map_err(|e| checkpoint_error(dir, e))?;
-    let history_path = dir.join(LOSS_HISTORY);
-    std::fs::write(&history_path, history).map_err(|e| checkpoint_error(&history_path, e))?;
-    let state_path = dir.join(CHECKPOINT_STATE);
-    crate::files::write_json(&state_path, state).map_err(|e| checkpoint_error(&e.path, e.source))
+    save_checkpoint_to(
+        &CheckpointDir::open(dir, CHECKPOINT_STATE),
+        varmap,
+        optimizer,
+        state,
+    )
+}
+
+fn save_checkpoint_to(
+    ckpt: &CheckpointDir,
+    varmap: &VarMap,
+    optimizer: &Adam,
+    state: &CheckpointState,
+) -> Result<()> {
+    ckpt.save_vars(CHECKPOINT_WEIGHTS, varmap)?;
+    ckpt.save_optimizer(CHECKPOINT_ADAM, optimizer)?;
+    Ok(ckpt.finish(LOSS_HISTORY, &state.history, state)?)
 }
 
 /// Loads a checkpoint into `varmap` if `dir` has one.
 pub fn load_checkpoint(dir: &Path, varmap: &mut VarMap) -> Result<Option<CheckpointState>> {
-    let state_path = dir.join(CHECKPOINT_STATE);
-    if !state_path.exists() {
+    load_checkpoint_from(&CheckpointDir::open(dir, CHECKPOINT_STATE), varmap)
+}
+
+fn load_checkpoint_from(
+    ckpt: &CheckpointDir,
+    varmap: &mut VarMap,
+) -> Result<Option<CheckpointState>> {
+    let Some(state) = ckpt.read_state::<CheckpointState>()? else {
         return Ok(None);
-    }
-    let text =
-        std::fs::read_to_string(&state_path).map_err(|e| checkpoint_error(&state_path, e))?;
-    let state: CheckpointState =
-        serde_json::from_str(&text).map_err(|e| checkpoint_error(&state_path, e))?;
-    let weights = dir.join(CHECKPOINT_WEIGHTS);
-    varmap
-        .load(&weights)
-        .map_err(|e| checkpoint_error(&weights, e))?;
+    };
+    ckpt.load_vars(CHECKPOINT_WEIGHTS, varmap)?;
     Ok(Some(state))
 }
 

@@ -19,18 +19,18 @@
 //!   written to a temporary file and renamed. A run resumed after epoch `k` continues exactly as
 //!   the uninterrupted run would (the shuffles are re-derived from `(seed, epoch)`).
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamError, AdamParams};
+use super::checkpoint::{CheckpointDir, CheckpointError};
+use super::progress::Progress;
 use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use crate::nn::landmarks::{LandmarkModel, ModelSpec, Variant, read_spec};
@@ -266,9 +266,16 @@ pub struct LstmTrainer<'a> {
     cfg: LstmTrainConfig,
     adam: Adam,
     history: TrainHistory,
-    checkpoint_dir: Option<PathBuf>,
+    checkpoint: Option<CheckpointDir>,
     progress: Option<bool>,
 }
+
+/// The files of a landmark-generator checkpoint directory.
+const CHECKPOINT_WEIGHTS: &str = "model.safetensors";
+const CHECKPOINT_SPEC: &str = "model.json";
+const CHECKPOINT_ADAM: &str = "optimizer.safetensors";
+const CHECKPOINT_HISTORY: &str = "history.json";
+const CHECKPOINT_STATE: &str = "state.json";
 
 impl<'a> LstmTrainer<'a> {
     /// A trainer starting at epoch 0.
@@ -290,7 +297,7 @@ impl<'a> LstmTrainer<'a> {
             cfg,
             adam,
             history,
-            checkpoint_dir: None,
+            checkpoint: None,
             progress: None,
         })
     }
@@ -298,14 +305,11 @@ impl<'a> LstmTrainer<'a> {
     /// Checkpoint into `dir` (created if needed); with `resume`, continue from the checkpoint
     /// there if one exists (its model spec must equal this model's).
     pub fn with_checkpoints(mut self, dir: &Path, resume: bool) -> Result<Self, TrainError> {
-        std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
-            path: dir.to_path_buf(),
-            source,
-        })?;
-        self.checkpoint_dir = Some(dir.to_path_buf());
-        if resume && dir.join("state.json").exists() {
-            self.resume_from(dir)?;
+        let checkpoint = CheckpointDir::create(dir, CHECKPOINT_STATE)?;
+        if resume && checkpoint.has_state() {
+            self.resume_from(&checkpoint)?;
         }
+        self.checkpoint = Some(checkpoint);
         Ok(self)
     }
 
@@ -386,8 +390,8 @@ impl<'a> LstmTrainer<'a> {
         let device = self.model.device();
         let steps_per_epoch = train.len().div_ceil(self.cfg.batch_size);
         let start = self.epochs_done();
-        let bar =
-            self.progress_bar(((self.cfg.epochs.saturating_sub(start)) * steps_per_epoch) as u64);
+        let total_steps = (self.cfg.epochs.saturating_sub(start) * steps_per_epoch) as u64;
+        let progress = Progress::new(total_steps, self.progress);
         for epoch in start..self.cfg.epochs {
             let began = Instant::now();
             let lr = self.cfg.lr_at(epoch);
@@ -406,15 +410,14 @@ impl<'a> LstmTrainer<'a> {
                 sums[1] += stats.l1_lm as f64 * w;
                 sums[2] += stats.l1_m as f64 * w;
                 seen += chunk.len();
-                if let Some(bar) = &bar {
-                    bar.inc(1);
-                    bar.set_message(format!(
+                progress.step(|| {
+                    format!(
                         "epoch {}/{} loss {:.5}",
                         epoch + 1,
                         self.cfg.epochs,
                         sums[0] / seen as f64
-                    ));
-                }
+                    )
+                });
             }
             let val_stats = match val.as_deref_mut() {
                 Some(v) if !v.is_empty() && !self.cfg.val_lengths.is_empty() => {
@@ -435,38 +438,19 @@ impl<'a> LstmTrainer<'a> {
                 val_l1_lm: val_stats.map(|s| s.l1_lm),
                 seconds: began.elapsed().as_secs_f32(),
             };
-            self.log_epoch(&record, bar.as_ref());
+            progress.log(|| self.log_epoch(&record));
             self.history.epochs.push(record);
             let last = epoch + 1 == self.cfg.epochs;
             if last || (epoch + 1).is_multiple_of(self.cfg.checkpoint_every) {
                 self.write_checkpoint()?;
             }
         }
-        if let Some(bar) = bar {
-            bar.finish_and_clear();
-        }
+        progress.finish();
         Ok(self.history.clone())
     }
 
-    fn progress_bar(&self, total: u64) -> Option<ProgressBar> {
-        let show = self
-            .progress
-            .unwrap_or_else(|| std::io::stderr().is_terminal());
-        if !show || total == 0 {
-            return None;
-        }
-        let bar = ProgressBar::new(total);
-        let style = ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps (eta {eta}) {msg}",
-        )
-        .map(|s| s.progress_chars("=> "))
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
-        bar.set_style(style);
-        Some(bar)
-    }
-
-    fn log_epoch(&self, r: &EpochRecord, bar: Option<&ProgressBar>) {
-        let line = format!(
+    fn log_epoch(&self, r: &EpochRecord) {
+        tracing::info!(
             "epoch {}/{} lr {:.2e} train loss {:.5} (l1 lm {:.5}, l1 m {:.5}){} in {:.1}s",
             r.epoch,
             self.cfg.epochs,
@@ -479,39 +463,32 @@ impl<'a> LstmTrainer<'a> {
                 .unwrap_or_default(),
             r.seconds
         );
-        match bar {
-            Some(bar) => bar.println(line),
-            None => tracing::info!("{line}"),
-        }
     }
 
     fn write_checkpoint(&self) -> Result<(), TrainError> {
-        let Some(dir) = &self.checkpoint_dir else {
+        let Some(ckpt) = &self.checkpoint else {
             return Ok(());
         };
-        use crate::files::replace_with;
-        replace_with::<TrainError, _>(&dir.join("model.safetensors"), |p| {
-            Ok(self.model.save_weights(p)?)
-        })?;
-        replace_with::<TrainError, _>(&dir.join("model.json"), |p| Ok(self.model.save_spec(p)?))?;
-        replace_with::<TrainError, _>(&dir.join("optimizer.safetensors"), |p| {
-            Ok(self.adam.save_state(p)?)
-        })?;
+        ckpt.save_vars(CHECKPOINT_WEIGHTS, self.model.varmap())?;
+        ckpt.replace::<TrainError, _>(CHECKPOINT_SPEC, |p| Ok(self.model.save_spec(p)?))?;
+        ckpt.save_optimizer(CHECKPOINT_ADAM, &self.adam)?;
         let state = CheckpointState {
             epochs_done: self.epochs_done(),
             optimizer_step: self.adam.step_count(),
             history: self.history.clone(),
         };
-        write_json(&dir.join("history.json"), &self.history)?;
-        write_json(&dir.join("state.json"), &state)?;
-        tracing::debug!("checkpoint written to {}", dir.display());
+        ckpt.finish(CHECKPOINT_HISTORY, &self.history, &state)?;
+        tracing::debug!("checkpoint written to {}", ckpt.dir().display());
         Ok(())
     }
 
-    fn resume_from(&mut self, dir: &Path) -> Result<(), TrainError> {
-        let state_path = dir.join("state.json");
-        let state: CheckpointState = read_json(&state_path)?;
-        let spec_path = dir.join("model.json");
+    fn resume_from(&mut self, ckpt: &CheckpointDir) -> Result<(), TrainError> {
+        let state_path = ckpt.path(CHECKPOINT_STATE);
+        let state: CheckpointState = ckpt.read_state()?.ok_or_else(|| TrainError::Checkpoint {
+            path: state_path.clone(),
+            message: "is missing".into(),
+        })?;
+        let spec_path = ckpt.path(CHECKPOINT_SPEC);
         let spec = read_spec(&spec_path)?;
         if &spec != self.model.spec() {
             return Err(TrainError::Checkpoint {
@@ -528,8 +505,8 @@ impl<'a> LstmTrainer<'a> {
                 message: "history length disagrees with epochs_done".into(),
             });
         }
-        self.model.load_weights(&dir.join("model.safetensors"))?;
-        self.adam.load_state(&dir.join("optimizer.safetensors"))?;
+        ckpt.load_vars(CHECKPOINT_WEIGHTS, self.model.varmap())?;
+        self.adam.load_state(&ckpt.path(CHECKPOINT_ADAM))?;
         if self.adam.step_count() != state.optimizer_step {
             return Err(TrainError::Checkpoint {
                 path: state_path,
@@ -542,7 +519,7 @@ impl<'a> LstmTrainer<'a> {
         self.history.epochs = state.history.epochs;
         tracing::info!(
             "resumed from {} after epoch {}",
-            dir.display(),
+            ckpt.dir().display(),
             state.epochs_done
         );
         Ok(())
@@ -609,15 +586,21 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
     Ok(crate::files::write_json(path, value)?)
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|source| TrainError::Json {
-        path: path.to_path_buf(),
-        source,
-    })
+/// A JSON file (the tests read checkpoint files with it).
+#[cfg(test)]
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
+    Ok(super::checkpoint::read_json(path)?)
+}
+
+impl From<CheckpointError> for TrainError {
+    fn from(e: CheckpointError) -> Self {
+        match e {
+            CheckpointError::File(e) => e.into(),
+            CheckpointError::Json { path, source } => TrainError::Json { path, source },
+            CheckpointError::Tensors { path, message } => TrainError::Checkpoint { path, message },
+            CheckpointError::Optimizer(e) => TrainError::Optimizer(e),
+        }
+    }
 }
 
 /// Writes a history as JSON (for plots).
