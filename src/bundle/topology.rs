@@ -694,23 +694,11 @@ mod tests {
 
     /// A bumpy 24x24 grid (576 vertices), faces counter-clockwise from +z.
     fn bumpy_grid(n: u32) -> Mesh {
-        let mut v = Vec::new();
         let c = (n - 1) as f32 / 2.0;
-        for y in 0..n {
-            for x in 0..n {
-                let r2 = ((x as f32 - c).powi(2) + (y as f32 - c).powi(2)) / (c * c);
-                v.push([x as f32, y as f32, 3.0 * (-2.0 * r2).exp()]);
-            }
-        }
-        let mut f = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                f.push([a, a + 1, a + n + 1]);
-                f.push([a, a + n + 1, a + n]);
-            }
-        }
-        Mesh::new(v, f)
+        crate::mesh::test_surface(n as usize, |x, y| {
+            let r2 = ((x as f32 - c).powi(2) + (y as f32 - c).powi(2)) / (c * c);
+            [x as f32, y as f32, 3.0 * (-2.0 * r2).exp()]
+        })
     }
 
     fn small_config() -> HierarchyConfig {

@@ -13,6 +13,7 @@
 
 use super::Mesh;
 use super::topology::edge_face_counts;
+use super::vec3::{cross, dot, norm, scale, sub};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
@@ -634,26 +635,6 @@ pub fn tri_normal(t: [[f64; 3]; 3]) -> [f64; 3] {
     cross(sub(t[1], t[0]), sub(t[2], t[0]))
 }
 
-pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-pub(crate) fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
-}
-pub(crate) fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -661,23 +642,11 @@ mod tests {
 
     /// `n x n` grid over [0, n-1]^2 with a gentle bump, faces counter-clockwise from +z.
     fn bumpy_grid(n: u32) -> Mesh {
-        let mut v = Vec::new();
         let c = (n - 1) as f32 / 2.0;
-        for y in 0..n {
-            for x in 0..n {
-                let r2 = ((x as f32 - c).powi(2) + (y as f32 - c).powi(2)) / (c * c);
-                v.push([x as f32, y as f32, 2.0 * (-2.0 * r2).exp()]);
-            }
-        }
-        let mut f = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                f.push([a, a + 1, a + n + 1]);
-                f.push([a, a + n + 1, a + n]);
-            }
-        }
-        Mesh::new(v, f)
+        crate::mesh::test_surface(n as usize, |x, y| {
+            let r2 = ((x as f32 - c).powi(2) + (y as f32 - c).powi(2)) / (c * c);
+            [x as f32, y as f32, 2.0 * (-2.0 * r2).exp()]
+        })
     }
 
     /// Every vertex a manifold fan, every directed edge used once, no repeated vertex in a face.

@@ -1,4 +1,9 @@
 //! Triangle meshes: the in-memory type shared by I/O, topology, sampling and spirals.
+//!
+//! Files: `io` reads and writes by extension through `obj` and `ply`, which share `writing`
+//! (mesh checks, number formatting); `decimate` (with its `refine` pass) and `sampling` share
+//! the vector maths of `vec3`. The one pair of files that import each other is `decimate` and
+//! its own child `decimate/refine` (the refinement pass works on the decimation's state).
 
 pub mod decimate;
 pub mod io;
@@ -8,6 +13,8 @@ pub mod ply;
 pub mod sampling;
 pub mod spiral;
 pub mod topology;
+pub mod vec3;
+pub mod writing;
 
 pub use io::{MeshIoError, read_mesh, write_mesh};
 
@@ -27,6 +34,15 @@ pub(crate) fn test_grid(n: usize) -> (Vec<[f32; 3]>, Vec<[u32; 3]>) {
         }
     }
     (v, f)
+}
+
+/// The `n x n` grid of [`test_grid`]'s faces with vertex `(x, y)` at `point(x, y)` (a bump, a
+/// wave): the shared test surface.
+#[cfg(test)]
+pub(crate) fn test_surface(n: usize, point: impl Fn(usize, usize) -> [f32; 3]) -> Mesh {
+    let (_, faces) = test_grid(n);
+    let vertices = (0..n * n).map(|k| point(k % n, k / n)).collect();
+    Mesh::new(vertices, faces)
 }
 
 /// The points of `points` at `ids` (landmark positions of a mesh, say); ids must be in range.

@@ -11,7 +11,7 @@
 //! a written mesh reads back bit for bit, and 1-based `f` lines.
 
 use super::Mesh;
-use super::io::{MeshProblem, RoundTrip, WriteError, check_mesh};
+use super::writing::{MeshProblem, RoundTrip, WriteError, check_mesh};
 use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
 

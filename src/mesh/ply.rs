@@ -15,8 +15,8 @@
 //! big-endian, with `float` or `double` coordinates.
 
 use super::Mesh;
-use super::io::{MeshProblem, RoundTrip, WriteError, check_mesh};
 use super::obj::fan_triangulate;
+use super::writing::{MeshProblem, RoundTrip, WriteError, check_mesh};
 use std::io::{Read, Write};
 use std::path::Path;
 

@@ -7,7 +7,7 @@
 //! coarse triangles, searched in growing shells around the query point.
 
 use super::Mesh;
-use super::decimate::{dot, sub};
+use super::vec3::{dot, sub};
 
 /// Sampling failures.
 #[derive(Debug, thiserror::Error)]
@@ -355,23 +355,10 @@ mod tests {
     /// A wavy grid: the grid search must agree with brute force everywhere.
     #[test]
     fn grid_search_matches_brute_force() {
-        let n = 12u32;
-        let mut v = Vec::new();
-        for y in 0..n {
-            for x in 0..n {
-                let (fx, fy) = (x as f32 * 0.7, y as f32 * 0.5);
-                v.push([fx, fy, (fx * 0.9).sin() * (fy * 1.3).cos()]);
-            }
-        }
-        let mut f = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                f.push([a, a + 1, a + n + 1]);
-                f.push([a, a + n + 1, a + n]);
-            }
-        }
-        let mesh = Mesh::new(v, f);
+        let mesh = crate::mesh::test_surface(12, |x, y| {
+            let (fx, fy) = (x as f32 * 0.7, y as f32 * 0.5);
+            [fx, fy, (fx * 0.9).sin() * (fy * 1.3).cos()]
+        });
         let grid = TriangleGrid::new(&mesh).unwrap();
         for k in 0..400 {
             let s = k as f64;

@@ -186,21 +186,7 @@ mod tests {
 
     /// `n x n` grid in the xy-plane, faces counter-clockwise from +z.
     fn grid(n: u32) -> Mesh {
-        let mut v = Vec::new();
-        for y in 0..n {
-            for x in 0..n {
-                v.push([x as f32, y as f32, 0.0]);
-            }
-        }
-        let mut f = Vec::new();
-        for y in 0..n - 1 {
-            for x in 0..n - 1 {
-                let a = y * n + x;
-                f.push([a, a + 1, a + n + 1]);
-                f.push([a, a + n + 1, a + n]);
-            }
-        }
-        Mesh::new(v, f)
+        crate::mesh::test_surface(n as usize, |x, y| [x as f32, y as f32, 0.0])
     }
 
     #[test]

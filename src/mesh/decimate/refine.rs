@@ -12,6 +12,7 @@ use super::{State, tri_normal};
 use crate::mesh::Mesh;
 use crate::mesh::sampling::{TriangleGrid, closest_point_on_triangle};
 use crate::mesh::topology::{boundary_vertices, edge_face_counts, vertex_neighbors};
+use crate::mesh::vec3::dot;
 
 /// No face.
 const NONE: u32 = u32::MAX;
@@ -332,7 +333,7 @@ impl State {
             && self.face_change_ok(f1, old1, new0)
             && self.face_change_ok(f0, old0, new1);
         let [na, nb] = [tri_normal(new0), tri_normal(new1)];
-        if !ok || super::dot(na, nb) <= 0.0 {
+        if !ok || dot(na, nb) <= 0.0 {
             return None;
         }
         let (faces, points) = match &asg.exact {
