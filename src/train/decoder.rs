@@ -639,22 +639,22 @@ pub fn train_decoder(
     let checkpoint = checkpoint_dir
         .map(|dir| CheckpointDir::create(dir, CHECKPOINT_STATE))
         .transpose()?;
-    if let Some(ckpt) = &checkpoint {
-        if let Some(saved) = load_checkpoint_from(ckpt, varmap)? {
-            tracing::info!(
-                epoch = saved.epochs_done,
-                "resuming decoder training from checkpoint"
-            );
-            resumed_from_epoch = Some(saved.epochs_done);
-            state = saved;
-        }
+    if let Some(ckpt) = &checkpoint
+        && let Some(saved) = load_checkpoint_from(ckpt, varmap)?
+    {
+        tracing::info!(
+            epoch = saved.epochs_done,
+            "resuming decoder training from checkpoint"
+        );
+        resumed_from_epoch = Some(saved.epochs_done);
+        state = saved;
     }
     let mut optimizer = new_adam(varmap, state.learning_rate)?;
-    if let (Some(ckpt), Some(_)) = (&checkpoint, resumed_from_epoch) {
-        if !ckpt.load_optimizer(CHECKPOINT_ADAM, &mut optimizer)? {
-            let path = ckpt.path(CHECKPOINT_ADAM);
-            tracing::warn!(path = %path.display(), "no optimizer state in the checkpoint: Adam restarts");
-        }
+    if let (Some(ckpt), Some(_)) = (&checkpoint, resumed_from_epoch)
+        && !ckpt.load_optimizer(CHECKPOINT_ADAM, &mut optimizer)?
+    {
+        let path = ckpt.path(CHECKPOINT_ADAM);
+        tracing::warn!(path = %path.display(), "no optimizer state in the checkpoint: Adam restarts");
     }
     let vertices = model.vertex_count();
     let landmarks = model.config().landmark_count;
