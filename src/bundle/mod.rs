@@ -3,7 +3,6 @@
 pub mod arkit_basis;
 pub mod manifest;
 pub mod template;
-pub mod tensors;
 pub mod topology;
 
 pub use manifest::{Manifest, ManifestError, TopologySection, sha256_file, sha256_hex};

@@ -19,18 +19,18 @@
 //!   written to a temporary file and renamed. A run resumed after epoch `k` continues exactly as
 //!   the uninterrupted run would (the shuffles are re-derived from `(seed, epoch)`).
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamError, AdamParams};
+use super::checkpoint::{CheckpointDir, CheckpointError};
+use super::progress::Progress;
 use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use crate::nn::landmarks::{LandmarkModel, ModelSpec, Variant, read_spec};
@@ -266,9 +266,16 @@ pub struct LstmTrainer<'a> {
     cfg: LstmTrainConfig,
     adam: Adam,
     history: TrainHistory,
-    checkpoint_dir: Option<PathBuf>,
+    checkpoint: Option<CheckpointDir>,
     progress: Option<bool>,
 }
+
+/// The files of a landmark-generator checkpoint directory.
+const CHECKPOINT_WEIGHTS: &str = "model.safetensors";
+const CHECKPOINT_SPEC: &str = "model.json";
+const CHECKPOINT_ADAM: &str = "optimizer.safetensors";
+const CHECKPOINT_HISTORY: &str = "history.json";
+const CHECKPOINT_STATE: &str = "state.json";
 
 impl<'a> LstmTrainer<'a> {
     /// A trainer starting at epoch 0.
@@ -290,7 +297,7 @@ impl<'a> LstmTrainer<'a> {
             cfg,
             adam,
             history,
-            checkpoint_dir: None,
+            checkpoint: None,
             progress: None,
         })
     }
@@ -298,14 +305,11 @@ impl<'a> LstmTrainer<'a> {
     /// Checkpoint into `dir` (created if needed); with `resume`, continue from the checkpoint
     /// there if one exists (its model spec must equal this model's).
     pub fn with_checkpoints(mut self, dir: &Path, resume: bool) -> Result<Self, TrainError> {
-        std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
-            path: dir.to_path_buf(),
-            source,
-        })?;
-        self.checkpoint_dir = Some(dir.to_path_buf());
-        if resume && dir.join("state.json").exists() {
-            self.resume_from(dir)?;
+        let checkpoint = CheckpointDir::create(dir, CHECKPOINT_STATE)?;
+        if resume && checkpoint.has_state() {
+            self.resume_from(&checkpoint)?;
         }
+        self.checkpoint = Some(checkpoint);
         Ok(self)
     }
 
@@ -386,8 +390,8 @@ impl<'a> LstmTrainer<'a> {
         let device = self.model.device();
         let steps_per_epoch = train.len().div_ceil(self.cfg.batch_size);
         let start = self.epochs_done();
-        let bar =
-            self.progress_bar(((self.cfg.epochs.saturating_sub(start)) * steps_per_epoch) as u64);
+        let total_steps = (self.cfg.epochs.saturating_sub(start) * steps_per_epoch) as u64;
+        let progress = Progress::new(total_steps, self.progress);
         for epoch in start..self.cfg.epochs {
             let began = Instant::now();
             let lr = self.cfg.lr_at(epoch);
@@ -406,15 +410,14 @@ impl<'a> LstmTrainer<'a> {
                 sums[1] += stats.l1_lm as f64 * w;
                 sums[2] += stats.l1_m as f64 * w;
                 seen += chunk.len();
-                if let Some(bar) = &bar {
-                    bar.inc(1);
-                    bar.set_message(format!(
+                progress.step(|| {
+                    format!(
                         "epoch {}/{} loss {:.5}",
                         epoch + 1,
                         self.cfg.epochs,
                         sums[0] / seen as f64
-                    ));
-                }
+                    )
+                });
             }
             let val_stats = match val.as_deref_mut() {
                 Some(v) if !v.is_empty() && !self.cfg.val_lengths.is_empty() => {
@@ -435,38 +438,19 @@ impl<'a> LstmTrainer<'a> {
                 val_l1_lm: val_stats.map(|s| s.l1_lm),
                 seconds: began.elapsed().as_secs_f32(),
             };
-            self.log_epoch(&record, bar.as_ref());
+            progress.log(|| self.log_epoch(&record));
             self.history.epochs.push(record);
             let last = epoch + 1 == self.cfg.epochs;
             if last || (epoch + 1).is_multiple_of(self.cfg.checkpoint_every) {
                 self.write_checkpoint()?;
             }
         }
-        if let Some(bar) = bar {
-            bar.finish_and_clear();
-        }
+        progress.finish();
         Ok(self.history.clone())
     }
 
-    fn progress_bar(&self, total: u64) -> Option<ProgressBar> {
-        let show = self
-            .progress
-            .unwrap_or_else(|| std::io::stderr().is_terminal());
-        if !show || total == 0 {
-            return None;
-        }
-        let bar = ProgressBar::new(total);
-        let style = ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps (eta {eta}) {msg}",
-        )
-        .map(|s| s.progress_chars("=> "))
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
-        bar.set_style(style);
-        Some(bar)
-    }
-
-    fn log_epoch(&self, r: &EpochRecord, bar: Option<&ProgressBar>) {
-        let line = format!(
+    fn log_epoch(&self, r: &EpochRecord) {
+        tracing::info!(
             "epoch {}/{} lr {:.2e} train loss {:.5} (l1 lm {:.5}, l1 m {:.5}){} in {:.1}s",
             r.epoch,
             self.cfg.epochs,
@@ -479,39 +463,32 @@ impl<'a> LstmTrainer<'a> {
                 .unwrap_or_default(),
             r.seconds
         );
-        match bar {
-            Some(bar) => bar.println(line),
-            None => tracing::info!("{line}"),
-        }
     }
 
     fn write_checkpoint(&self) -> Result<(), TrainError> {
-        let Some(dir) = &self.checkpoint_dir else {
+        let Some(ckpt) = &self.checkpoint else {
             return Ok(());
         };
-        use crate::files::replace_with;
-        replace_with::<TrainError, _>(&dir.join("model.safetensors"), |p| {
-            Ok(self.model.save_weights(p)?)
-        })?;
-        replace_with::<TrainError, _>(&dir.join("model.json"), |p| Ok(self.model.save_spec(p)?))?;
-        replace_with::<TrainError, _>(&dir.join("optimizer.safetensors"), |p| {
-            Ok(self.adam.save_state(p)?)
-        })?;
+        ckpt.save_vars(CHECKPOINT_WEIGHTS, self.model.varmap())?;
+        ckpt.replace::<TrainError, _>(CHECKPOINT_SPEC, |p| Ok(self.model.save_spec(p)?))?;
+        ckpt.save_optimizer(CHECKPOINT_ADAM, &self.adam)?;
         let state = CheckpointState {
             epochs_done: self.epochs_done(),
             optimizer_step: self.adam.step_count(),
             history: self.history.clone(),
         };
-        write_json(&dir.join("history.json"), &self.history)?;
-        write_json(&dir.join("state.json"), &state)?;
-        tracing::debug!("checkpoint written to {}", dir.display());
+        ckpt.finish(CHECKPOINT_HISTORY, &self.history, &state)?;
+        tracing::debug!("checkpoint written to {}", ckpt.dir().display());
         Ok(())
     }
 
-    fn resume_from(&mut self, dir: &Path) -> Result<(), TrainError> {
-        let state_path = dir.join("state.json");
-        let state: CheckpointState = read_json(&state_path)?;
-        let spec_path = dir.join("model.json");
+    fn resume_from(&mut self, ckpt: &CheckpointDir) -> Result<(), TrainError> {
+        let state_path = ckpt.path(CHECKPOINT_STATE);
+        let state: CheckpointState = ckpt.read_state()?.ok_or_else(|| TrainError::Checkpoint {
+            path: state_path.clone(),
+            message: "is missing".into(),
+        })?;
+        let spec_path = ckpt.path(CHECKPOINT_SPEC);
         let spec = read_spec(&spec_path)?;
         if &spec != self.model.spec() {
             return Err(TrainError::Checkpoint {
@@ -528,8 +505,8 @@ impl<'a> LstmTrainer<'a> {
                 message: "history length disagrees with epochs_done".into(),
             });
         }
-        self.model.load_weights(&dir.join("model.safetensors"))?;
-        self.adam.load_state(&dir.join("optimizer.safetensors"))?;
+        ckpt.load_vars(CHECKPOINT_WEIGHTS, self.model.varmap())?;
+        self.adam.load_state(&ckpt.path(CHECKPOINT_ADAM))?;
         if self.adam.step_count() != state.optimizer_step {
             return Err(TrainError::Checkpoint {
                 path: state_path,
@@ -542,7 +519,7 @@ impl<'a> LstmTrainer<'a> {
         self.history.epochs = state.history.epochs;
         tracing::info!(
             "resumed from {} after epoch {}",
-            dir.display(),
+            ckpt.dir().display(),
             state.epochs_done
         );
         Ok(())
@@ -609,15 +586,21 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
     Ok(crate::files::write_json(path, value)?)
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|source| TrainError::Json {
-        path: path.to_path_buf(),
-        source,
-    })
+/// A JSON file (the tests read checkpoint files with it).
+#[cfg(test)]
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
+    Ok(super::checkpoint::read_json(path)?)
+}
+
+impl From<CheckpointError> for TrainError {
+    fn from(e: CheckpointError) -> Self {
+        match e {
+            CheckpointError::File(e) => e.into(),
+            CheckpointError::Json { path, source } => TrainError::Json { path, source },
+            CheckpointError::Tensors { path, message } => TrainError::Checkpoint { path, message },
+            CheckpointError::Optimizer(e) => TrainError::Optimizer(e),
+        }
+    }
 }
 
 /// Writes a history as JSON (for plots).
@@ -970,264 +953,4 @@ impl LandmarkBatchSource for SyntheticLandmarks {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::nn::landmarks::fc_lstm::LandmarkGeneratorConfig;
-
-    fn tiny_spec(variant: Variant) -> ModelSpec {
-        ModelSpec::new(
-            variant,
-            LandmarkGeneratorConfig {
-                n_landmarks: 5,
-                n_labels: 3,
-                label_dim: 4,
-                profile_dim: 2,
-                feature_hidden: 16,
-                input_dim: 8,
-                hidden: 16,
-                layers: 1,
-                pe_dim: 4,
-                freq_dim: 4,
-                mlp_hidden: 16,
-                ..LandmarkGeneratorConfig::default()
-            },
-        )
-    }
-
-    fn tiny_train_config() -> LstmTrainConfig {
-        LstmTrainConfig {
-            epochs: 2,
-            batch_size: 4,
-            lr: 1e-2,
-            min_frames: 4,
-            max_frames: 9,
-            val_lengths: vec![6],
-            ..LstmTrainConfig::default()
-        }
-    }
-
-    fn weights(model: &LandmarkModel) -> Vec<f32> {
-        model
-            .named_vars()
-            .into_iter()
-            .flat_map(|(_, v)| {
-                v.as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-            })
-            .collect()
-    }
-
-    #[test]
-    fn loss_matches_hand_computation() {
-        let dev = Device::Cpu;
-        // B = 1, n = 3, L = 1: only x moves.
-        let pred =
-            Tensor::new(&[[[[0f32, 0., 0.]], [[1., 0., 0.]], [[3., 0., 0.]]]], &dev).unwrap();
-        let target =
-            Tensor::new(&[[[[0f32, 0., 0.]], [[2., 0., 0.]], [[2., 0., 0.]]]], &dev).unwrap();
-        // frames 1..2: |1-2| + |3-2| = 2 over 6 values; m: pred (1, 2), target (2, 0): |−1| + |2| = 3.
-        let terms = lstm_loss(&pred, &target, 0.3).unwrap();
-        assert!((terms.l1_lm - 2.0 / 6.0).abs() < 1e-6);
-        assert!((terms.l1_m - 3.0 / 6.0).abs() < 1e-6);
-        let total = terms.total.to_scalar::<f32>().unwrap();
-        assert!((total - (2.0 / 6.0 + 0.3 * 3.0 / 6.0)).abs() < 1e-6);
-        let off = lstm_loss(&pred, &target, 0.0).unwrap();
-        assert!((off.total.to_scalar::<f32>().unwrap() - 2.0 / 6.0).abs() < 1e-6);
-        assert!(lstm_loss(&pred, &target.narrow(1, 0, 2).unwrap(), 0.3).is_err());
-    }
-
-    #[test]
-    fn schedule_runs_from_lr_to_its_floor() {
-        let cfg = LstmTrainConfig {
-            epochs: 10,
-            lr: 1e-3,
-            lr_final_factor: 0.1,
-            ..LstmTrainConfig::default()
-        };
-        assert!((cfg.lr_at(0) - 1e-3).abs() < 1e-12);
-        assert!((cfg.lr_at(10) - 1e-4).abs() < 1e-12);
-        assert!((cfg.lr_at(5) - 5.5e-4).abs() < 1e-12);
-        assert!(cfg.lr_at(3) > cfg.lr_at(4));
-        assert!(
-            LstmTrainConfig {
-                min_frames: 1,
-                ..cfg.clone()
-            }
-            .validate()
-            .is_err()
-        );
-        assert!(
-            LstmTrainConfig {
-                batch_size: 0,
-                ..cfg
-            }
-            .validate()
-            .is_err()
-        );
-    }
-
-    #[test]
-    fn synthetic_source_is_continuous_and_starts_at_the_neutral() {
-        let mut src = SyntheticLandmarks::new(2, 3, 5, 7);
-        assert_eq!(src.len(), 12);
-        let batch = src.batch(&[0, 1, 11], 7, &Device::Cpu).unwrap();
-        assert_eq!(batch.lm.dims(), &[3, 7, 5, 3]);
-        assert_eq!(batch.label, vec![0, 0, 2]);
-        assert_eq!(batch.profile, vec![0, 1, 1]);
-        let seq0 = batch.lm.narrow(0, 0, 1).unwrap();
-        let first = seq0.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
-        let last = seq0.narrow(1, 6, 1).unwrap().flatten_all().unwrap();
-        // `return` comes back to the neutral; `hold` (sequence 1) stays displaced.
-        let d = (first.clone() - last)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max(0)
-            .unwrap();
-        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
-        let seq1 = batch.lm.narrow(0, 1, 1).unwrap();
-        let f1 = seq1.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
-        let l1 = seq1.narrow(1, 6, 1).unwrap().flatten_all().unwrap();
-        let d1 = (f1 - l1).unwrap().abs().unwrap().max(0).unwrap();
-        assert!(d1.to_scalar::<f32>().unwrap() > 0.01);
-        assert!(src.batch(&[12], 5, &Device::Cpu).is_err());
-        assert!(src.batch(&[0], 1, &Device::Cpu).is_err());
-    }
-
-    #[test]
-    fn fn_source_normalises_and_checks_shapes() {
-        let synth = SyntheticLandmarks::new(1, 2, 5, 2);
-        let norm = LandmarkNormalizer {
-            center: [1.0, -1.0, 0.5],
-            scale: 2.0,
-        };
-        let sample = |seq: usize, n: usize| -> Result<SampledLandmarks, SampleError> {
-            let frames = (0..n)
-                .map(|f| synth.landmarks_at(seq, f as f32 / (n - 1) as f32))
-                .collect::<Option<Vec<_>>>()
-                .ok_or("no such sequence")?;
-            Ok(SampledLandmarks {
-                frames,
-                label: seq as u32 / 2,
-                profile: seq as u32 % 2,
-            })
-        };
-        let mut src = FnSource::new(vec![3, 1], 5, norm, sample);
-        assert_eq!(src.len(), 2);
-        let batch = src.batch(&[0, 1], 4, &Device::Cpu).unwrap();
-        assert_eq!(batch.lm.dims(), &[2, 4, 5, 3]);
-        assert_eq!((batch.label, batch.profile), (vec![1, 0], vec![1, 1]));
-        let raw = synth.landmarks_at(3, 1.0 / 3.0).unwrap()[2];
-        let got = batch.lm.get(0).unwrap().get(1).unwrap().get(2).unwrap();
-        let got = got.to_vec1::<f32>().unwrap();
-        for k in 0..3 {
-            assert!((got[k] - (raw[k] - norm.center[k]) / 2.0).abs() < 1e-6);
-        }
-        assert!(
-            src.batch(&[2], 4, &Device::Cpu).is_err(),
-            "index out of range"
-        );
-        let mut short = FnSource::new(vec![0], 6, norm, sample);
-        let err = short.batch(&[0], 4, &Device::Cpu).unwrap_err();
-        assert!(err.to_string().contains("6 landmarks"), "{err}");
-        let mut missing = FnSource::new(vec![99], 5, norm, sample);
-        let err = missing.batch(&[0], 4, &Device::Cpu).unwrap_err();
-        assert!(err.to_string().contains("no such sequence"), "{err}");
-    }
-
-    #[test]
-    fn a_few_steps_lower_the_loss_for_every_variant() {
-        for variant in Variant::ALL {
-            let model = LandmarkModel::new(tiny_spec(variant), &Device::Cpu, 1).unwrap();
-            let mut data = SyntheticLandmarks::new(2, 3, 5, 3);
-            let cfg = LstmTrainConfig {
-                epochs: 1,
-                ..tiny_train_config()
-            };
-            let mut trainer = LstmTrainer::new(&model, cfg).unwrap().with_progress(false);
-            let before = trainer.evaluate(&mut data, &[6, 12]).unwrap();
-            let all: Vec<usize> = (0..data.len()).collect();
-            for step in 0..25 {
-                let batch = data.batch(&all, 4 + step % 6, &Device::Cpu).unwrap();
-                trainer.train_step(&batch).unwrap();
-            }
-            let after = trainer.evaluate(&mut data, &[6, 12]).unwrap();
-            assert!(
-                after.loss < 0.7 * before.loss,
-                "{variant}: loss {} -> {}",
-                before.loss,
-                after.loss
-            );
-        }
-    }
-
-    #[test]
-    fn resumed_training_continues_exactly() {
-        let dir = tempfile::tempdir().unwrap();
-        let spec = tiny_spec(Variant::Fc);
-        let cfg = tiny_train_config();
-
-        let straight = LandmarkModel::new(spec.clone(), &Device::Cpu, 9).unwrap();
-        let mut data = SyntheticLandmarks::new(2, 3, 5, 4);
-        let mut val = SyntheticLandmarks::new(1, 3, 5, 5);
-        let full = LstmTrainer::new(&straight, cfg.clone())
-            .unwrap()
-            .with_progress(false)
-            .run(&mut data, Some(&mut val))
-            .unwrap();
-        assert_eq!(full.epochs.len(), 2);
-        assert!(full.epochs.iter().all(|e| e.val_loss.is_some()));
-
-        // First epoch, "interrupted"; then a new process resumes from the checkpoint.
-        let ckpt = dir.path().join("ckpt");
-        let first = LandmarkModel::new(spec.clone(), &Device::Cpu, 9).unwrap();
-        let part = LstmTrainer::new(
-            &first,
-            LstmTrainConfig {
-                epochs: 1,
-                ..cfg.clone()
-            },
-        )
-        .unwrap()
-        .with_progress(false)
-        .with_checkpoints(&ckpt, true)
-        .unwrap()
-        .run(&mut data, Some(&mut val))
-        .unwrap();
-        assert_eq!(part.epochs.len(), 1);
-        for file in [
-            "model.safetensors",
-            "model.json",
-            "optimizer.safetensors",
-            "state.json",
-            "history.json",
-        ] {
-            assert!(ckpt.join(file).exists(), "{file}");
-        }
-        let resumed_model = LandmarkModel::new(spec.clone(), &Device::Cpu, 1234).unwrap();
-        let mut trainer = LstmTrainer::new(&resumed_model, cfg.clone())
-            .unwrap()
-            .with_progress(false)
-            .with_checkpoints(&ckpt, true)
-            .unwrap();
-        assert_eq!(trainer.epochs_done(), 1);
-        let resumed = trainer.run(&mut data, Some(&mut val)).unwrap();
-        assert_eq!(resumed.epochs.len(), 2);
-        assert_eq!(weights(&resumed_model), weights(&straight));
-        assert_eq!(resumed.epochs[1].train_loss, full.epochs[1].train_loss);
-        let history: TrainHistory = read_json(&ckpt.join("history.json")).unwrap();
-        assert_eq!(history.epochs.len(), 2);
-
-        // Another model in the same directory is refused.
-        let other = LandmarkModel::new(tiny_spec(Variant::Lstm), &Device::Cpu, 9).unwrap();
-        let err = LstmTrainer::new(&other, cfg)
-            .unwrap()
-            .with_checkpoints(&ckpt, true)
-            .err()
-            .unwrap();
-        assert!(err.to_string().contains("different model"), "{err}");
-    }
-}
+mod tests;
