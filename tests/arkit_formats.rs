@@ -217,10 +217,30 @@ async fn arkit_formats_read_back() {
             .collect();
         let jaw = ARKIT_NAMES.iter().position(|n| *n == "jawOpen").unwrap();
         let want = generator().arkit().unwrap().template_rig().shape(jaw);
-        assert_eq!(
-            targets[jaw], want,
-            "the sparse jawOpen target reads back exactly"
+        let largest = want
+            .iter()
+            .map(|v| v.iter().map(|x| x * x).sum::<f32>().sqrt())
+            .fold(0.0, f32::max);
+        let worst = targets[jaw]
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).abs()).fold(0.0, f32::max))
+            .fold(0.0, f32::max);
+        assert!(
+            worst <= fc4dfs::export::glb::SPARSE_TOLERANCE * largest,
+            "the jawOpen target reads back within the sparse tolerance: {worst} of {largest}"
         );
+        let blink = ARKIT_NAMES
+            .iter()
+            .position(|n| *n == "eyeBlinkLeft")
+            .unwrap();
+        let want = generator().arkit().unwrap().template_rig().shape(blink);
+        let worst = targets[blink]
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).abs()).fold(0.0, f32::max))
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-3, "eyeBlinkLeft reads back: {worst}");
         assert!(
             targets[51].iter().all(|p| *p == [0.0; 3]),
             "tongueOut has no shape"

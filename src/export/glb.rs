@@ -36,6 +36,10 @@ pub struct GlbInput<'a> {
     pub interpolation: Interpolation,
 }
 
+/// A rig target's offsets shorter than this fraction of its longest offset are left out of its
+/// sparse accessor (1e-4 of a 1 cm shape is 1 micrometre, far below the fit's residual).
+pub const SPARSE_TOLERANCE: f32 = 1e-4;
+
 const GLB_MAGIC: u32 = 0x4654_6C67;
 const CHUNK_JSON: u32 = 0x4E4F_534A;
 const CHUNK_BIN: u32 = 0x004E_4942;
@@ -104,7 +108,8 @@ pub struct RigGlbInput<'a> {
     pub interpolation: Interpolation,
 }
 
-/// Write a rig GLB into memory. Targets are stored as sparse accessors of the vertices they move.
+/// Write a rig GLB into memory. Targets are sparse accessors of the vertices they move where that
+/// is smaller (see [`SPARSE_TOLERANCE`]), dense otherwise.
 pub fn write_rig_glb(input: &RigGlbInput<'_>) -> Result<Vec<u8>, ExportError> {
     check_rig_input(input)?;
     let mut builder = Builder::default();
@@ -120,7 +125,7 @@ pub fn write_rig_glb(input: &RigGlbInput<'_>) -> Result<Vec<u8>, ExportError> {
         .targets
         .iter()
         .map(|offsets| json::mesh::MorphTarget {
-            positions: Some(builder.sparse_vec3_accessor(offsets)),
+            positions: Some(builder.target_accessor(offsets)),
             normals: None,
             tangents: None,
         })
@@ -371,13 +376,19 @@ impl Builder {
         )
     }
 
-    /// A morph target's POSITION accessor holding only the vertices it moves. A target that
-    /// moves none still lists vertex 0 (as zero): importers such as the `gltf` crate want a
-    /// buffer view or a sparse part on every accessor.
-    fn sparse_vec3_accessor(&mut self, data: &[[f32; 3]]) -> json::Index<json::Accessor> {
+    /// A morph target's POSITION accessor: sparse (the vertices that move by more than
+    /// [`SPARSE_TOLERANCE`] of the target's largest offset) when that is smaller than dense. A
+    /// target that moves none still lists vertex 0 (as zero): importers such as the `gltf` crate
+    /// want a buffer view or a sparse part on every accessor.
+    fn target_accessor(&mut self, data: &[[f32; 3]]) -> json::Index<json::Accessor> {
+        let length = |v: &[f32; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let largest = data.iter().map(length).fold(0.0f32, f32::max);
         let mut moved: Vec<u32> = (0..data.len() as u32)
-            .filter(|&i| data[i as usize] != [0.0; 3])
+            .filter(|&i| length(&data[i as usize]) > SPARSE_TOLERANCE * largest)
             .collect();
+        if moved.len() * 16 >= data.len() * 12 {
+            return self.vec3_accessor(data, Some(json::buffer::Target::ArrayBuffer), true);
+        }
         if moved.is_empty() {
             moved.push(0);
         }
