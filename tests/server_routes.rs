@@ -30,7 +30,12 @@ async fn health_model_template_and_metrics() {
     );
     assert_eq!(
         model["formats"],
-        serde_json::json!(["json", "ndjson", "fc4d", "glb"])
+        serde_json::json!(["json", "ndjson", "fc4d", "glb"]),
+        "no curve formats without an ARKit rig"
+    );
+    assert_eq!(
+        model["rigs"],
+        serde_json::json!([{"name": "vertex", "names": []}])
     );
     assert_eq!(model["limits"]["max_batch_items"], 8);
 

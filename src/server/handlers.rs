@@ -93,7 +93,12 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
         fps_min,
         fps_max,
         max_frames: info.max_frames.min(config.max_frames),
-        formats: Format::ALL.iter().map(|f| f.as_str().to_string()).collect(),
+        // the curve formats only where the model has the ARKit rig that they need
+        formats: Format::ALL
+            .iter()
+            .filter(|f| !f.is_curves() || generator.rig(crate::core::Rig::Arkit).is_some())
+            .map(|f| f.as_str().to_string())
+            .collect(),
         outputs: vec!["positions".into(), "displacements".into()],
         rigs: std::iter::once(RigInfo {
             name: "vertex".into(),
