@@ -2,7 +2,7 @@
 //! (the face model's shapes that have an ARKit name, cropped to the template's region, f32), with
 //! the ICT-FaceKit MIT notice. `template build` writes it; the bundle loader reads it.
 
-use super::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
+use crate::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
 use crate::face_model::FaceModel;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
