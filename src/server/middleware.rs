@@ -3,7 +3,7 @@
 use super::error::ApiError;
 use super::state::AppState;
 use axum::extract::{Request, State};
-use axum::http::header;
+use axum::http::{Method, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
@@ -51,6 +51,23 @@ pub async fn require_api_key(
     }
 }
 
+/// The `method` label of a request: one of the standard methods, else `other`, so a client
+/// inventing methods (`curl -X M1`, `-X M2`, ...) cannot create new metric series.
+pub fn method_label(method: &Method) -> &'static str {
+    match *method {
+        Method::GET => "GET",
+        Method::HEAD => "HEAD",
+        Method::POST => "POST",
+        Method::PUT => "PUT",
+        Method::DELETE => "DELETE",
+        Method::OPTIONS => "OPTIONS",
+        Method::PATCH => "PATCH",
+        Method::CONNECT => "CONNECT",
+        Method::TRACE => "TRACE",
+        _ => "other",
+    }
+}
+
 /// Counts requests by route, method and status, and times them to the response head.
 pub async fn track_metrics(
     State(state): State<AppState>,
@@ -64,13 +81,10 @@ pub async fn track_metrics(
         .find(|r| **r == path)
         .copied()
         .unwrap_or("other");
-    let method = request.method().as_str().to_string();
+    let method = method_label(request.method());
     let response = next.run(request).await;
-    state.metrics().record_request(
-        route,
-        &method,
-        response.status().as_u16(),
-        started.elapsed(),
-    );
+    state
+        .metrics()
+        .record_request(route, method, response.status().as_u16(), started.elapsed());
     response
 }
