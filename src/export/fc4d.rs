@@ -413,8 +413,7 @@ impl<R: Read> Fc4dReader<R> {
         if !self.header.f16_values() {
             return read_f32_triples(&mut self.inner, count);
         }
-        let mut bytes = vec![0u8; count * 6];
-        read_exact(&mut self.inner, &mut bytes, "frame")?;
+        let bytes = read_present(&mut self.inner, count * 6, "frame")?;
         let half_at =
             |i: usize| half::f16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]).to_f32();
         Ok((0..count)
@@ -430,8 +429,7 @@ impl<R: Read> Fc4dReader<R> {
                 value: len.into(),
             });
         }
-        let mut bytes = vec![0u8; len as usize];
-        read_exact(&mut self.inner, &mut bytes, "error record")?;
+        let bytes = read_present(&mut self.inner, len as usize, "error record")?;
         String::from_utf8(bytes).map_err(|_| Fc4dError::BadErrorText)
     }
 
@@ -512,9 +510,27 @@ fn read_u32<R: Read>(reader: &mut R, what: &'static str) -> Result<u32, Fc4dErro
     Ok(u32::from_le_bytes(bytes))
 }
 
+/// Exactly `len` bytes, allocated as they arrive: a header may declare sizes the stream does not
+/// hold, so the buffer grows with the bytes present instead of being sized from the header.
+fn read_present<R: Read>(
+    reader: &mut R,
+    len: usize,
+    what: &'static str,
+) -> Result<Vec<u8>, Fc4dError> {
+    let mut bytes = Vec::new();
+    reader
+        .by_ref()
+        .take(len as u64)
+        .read_to_end(&mut bytes)
+        .map_err(Fc4dError::Io)?;
+    if bytes.len() < len {
+        return Err(Fc4dError::Truncated { what });
+    }
+    Ok(bytes)
+}
+
 fn read_f32_triples<R: Read>(reader: &mut R, count: usize) -> Result<Vec<[f32; 3]>, Fc4dError> {
-    let mut bytes = vec![0u8; count * 12];
-    read_exact(reader, &mut bytes, "frame")?;
+    let bytes = read_present(reader, count * 12, "frame")?;
     Ok(bytes
         .chunks_exact(12)
         .map(|c| {

@@ -436,8 +436,10 @@ fn parse_property(tokens: &[&str], at: Location) -> Option<Result<Property, Fail
 trait ValueSource {
     /// The next value, read as `ty`, and where it starts; `None` at the end of data.
     fn next(&mut self, ty: Scalar) -> Result<Option<(f64, Location)>, Fail>;
-    /// An upper bound on the number of values left.
-    fn max_values_left(&self) -> usize;
+    /// Bytes of data left.
+    fn bytes_left(&self) -> usize;
+    /// The fewest bytes a value of type `ty` takes in this encoding.
+    fn min_value_len(&self, ty: Scalar) -> usize;
     /// Where the data ends (for "file ends inside ..." errors).
     fn end_location(&self) -> Location;
 }
@@ -505,8 +507,13 @@ impl ValueSource for AsciiSource<'_> {
         Ok(Some((value, at)))
     }
 
-    fn max_values_left(&self) -> usize {
+    fn bytes_left(&self) -> usize {
         self.bytes_left
+    }
+
+    /// One digit and one separator.
+    fn min_value_len(&self, _ty: Scalar) -> usize {
+        2
     }
 
     fn end_location(&self) -> Location {
@@ -563,8 +570,17 @@ impl ValueSource for BinarySource<'_> {
         Ok(Some((value, at)))
     }
 
-    fn max_values_left(&self) -> usize {
+    fn bytes_left(&self) -> usize {
         self.data.len().saturating_sub(self.pos)
+    }
+
+    fn min_value_len(&self, ty: Scalar) -> usize {
+        match ty {
+            Scalar::I8 | Scalar::U8 => 1,
+            Scalar::I16 | Scalar::U16 => 2,
+            Scalar::I32 | Scalar::U32 | Scalar::F32 => 4,
+            Scalar::F64 => 8,
+        }
     }
 
     fn end_location(&self) -> Location {
@@ -707,7 +723,7 @@ fn read_body<S: ValueSource>(src: &mut S, header: &Header) -> Result<Mesh, Fail>
         }
         let capacity = usize::try_from(element.count)
             .unwrap_or(usize::MAX)
-            .min(src.max_values_left());
+            .min(instances_that_fit(src, element));
         match role {
             Role::Vertex(_) => out.mesh.vertices.reserve(capacity),
             Role::Face(_) => out.mesh.faces.reserve(capacity),
@@ -729,6 +745,19 @@ fn read_body<S: ValueSource>(src: &mut S, header: &Header) -> Result<Mesh, Fail>
         ));
     }
     Ok(out.mesh)
+}
+
+/// The most instances of `element` the bytes left can hold: a header may declare counts the
+/// body does not have, so reservations are sized from the bytes present, never from the count.
+fn instances_that_fit<S: ValueSource>(src: &S, element: &Element) -> usize {
+    let min_len: usize = element
+        .properties
+        .iter()
+        .map(|p| match p.kind {
+            PropKind::Scalar(ty) | PropKind::List { count: ty, .. } => src.min_value_len(ty),
+        })
+        .sum();
+    src.bytes_left() / min_len.max(1)
 }
 
 /// Read one instance of an element, keeping what its role needs.
