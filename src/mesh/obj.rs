@@ -34,6 +34,8 @@ pub enum ObjErrorKind {
     TooFewFaceVertices { count: usize },
     #[error("more vertices than 32-bit indices can address")]
     TooManyVertices,
+    #[error("more than {limit} vertices (the most this reader was asked to accept)")]
+    VertexLimit { limit: usize },
 }
 
 /// An OBJ reading failure; each names the file (or the caller's name for a string).
@@ -82,11 +84,30 @@ pub fn parse_obj(text: &str, name: &str) -> Result<Mesh, ObjError> {
     read_obj_from(text.as_bytes(), name)
 }
 
+/// The vertices of OBJ text held in memory, at most `max_vertices` of them (more is an error at
+/// the first vertex past the limit). Face lines are checked as [`parse_obj`] checks them but are
+/// neither kept nor triangulated, so memory stays within `max_vertices` whatever the text holds
+/// (a request's neutral: `docs/api.md`).
+pub fn parse_obj_vertices(
+    text: &str,
+    name: &str,
+    max_vertices: usize,
+) -> Result<Vec<[f32; 3]>, ObjError> {
+    let mut parser = Parser::new(name);
+    parser.max_vertices = max_vertices;
+    parser.keep_faces = false;
+    parse_lines(text.as_bytes(), parser).map(|mesh| mesh.vertices)
+}
+
 /// Read OBJ from any buffered reader; `name` appears in error messages.
 ///
 /// Bytes that are not UTF-8 are tolerated in ignored statements and comments.
-pub fn read_obj_from<R: BufRead>(mut reader: R, name: &str) -> Result<Mesh, ObjError> {
-    let mut parser = Parser::new(name);
+pub fn read_obj_from<R: BufRead>(reader: R, name: &str) -> Result<Mesh, ObjError> {
+    parse_lines(reader, Parser::new(name))
+}
+
+fn parse_lines<R: BufRead>(mut reader: R, mut parser: Parser<'_>) -> Result<Mesh, ObjError> {
+    let name = parser.name;
     let mut buf = Vec::new();
     loop {
         buf.clear();
@@ -116,6 +137,10 @@ struct Parser<'n> {
     max_forward: Option<(u32, usize)>,
     line_no: usize,
     corners: Vec<u32>,
+    /// Vertices past this many are an error.
+    max_vertices: usize,
+    /// Whether faces are triangulated and kept, or only checked.
+    keep_faces: bool,
 }
 
 impl<'n> Parser<'n> {
@@ -126,6 +151,8 @@ impl<'n> Parser<'n> {
             max_forward: None,
             line_no: 0,
             corners: Vec::new(),
+            max_vertices: u32::MAX as usize,
+            keep_faces: true,
         }
     }
 
@@ -163,22 +190,31 @@ impl<'n> Parser<'n> {
         if self.mesh.vertices.len() >= u32::MAX as usize {
             return Err(ObjErrorKind::TooManyVertices);
         }
+        if self.mesh.vertices.len() >= self.max_vertices {
+            return Err(ObjErrorKind::VertexLimit {
+                limit: self.max_vertices,
+            });
+        }
         self.mesh.vertices.push(xyz);
         Ok(())
     }
 
     fn face<'a>(&mut self, tokens: impl Iterator<Item = &'a str>) -> Result<(), ObjErrorKind> {
         self.corners.clear();
+        let mut count = 0usize;
         for token in tokens {
             let corner = self.resolve_index(token)?;
-            self.corners.push(corner);
+            if self.keep_faces {
+                self.corners.push(corner);
+            }
+            count += 1;
         }
-        if self.corners.len() < 3 {
-            return Err(ObjErrorKind::TooFewFaceVertices {
-                count: self.corners.len(),
-            });
+        if count < 3 {
+            return Err(ObjErrorKind::TooFewFaceVertices { count });
         }
-        fan_triangulate(&self.corners, &mut self.mesh.faces);
+        if self.keep_faces {
+            fan_triangulate(&self.corners, &mut self.mesh.faces);
+        }
         Ok(())
     }
 
