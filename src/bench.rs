@@ -12,9 +12,10 @@ use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, Request
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::decoders::IdentityFeatures;
 use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
-use crate::server::generation::{Chunk, encoder_for};
-use crate::server::request::{Format, Prepared, RequestFields, prepare};
-use crate::server::{self, AppState, ServerConfig};
+use crate::server::{
+    self, AppState, Chunk, Document, EncodeError, Format, Prepared, RequestFields, ServerConfig,
+    encoder_for, prepare,
+};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -857,7 +858,7 @@ async fn bench_server_job(
         bytes = 0;
         while let Some(chunk) = receiver.recv().await {
             match chunk {
-                Chunk::Data(data) => {
+                Chunk::Data(data) | Chunk::Document(Document { bytes: data, .. }) => {
                     chunks += 1;
                     bytes += data.len();
                     match chunks {
@@ -866,7 +867,7 @@ async fn bench_server_job(
                         _ => {}
                     }
                 }
-                Chunk::Failed(e) => return Err(server_err("job")(e.message)),
+                Chunk::Failed(e) => return Err(server_err("job")(e)),
             }
         }
         let elapsed = t0.elapsed();
@@ -919,7 +920,7 @@ fn bench_encoding(
             let input = frames.clone();
             let t0 = Instant::now();
             let mut encoder = encoder_for(&prepared, faces);
-            let enc = |e: crate::server::ApiError| server_err("encoding")(e.message);
+            let enc = |e: EncodeError| server_err("encoding")(e);
             bytes = encoder.begin().map_err(enc)?.map_or(0, |b| b.len());
             let n = input.len();
             for frame in input {

@@ -138,15 +138,23 @@ async fn drain_grace_bounds_the_wait() {
 }
 
 /// The real binary: SIGTERM during a stream lets it complete, then the process exits 0.
-/// Uses `serve --demo` (the documented demo generator) since no trained bundle is needed here.
+/// Serves a small random bundle (shipped topology, untrained networks): no trained model needed.
 #[test]
 fn sigterm_during_a_stream_completes_it_and_exits_zero() {
+    let bundle = tempfile::tempdir().unwrap();
+    let labels = vec!["happy".to_string(), "surprise".to_string()];
+    fc4dfs::bundle::model::write_random_bundle(
+        bundle.path(),
+        std::path::Path::new("models/default/topology.safetensors"),
+        &labels,
+        3,
+    )
+    .unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+        .arg("serve")
+        .arg("--model")
+        .arg(bundle.path())
         .args([
-            "serve",
-            "--demo",
-            "--demo-frame-delay-ms",
-            "40",
             "--addr",
             "127.0.0.1:0",
             "--drain-grace",

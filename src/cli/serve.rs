@@ -54,18 +54,13 @@ pub struct ServeArgs {
     /// Seconds in-flight streams may run after SIGTERM / Ctrl-C before the server exits.
     #[arg(long, env = "FC4DFS_DRAIN_GRACE", default_value_t = 30)]
     pub drain_grace: u64,
-    /// DEMO ONLY: serve a synthetic generator instead of a model bundle (for trying the API and
-    /// for the server's process-level tests). Never for production.
-    #[arg(long, env = "FC4DFS_DEMO", hide = true)]
-    pub demo: bool,
-    /// DEMO ONLY: milliseconds the demo generator sleeps per frame.
-    #[arg(
-        long,
-        env = "FC4DFS_DEMO_FRAME_DELAY_MS",
-        hide = true,
-        default_value_t = 0
-    )]
-    pub demo_frame_delay_ms: u64,
+    /// Seconds a client may take no bytes of its response before its connection is closed.
+    #[arg(long, env = "FC4DFS_WRITE_TIMEOUT", default_value_t = 30)]
+    pub write_timeout: u64,
+    /// MiB of finished JSON/GLB documents held for their clients at once; a finished document
+    /// waits (within the request deadline) for room.
+    #[arg(long, env = "FC4DFS_RESPONSE_BUDGET_MB", default_value_t = 256)]
+    pub response_budget_mb: usize,
 }
 
 impl ServeArgs {
@@ -85,6 +80,8 @@ impl ServeArgs {
             request_timeout: Duration::from_secs(self.request_timeout.max(1)),
             api_key,
             drain_grace: Duration::from_secs(self.drain_grace),
+            write_timeout: Duration::from_secs(self.write_timeout.max(1)),
+            response_budget: self.response_budget_mb.max(1).saturating_mul(1024 * 1024),
         })
     }
 }
@@ -106,12 +103,6 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .thread_name("fc4dfs-http")
         .build()
         .map_err(|e| anyhow::anyhow!("cannot start the async runtime: {e}"))?;
-    if args.demo {
-        tracing::warn!("serving the DEMO generator (synthetic; not a trained model)");
-        let delay = Duration::from_millis(args.demo_frame_delay_ms);
-        let generator: Arc<dyn Generator> = Arc::new(server::demo::DemoGenerator::new(24, delay));
-        return runtime.block_on(server::run(config, generator));
-    }
     let model = args.model.clone();
     runtime.block_on(server::run_with_loader(config, move || {
         load_generator(&model)

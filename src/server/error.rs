@@ -1,6 +1,7 @@
 //! The server's one error shape, `{"error": {"type", "message", "field"}}`, with its HTTP status,
 //! and the mapping of axum's rejections and the generation core's errors onto it.
 
+use super::generation::JobError;
 use crate::core::GenerateError;
 use crate::export::ErrorDetail;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
@@ -178,6 +179,17 @@ impl From<GenerateError> for ApiError {
             GenerateError::Internal(message) => {
                 ApiError::internal(format!("generation failed: {message}"))
             }
+        }
+    }
+}
+
+/// A generation job's failure as an HTTP answer (and as the in-band error record of a stream).
+impl From<JobError> for ApiError {
+    fn from(error: JobError) -> Self {
+        match error {
+            JobError::Generate(error) => error.into(),
+            JobError::TimedOut(_) => ApiError::unavailable(error.to_string()),
+            JobError::Encode(_) | JobError::Panicked => ApiError::internal(error.to_string()),
         }
     }
 }

@@ -1,43 +1,81 @@
 //! One generation job as it runs on an inference worker: the generator's frames are scaled to the
 //! response's units, encoded in the response format on the worker (never on the async runtime), and
-//! sent through a bounded channel to the HTTP body. A closed channel (client gone) stops the work.
+//! sent through a bounded channel to the HTTP body. A closed channel (client gone) stops the work;
+//! so does the deadline: every send waits at most until it, so a client that stops reading cannot
+//! hold a worker past it. A finished JSON/GLB document waits for room in the response budget
+//! (bytes of documents held for their clients) before it is handed over.
+//!
+//! Failures are [`JobError`]s, typed by what failed; the server maps them onto its HTTP errors.
 
-use super::error::ApiError;
 use super::metrics::Metrics;
 use super::request::{Format, Interpolation, Precision, Prepared};
-use crate::core::{Frame, GenerateParams, Generator, OutputKind};
+use crate::core::{Frame, GenerateError, GenerateParams, Generator, OutputKind};
 use crate::export::fc4d::{self, Fc4dHeader};
-use crate::export::{SequenceHeader, glb, json, ndjson};
+use crate::export::{ErrorDetail, SequenceHeader, glb, json, ndjson};
 use axum::body::Bytes;
 use std::ops::ControlFlow;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
-use std::time::Instant;
-use tokio::sync::mpsc;
+use std::time::{Duration, Instant};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 
 /// Frames buffered between a worker and a slow client before the worker waits.
 pub const CHANNEL_FRAMES: usize = 4;
 
+/// Why a job produced no (complete) response.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum JobError {
+    /// The generator refused the request or failed.
+    #[error(transparent)]
+    Generate(#[from] GenerateError),
+    /// The response could not be encoded.
+    #[error(transparent)]
+    Encode(#[from] EncodeError),
+    /// The deadline passed (queueing, generating, or waiting for the client or the budget).
+    #[error("the request timed out after {:.1} s", .0.as_secs_f32())]
+    TimedOut(Duration),
+    #[error("the generator panicked; the server carries on")]
+    Panicked,
+}
+
+/// A response encoder's failure.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("could not encode the response: {0}")]
+pub struct EncodeError(pub String);
+
+/// A finished JSON/GLB document and its share of the response budget, released when the
+/// document is dropped (its body written or its client gone).
+#[derive(Debug)]
+pub struct Document {
+    pub bytes: Bytes,
+    pub budget: Option<OwnedSemaphorePermit>,
+}
+
 /// What a worker sends to the HTTP side.
 #[derive(Debug)]
 pub enum Chunk {
-    /// Encoded bytes for the body (streaming formats: header, frames, end or error record;
-    /// whole-document formats: the document).
+    /// Encoded bytes of a streaming body: header, frames, end or error record.
     Data(Bytes),
+    /// A whole-document format's document.
+    Document(Document),
     /// A failure of a whole-document format, answered as an HTTP error.
-    Failed(ApiError),
+    Failed(JobError),
 }
 
 /// Turns frames into response bytes.
 pub trait Encoder: Send {
     /// Bytes sent before any frame (a stream header), if any.
-    fn begin(&mut self) -> Result<Option<Bytes>, ApiError>;
+    fn begin(&mut self) -> Result<Option<Bytes>, EncodeError>;
     /// A frame's bytes for streaming formats; `None` when frames are kept for the end.
-    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError>;
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, EncodeError>;
     /// The closing bytes (end record, done line, or the whole document).
-    fn finish(&mut self, frames: usize) -> Result<Bytes, ApiError>;
+    fn finish(&mut self, frames: usize) -> Result<Bytes, EncodeError>;
     /// The bytes reporting `error` mid-stream; `None` for whole-document formats.
-    fn fail(&mut self, error: &ApiError) -> Option<Bytes>;
+    fn fail(&mut self, error: &ErrorDetail) -> Option<Bytes>;
+    /// Whether `finish` returns a whole document (held against the response budget).
+    fn is_document(&self) -> bool {
+        false
+    }
 }
 
 /// The encoder of a prepared request's format; `faces` are the template's (GLB only).
@@ -74,8 +112,8 @@ pub fn encoder_for(prepared: &Prepared, faces: &[[u32; 3]]) -> Box<dyn Encoder> 
     }
 }
 
-fn encode_error(e: impl std::fmt::Display) -> ApiError {
-    ApiError::internal(format!("could not encode the response: {e}"))
+fn encode_error(e: impl std::fmt::Display) -> EncodeError {
+    EncodeError(e.to_string())
 }
 
 struct NdjsonEncoder {
@@ -83,21 +121,21 @@ struct NdjsonEncoder {
 }
 
 impl Encoder for NdjsonEncoder {
-    fn begin(&mut self) -> Result<Option<Bytes>, ApiError> {
+    fn begin(&mut self) -> Result<Option<Bytes>, EncodeError> {
         ndjson::header_line(&self.header)
             .map(|b| Some(b.into()))
             .map_err(encode_error)
     }
-    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError> {
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, EncodeError> {
         ndjson::frame_line(&frame)
             .map(|b| Some(b.into()))
             .map_err(encode_error)
     }
-    fn finish(&mut self, frames: usize) -> Result<Bytes, ApiError> {
+    fn finish(&mut self, frames: usize) -> Result<Bytes, EncodeError> {
         Ok(ndjson::done_line(frames).into())
     }
-    fn fail(&mut self, error: &ApiError) -> Option<Bytes> {
-        Some(ndjson::error_line(&error.detail()).into())
+    fn fail(&mut self, error: &ErrorDetail) -> Option<Bytes> {
+        Some(ndjson::error_line(error).into())
     }
 }
 
@@ -107,23 +145,24 @@ struct Fc4dEncoder {
 }
 
 impl Encoder for Fc4dEncoder {
-    fn begin(&mut self) -> Result<Option<Bytes>, ApiError> {
+    fn begin(&mut self) -> Result<Option<Bytes>, EncodeError> {
         Ok(Some(Bytes::copy_from_slice(&self.header.encode())))
     }
-    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError> {
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, EncodeError> {
         let mut out = Vec::new();
         fc4d::encode_frame(&self.header, &frame, &mut out).map_err(encode_error)?;
         self.frames += 1;
         Ok(Some(out.into()))
     }
-    fn finish(&mut self, _frames: usize) -> Result<Bytes, ApiError> {
+    fn finish(&mut self, _frames: usize) -> Result<Bytes, EncodeError> {
         let mut out = Vec::new();
         fc4d::encode_end(self.frames, &mut out);
         Ok(out.into())
     }
-    fn fail(&mut self, error: &ApiError) -> Option<Bytes> {
+    fn fail(&mut self, error: &ErrorDetail) -> Option<Bytes> {
         let mut out = Vec::new();
-        fc4d::encode_error(&error.body_json(), &mut out);
+        let body = serde_json::json!({ "error": error }).to_string();
+        fc4d::encode_error(&body, &mut out);
         fc4d::encode_end(self.frames, &mut out);
         Some(out.into())
     }
@@ -135,20 +174,25 @@ struct JsonEncoder {
 }
 
 impl Encoder for JsonEncoder {
-    fn begin(&mut self) -> Result<Option<Bytes>, ApiError> {
+    fn begin(&mut self) -> Result<Option<Bytes>, EncodeError> {
         Ok(None)
     }
-    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError> {
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, EncodeError> {
         self.frames.push(frame);
         Ok(None)
     }
-    fn finish(&mut self, _frames: usize) -> Result<Bytes, ApiError> {
-        json::to_vec(&self.header, &self.frames)
+    fn finish(&mut self, _frames: usize) -> Result<Bytes, EncodeError> {
+        // Taken, so the frames are freed as soon as the document exists.
+        let frames = std::mem::take(&mut self.frames);
+        json::to_vec(&self.header, &frames)
             .map(Bytes::from)
             .map_err(encode_error)
     }
-    fn fail(&mut self, _error: &ApiError) -> Option<Bytes> {
+    fn fail(&mut self, _error: &ErrorDetail) -> Option<Bytes> {
         None
+    }
+    fn is_document(&self) -> bool {
+        true
     }
 }
 
@@ -162,19 +206,20 @@ struct GlbEncoder {
 }
 
 impl Encoder for GlbEncoder {
-    fn begin(&mut self) -> Result<Option<Bytes>, ApiError> {
+    fn begin(&mut self) -> Result<Option<Bytes>, EncodeError> {
         Ok(None)
     }
-    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, ApiError> {
+    fn frame(&mut self, frame: Frame) -> Result<Option<Bytes>, EncodeError> {
         self.frames.push(frame);
         Ok(None)
     }
-    fn finish(&mut self, _frames: usize) -> Result<Bytes, ApiError> {
+    fn finish(&mut self, _frames: usize) -> Result<Bytes, EncodeError> {
+        let frames = std::mem::take(&mut self.frames);
         let input = glb::GlbInput {
             name: &self.header.label,
             neutral: &self.neutral,
             faces: &self.faces,
-            frames: &self.frames,
+            frames: &frames,
             output: self.output,
             fps: self.header.fps,
             interpolation: self.interpolation,
@@ -183,8 +228,39 @@ impl Encoder for GlbEncoder {
             .map(Bytes::from)
             .map_err(encode_error)
     }
-    fn fail(&mut self, _error: &ApiError) -> Option<Bytes> {
+    fn fail(&mut self, _error: &ErrorDetail) -> Option<Bytes> {
         None
+    }
+    fn is_document(&self) -> bool {
+        true
+    }
+}
+
+/// Bytes of finished documents held for their clients, in KiB permits (so one permit count fits
+/// the semaphore's `u32` acquisitions for any document size).
+pub struct ResponseBudget {
+    kib: Arc<Semaphore>,
+    total_kib: u32,
+}
+
+impl ResponseBudget {
+    /// A budget of `bytes` (at least 1 KiB).
+    pub fn new(bytes: usize) -> Self {
+        let total_kib = u32::try_from(bytes.div_ceil(1024))
+            .unwrap_or(u32::MAX)
+            .clamp(1, Semaphore::MAX_PERMITS as u32);
+        Self {
+            kib: Arc::new(Semaphore::new(total_kib as usize)),
+            total_kib,
+        }
+    }
+
+    /// KiB a document of `bytes` takes: all of the budget at most, so any document can be sent
+    /// once the others are gone.
+    fn share(&self, bytes: usize) -> u32 {
+        u32::try_from(bytes.div_ceil(1024))
+            .unwrap_or(u32::MAX)
+            .clamp(1, self.total_kib)
     }
 }
 
@@ -198,17 +274,22 @@ pub struct GenerationJob {
     pub metrics: Arc<Metrics>,
     pub admitted_at: Instant,
     pub deadline: Instant,
-    pub timeout: std::time::Duration,
+    pub timeout: Duration,
+    /// The runtime whose timers bound the worker's waits.
+    pub runtime: tokio::runtime::Handle,
+    pub budget: Arc<ResponseBudget>,
 }
 
 /// Why the frame loop stopped early.
 enum Stop {
     ClientGone,
-    Failed(ApiError),
+    /// The client had not taken its bytes by the deadline; the job is dropped.
+    Abandoned,
+    Failed(JobError),
 }
 
 impl GenerationJob {
-    /// Run on an inference worker thread (blocking sends are fine there).
+    /// Run on an inference worker thread.
     pub fn run(mut self) {
         if Instant::now() >= self.deadline {
             let error = self.timeout_error();
@@ -216,30 +297,30 @@ impl GenerationJob {
         }
         match self.encoder.begin() {
             Ok(Some(bytes)) => {
-                if !self.send(Chunk::Data(bytes)) {
-                    return;
+                if let Err(stop) = self.send(Chunk::Data(bytes)) {
+                    return self.stopped(stop, 0);
                 }
             }
             Ok(None) => {}
-            Err(error) => return self.report_failure(error),
+            Err(error) => return self.report_failure(error.into()),
         }
         let (outcome, stop, sent) = self.generate_frames();
         match (stop, outcome) {
-            (Some(Stop::ClientGone), _) => {
-                tracing::debug!(frames = sent, "client went away; generation stopped")
-            }
             (Some(Stop::Failed(error)), _) | (None, Err(error)) => self.report_failure(error),
+            (Some(stop), _) => self.stopped(stop, sent),
             (None, Ok(())) => match self.encoder.finish(sent) {
                 Ok(bytes) => {
-                    self.send(Chunk::Data(bytes));
+                    if let Err(stop) = self.hand_over(bytes) {
+                        self.stopped(stop, sent);
+                    }
                 }
-                Err(error) => self.report_failure(error),
+                Err(error) => self.report_failure(error.into()),
             },
         }
     }
 
     /// Drive the generator; returns its outcome, why the sink stopped it (if it did), and frames sent.
-    fn generate_frames(&mut self) -> (Result<(), ApiError>, Option<Stop>, usize) {
+    fn generate_frames(&mut self) -> (Result<(), JobError>, Option<Stop>, usize) {
         let mut stop = None;
         let mut sent = 0usize;
         let generator = self.generator.clone();
@@ -261,12 +342,10 @@ impl GenerationJob {
         }));
         let outcome = match outcome {
             Ok(Ok(_)) => Ok(()),
-            Ok(Err(error)) => Err(ApiError::from(error)),
+            Ok(Err(error)) => Err(JobError::from(error)),
             Err(_) => {
                 tracing::error!(label = %self.params.label, "the generator panicked");
-                Err(ApiError::internal(
-                    "the generator panicked; the server carries on",
-                ))
+                Err(JobError::Panicked)
             }
         };
         (outcome, stop, sent)
@@ -282,38 +361,80 @@ impl GenerationJob {
         }
         scale_frame(&mut frame, self.output_scale);
         match self.encoder.frame(frame) {
-            Ok(Some(bytes)) => {
-                if self.send(Chunk::Data(bytes)) {
-                    Ok(())
-                } else {
-                    Err(Stop::ClientGone)
-                }
-            }
+            Ok(Some(bytes)) => self.send(Chunk::Data(bytes)),
             Ok(None) if self.sender.is_closed() => Err(Stop::ClientGone),
             Ok(None) => Ok(()),
-            Err(error) => Err(Stop::Failed(error)),
+            Err(error) => Err(Stop::Failed(error.into())),
         }
     }
 
-    fn timeout_error(&self) -> ApiError {
-        ApiError::unavailable(format!(
-            "the request timed out after {:.1} s",
-            self.timeout.as_secs_f32()
-        ))
+    /// Send the closing bytes; a whole document first takes its share of the response budget.
+    fn hand_over(&self, bytes: Bytes) -> Result<(), Stop> {
+        if !self.encoder.is_document() {
+            return self.send(Chunk::Data(bytes));
+        }
+        let kib = self.budget.share(bytes.len());
+        // Built inside `block_on`: the timer needs the runtime's context.
+        let wait = async {
+            let budget = self.budget.kib.clone().acquire_many_owned(kib);
+            tokio::time::timeout_at(self.deadline.into(), budget).await
+        };
+        let budget = match self.runtime.block_on(wait) {
+            Ok(Ok(permit)) => permit,
+            Ok(Err(_closed)) => return Err(Stop::ClientGone),
+            Err(_elapsed) => return Err(Stop::Abandoned),
+        };
+        self.send(Chunk::Document(Document {
+            bytes,
+            budget: Some(budget),
+        }))
     }
 
-    fn report_failure(&mut self, error: ApiError) {
-        tracing::warn!(error = %error.message, "generation failed");
-        let chunk = match self.encoder.fail(&error) {
+    fn stopped(&self, stop: Stop, frames: usize) {
+        match stop {
+            Stop::ClientGone => {
+                tracing::debug!(frames, "client went away; generation stopped")
+            }
+            Stop::Abandoned => {
+                self.metrics.record_abandoned();
+                // A document's channel is empty (nothing was sent yet), so its handler learns
+                // why; a stream's channel is full and its client is not reading anyway.
+                let _ = self.sender.try_send(Chunk::Failed(self.timeout_error()));
+                tracing::warn!(
+                    frames,
+                    timeout_secs = self.timeout.as_secs_f32(),
+                    "the client did not take its response by the deadline; job abandoned"
+                );
+            }
+            Stop::Failed(error) => tracing::warn!(error = %error, "generation failed"),
+        }
+    }
+
+    fn timeout_error(&self) -> JobError {
+        JobError::TimedOut(self.timeout)
+    }
+
+    fn report_failure(&mut self, error: JobError) {
+        tracing::warn!(error = %error, "generation failed");
+        let detail = super::error::ApiError::from(error.clone()).detail();
+        let chunk = match self.encoder.fail(&detail) {
             Some(bytes) => Chunk::Data(bytes),
             None => Chunk::Failed(error),
         };
-        self.send(chunk);
+        if let Err(stop) = self.send(chunk) {
+            self.stopped(stop, 0);
+        }
     }
 
-    /// Blocking send; `false` when the receiver is gone.
-    fn send(&self, chunk: Chunk) -> bool {
-        self.sender.blocking_send(chunk).is_ok()
+    /// Send, waiting at most until the deadline for room in the channel.
+    fn send(&self, chunk: Chunk) -> Result<(), Stop> {
+        let sending =
+            async { tokio::time::timeout_at(self.deadline.into(), self.sender.send(chunk)).await };
+        match self.runtime.block_on(sending) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_closed)) => Err(Stop::ClientGone),
+            Err(_elapsed) => Err(Stop::Abandoned),
+        }
     }
 }
 

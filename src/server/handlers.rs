@@ -2,29 +2,29 @@
 //! and forward the workers' encoded bytes.
 
 use super::error::{ApiError, ErrorResponse};
-use super::generation::Chunk;
+use super::generation::{Chunk, Document};
 use super::request::{
-    BatchRequest, Format, GenerateQuery, GenerateRequest, Prepared, RequestFields, media_type,
-    parse_json_request, parse_raw_request, prepare,
+    BatchRequest, Format, GenerateQuery, GenerateRequest, Prepared, RequestFields, RequestLimits,
+    media_type, parse_raw_request, prepare,
 };
+use super::request_body::{NeutralMode, parse_batch_body, parse_generate_body};
 use super::schema::{
     BatchLine, BinaryBody, HealthResponse, ModelLimits, ModelResponse, NdjsonLine, ReadyResponse,
     TemplateJson,
 };
 use super::state::{AppState, InFlight};
-use crate::core::Generator;
+use crate::core::{Generator, validate};
 use crate::export::json::SequenceDocument;
 use crate::mesh::obj::obj_string;
 use axum::Json;
 use axum::body::{Body, Bytes};
-use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{Query, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{FromRequest, Query, Request, State};
 use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use futures::StreamExt;
 use futures::stream::FuturesUnordered;
 use serde::Deserialize;
-use serde_json::Value;
 use std::collections::HashMap;
 use std::convert::Infallible;
 use std::sync::Arc;
@@ -83,7 +83,7 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
     let generator = state.generator()?;
     let info = generator.info();
     let config = state.config();
-    let (fps_min, fps_max) = crate::core::validate::fps_range(info);
+    let (fps_min, fps_max) = validate::fps_range(info);
     Ok(Json(ModelResponse {
         name: info.name.clone(),
         labels: info.labels.clone(),
@@ -98,6 +98,14 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
         outputs: vec!["positions".into(), "displacements".into()],
         limits: ModelLimits {
             max_frames: info.max_frames.min(config.max_frames),
+            min_frames: validate::MIN_FRAMES,
+            intensity_min: validate::INTENSITY_RANGE.0,
+            intensity_max: validate::INTENSITY_RANGE.1,
+            scale_tolerance: validate::SCALE_TOLERANCE,
+            max_centre_offset: validate::MAX_CENTRE_OFFSET,
+            neutral_vertices: info.vertex_count,
+            response_budget: config.response_budget,
+            write_timeout_secs: config.write_timeout.as_secs(),
             max_batch_items: config.max_batch_items,
             max_concurrent: config.max_concurrent,
             queue_depth: config.queue_depth,
@@ -189,30 +197,105 @@ pub async fn template(
     security((), ("bearer" = [])))]
 pub async fn generate(
     State(state): State<AppState>,
-    headers: HeaderMap,
-    query: Result<Query<HashMap<String, String>>, QueryRejection>,
-    body: Result<Bytes, BytesRejection>,
+    request: Request,
 ) -> Result<Response, ApiError> {
     let generator = state.generator()?;
+    let headers = request.headers().clone();
     let raw = match body_kind(&headers)? {
         BodyKind::Json => false,
         BodyKind::Raw => true,
     };
-    let body = body?;
-    let fields = if raw {
-        parse_raw_request(&query?.0, &body)?
-    } else {
-        parse_json_request(&json_value(&body)?)?
-    };
     let fallback =
         Format::from_accept(&headers).unwrap_or(if raw { Format::Fc4d } else { Format::Json });
-    let prepared = prepare(fields, generator.as_ref(), state.request_limits(), fallback)?;
+    // The raw form's fields are in the query: check them before the body is read at all.
+    let query = if raw {
+        let Query(query) = Query::<HashMap<String, String>>::try_from_uri(request.uri())?;
+        prepare(
+            parse_raw_request(&query, &[])?,
+            generator.as_ref(),
+            state.request_limits(),
+            fallback,
+        )?;
+        Some(query)
+    } else {
+        None
+    };
+    // Admitted before the body is read, so bodies in memory are bounded by max_concurrent.
     let in_flight = state.admit()?;
     let deadline = state.deadline();
+    let body = read_body(request, &state, deadline).await?;
+    let parse = {
+        let (generator, limits) = (generator.clone(), state.request_limits());
+        move || match query {
+            Some(query) => {
+                let max_bytes = generator.info().vertex_count.saturating_mul(12);
+                if body.len() > max_bytes {
+                    return Err(ApiError::validation(
+                        "neutral",
+                        format!(
+                            "the body holds {} bytes; the model's neutral is {max_bytes} (its template's vertices as f32 x, y, z)",
+                            body.len()
+                        ),
+                    ));
+                }
+                prepare(
+                    parse_raw_request(&query, &body)?,
+                    generator.as_ref(),
+                    limits,
+                    fallback,
+                )
+            }
+            None => prepare_json_body(&body, generator.as_ref(), limits, fallback),
+        }
+    };
+    let prepared = tokio::task::spawn_blocking(parse)
+        .await
+        .map_err(parse_panicked)??;
     let receiver = state
         .start_job(generator, &prepared, false, deadline)
         .await?;
     respond(&prepared, receiver, in_flight, deadline).await
+}
+
+/// A JSON generate body, read twice without building a tree of it: first the scalar fields only,
+/// checked against the model (label, frame count, fps, intensity); then, only for a request
+/// that passed, the neutral, capped at the template's vertex count.
+fn prepare_json_body(
+    body: &[u8],
+    generator: &dyn Generator,
+    limits: RequestLimits,
+    fallback: Format,
+) -> Result<Prepared, ApiError> {
+    let scalars = parse_generate_body(body, NeutralMode::Skip)?;
+    prepare(scalars, generator, limits, fallback)?;
+    let mode = NeutralMode::Read {
+        max_vertices: generator.info().vertex_count,
+    };
+    prepare(
+        parse_generate_body(body, mode)?,
+        generator,
+        limits,
+        fallback,
+    )
+}
+
+/// The whole body (within the body limit), by the request's deadline.
+async fn read_body(
+    request: Request,
+    state: &AppState,
+    deadline: Instant,
+) -> Result<Bytes, ApiError> {
+    match tokio::time::timeout_at(deadline.into(), Bytes::from_request(request, state)).await {
+        Ok(body) => Ok(body?),
+        Err(_) => Err(ApiError::unavailable(
+            "the request body did not arrive before the request timed out",
+        )),
+    }
+}
+
+fn parse_panicked(error: tokio::task::JoinError) -> ApiError {
+    tracing::error!(%error, "reading a request body panicked; answering 500");
+    ApiError::internal("internal error (reading the request panicked); the server carries on")
 }
 
 enum BodyKind {
@@ -247,10 +330,6 @@ fn require_json(headers: &HeaderMap) -> Result<(), ApiError> {
     }
 }
 
-fn json_value(body: &[u8]) -> Result<Value, ApiError> {
-    serde_json::from_slice(body).map_err(|e| ApiError::bad_request(format!("malformed JSON: {e}")))
-}
-
 async fn respond(
     prepared: &Prepared,
     mut receiver: mpsc::Receiver<Chunk>,
@@ -258,18 +337,72 @@ async fn respond(
     deadline: Instant,
 ) -> Result<Response, ApiError> {
     let format = prepared.format;
+    let hard_deadline = deadline + STREAM_DEADLINE_SLACK;
     if format.is_streaming() {
-        let body = stream_body(receiver, in_flight, deadline + STREAM_DEADLINE_SLACK);
+        let body = stream_body(receiver, in_flight, hard_deadline);
         return Ok(binary_response(format, body));
     }
-    let chunk = tokio::time::timeout_at(deadline.into(), receiver.recv()).await;
-    drop(in_flight);
-    match chunk {
+    match tokio::time::timeout_at(deadline.into(), receiver.recv()).await {
+        Ok(Some(Chunk::Document(document))) => {
+            let body = document_body(document, in_flight, hard_deadline);
+            Ok(binary_response(format, body))
+        }
         Ok(Some(Chunk::Data(bytes))) => Ok(binary_response(format, Body::from(bytes))),
-        Ok(Some(Chunk::Failed(error))) => Err(error),
+        Ok(Some(Chunk::Failed(error))) => Err(error.into()),
         Ok(None) => Err(ApiError::internal("generation ended without a result")),
         Err(_) => Err(ApiError::unavailable("the request timed out")),
     }
+}
+
+/// Bytes of a document handed to hyper at a time: the in-flight slot and the document's budget
+/// are held until the last piece is taken, and the deadline is checked between pieces.
+const DOCUMENT_PIECE: usize = 64 * 1024;
+
+/// What a document's body holds until it is written or dropped.
+struct HeldDocument {
+    document: Document,
+    offset: usize,
+    _in_flight: InFlight,
+    metrics: Arc<super::metrics::Metrics>,
+}
+
+impl Drop for HeldDocument {
+    fn drop(&mut self) {
+        self.metrics
+            .response_bytes()
+            .decrement(self.document.bytes.len() as f64);
+    }
+}
+
+/// A whole document as a body that releases its admission slot and its response budget only
+/// when the client has taken it (or is gone), and aborts the connection past `hard_deadline`.
+fn document_body(document: Document, in_flight: InFlight, hard_deadline: Instant) -> Body {
+    let metrics = in_flight.metrics().clone();
+    metrics
+        .response_bytes()
+        .increment(document.bytes.len() as f64);
+    let held = HeldDocument {
+        document,
+        offset: 0,
+        _in_flight: in_flight,
+        metrics,
+    };
+    let stream = futures::stream::unfold(held, move |mut held| async move {
+        let bytes = &held.document.bytes;
+        if held.offset >= bytes.len() {
+            return None;
+        }
+        if Instant::now() > hard_deadline {
+            tracing::warn!("a document was still being written at its deadline; closing it");
+            let error = std::io::Error::new(std::io::ErrorKind::TimedOut, "deadline passed");
+            return Some((Err(error), held));
+        }
+        let end = (held.offset + DOCUMENT_PIECE).min(bytes.len());
+        let piece = bytes.slice(held.offset..end);
+        held.offset = end;
+        Some((Ok(piece), held))
+    });
+    Body::from_stream(stream)
 }
 
 fn binary_response(format: Format, body: Body) -> Response {
@@ -300,8 +433,12 @@ fn stream_body(
                 Ok(Some(Chunk::Data(bytes))) => {
                     Some((Ok::<Bytes, Infallible>(bytes), (receiver, in_flight)))
                 }
+                Ok(Some(Chunk::Document(document))) => Some((
+                    Ok::<Bytes, Infallible>(document.bytes),
+                    (receiver, in_flight),
+                )),
                 Ok(Some(Chunk::Failed(error))) => {
-                    tracing::warn!(error = %error.message, "stream failed");
+                    tracing::warn!(error = %error, "stream failed");
                     None
                 }
                 Ok(None) => None,
@@ -331,21 +468,26 @@ fn stream_body(
         (status = 503, description = "Not ready or draining", body = ErrorResponse),
     ),
     security((), ("bearer" = [])))]
-pub async fn batch(
-    State(state): State<AppState>,
-    headers: HeaderMap,
-    body: Result<Bytes, BytesRejection>,
-) -> Result<Response, ApiError> {
+pub async fn batch(State(state): State<AppState>, request: Request) -> Result<Response, ApiError> {
     let generator = state.generator()?;
-    require_json(&headers)?;
-    let value = json_value(&body?)?;
-    let items = batch_items(&value, state.config().max_batch_items)?;
-    let prepared: Vec<Result<Prepared, ApiError>> = items
-        .iter()
-        .map(|item| prepare_batch_item(item, generator.as_ref(), &state))
-        .collect();
+    require_json(request.headers())?;
     let in_flight = state.admit()?;
     let deadline = state.deadline();
+    let body = read_body(request, &state, deadline).await?;
+    let parse = {
+        let (generator, limits) = (generator.clone(), state.request_limits());
+        let max_items = state.config().max_batch_items;
+        move || -> Result<Vec<Result<Prepared, ApiError>>, ApiError> {
+            let items = parse_batch_body(&body, max_items, generator.info().vertex_count)?;
+            Ok(items
+                .into_iter()
+                .map(|item| prepare_batch_item(item?, generator.as_ref(), limits))
+                .collect())
+        }
+    };
+    let prepared = tokio::task::spawn_blocking(parse)
+        .await
+        .map_err(parse_panicked)??;
     // The first valid item is queued now, so a full queue answers 429 before anything is sent.
     let mut first = None;
     if let Some((index, Ok(p))) = prepared.iter().enumerate().find(|(_, p)| p.is_ok()) {
@@ -367,50 +509,18 @@ pub async fn batch(
     Ok(response)
 }
 
-fn batch_items(value: &Value, max_items: usize) -> Result<&Vec<Value>, ApiError> {
-    let object = value.as_object().ok_or_else(|| {
-        ApiError::validation("requests", "the body must be {\"requests\": [...]}")
-    })?;
-    if let Some(unknown) = object.keys().find(|k| *k != "requests") {
-        return Err(ApiError::validation(
-            unknown.clone(),
-            format!("unknown field `{unknown}`"),
-        ));
-    }
-    let items = object
-        .get("requests")
-        .and_then(Value::as_array)
-        .ok_or_else(|| {
-            ApiError::validation(
-                "requests",
-                "`requests` must be an array of generate requests",
-            )
-        })?;
-    if items.is_empty() || items.len() > max_items {
-        return Err(ApiError::validation(
-            "requests",
-            format!(
-                "a batch holds 1..={max_items} requests, got {}",
-                items.len()
-            ),
-        ));
-    }
-    Ok(items)
-}
-
 fn prepare_batch_item(
-    item: &Value,
+    fields: RequestFields,
     generator: &dyn Generator,
-    state: &AppState,
+    limits: RequestLimits,
 ) -> Result<Prepared, ApiError> {
-    let fields: RequestFields = parse_json_request(item)?;
     if fields.format.is_some_and(|f| f != Format::Json) {
         return Err(ApiError::validation(
             "format",
             "batch items answer JSON documents; omit `format` or use `json`",
         ));
     }
-    prepare(fields, generator, state.request_limits(), Format::Json)
+    prepare(fields, generator, limits, Format::Json)
 }
 
 fn batch_lines(
@@ -458,8 +568,9 @@ async fn run_batch_item(
         }
     };
     match tokio::time::timeout_at(deadline.into(), receiver.recv()).await {
+        Ok(Some(Chunk::Document(document))) => Ok(document.bytes),
         Ok(Some(Chunk::Data(document))) => Ok(document),
-        Ok(Some(Chunk::Failed(error))) => Err(error),
+        Ok(Some(Chunk::Failed(error))) => Err(error.into()),
         Ok(None) => Err(ApiError::internal("generation ended without a result")),
         Err(_) => Err(ApiError::unavailable("the request timed out")),
     }

@@ -20,6 +20,10 @@ pub const QUEUE_DEPTH: &str = "fc4dfs_queue_depth";
 pub const IN_FLIGHT: &str = "fc4dfs_in_flight_requests";
 pub const WORKERS_BUSY: &str = "fc4dfs_workers_busy";
 pub const REJECTED: &str = "fc4dfs_rejected_total";
+/// Jobs a worker gave up on because their client had not taken the output by the deadline.
+pub const ABANDONED: &str = "fc4dfs_jobs_abandoned_total";
+/// Bytes of finished JSON/GLB documents held for their clients (the response budget in use).
+pub const RESPONSE_BYTES: &str = "fc4dfs_response_bytes_held";
 /// Frames per decode call, as the generation core reports them ([`crate::core::GenerationObserver`]).
 pub const DECODE_BATCH_SIZE: &str = "fc4dfs_decode_batch_size";
 
@@ -35,6 +39,7 @@ pub struct Metrics {
     queue_depth: Gauge,
     in_flight: Gauge,
     workers_busy: Gauge,
+    response_bytes: Gauge,
 }
 
 impl Metrics {
@@ -51,15 +56,16 @@ impl Metrics {
         let handle = recorder.handle();
         let recorder = Arc::new(recorder);
         describe(&*recorder);
-        let (queue_depth, in_flight, workers_busy) =
+        let (queue_depth, in_flight, workers_busy, response_bytes) =
             metrics::with_local_recorder(&*recorder, || {
                 (
                     metrics::gauge!(QUEUE_DEPTH),
                     metrics::gauge!(IN_FLIGHT),
                     metrics::gauge!(WORKERS_BUSY),
+                    metrics::gauge!(RESPONSE_BYTES),
                 )
             });
-        for gauge in [&queue_depth, &in_flight, &workers_busy] {
+        for gauge in [&queue_depth, &in_flight, &workers_busy, &response_bytes] {
             gauge.set(0.0);
         }
         Self {
@@ -68,6 +74,7 @@ impl Metrics {
             queue_depth,
             in_flight,
             workers_busy,
+            response_bytes,
         }
     }
 
@@ -125,6 +132,14 @@ impl Metrics {
     pub fn workers_busy(&self) -> &Gauge {
         &self.workers_busy
     }
+
+    pub fn response_bytes(&self) -> &Gauge {
+        &self.response_bytes
+    }
+
+    pub fn record_abandoned(&self) {
+        self.scoped(|| metrics::counter!(ABANDONED).increment(1));
+    }
 }
 
 impl crate::core::GenerationObserver for Metrics {
@@ -141,7 +156,19 @@ impl Default for Metrics {
 
 fn describe(recorder: &dyn Recorder) {
     use metrics::Unit;
-    let items: [(&'static str, Unit, &'static str, u8); 9] = [
+    let items: [(&'static str, Unit, &'static str, u8); 11] = [
+        (
+            ABANDONED,
+            Unit::Count,
+            "generation jobs abandoned at the deadline (client not reading)",
+            0,
+        ),
+        (
+            RESPONSE_BYTES,
+            Unit::Bytes,
+            "bytes of finished documents held until their clients read them",
+            1,
+        ),
         (
             HTTP_REQUESTS,
             Unit::Count,

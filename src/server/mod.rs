@@ -4,9 +4,11 @@
 //! Library API: build an [`AppState`] (with [`AppState::with_generator`] or [`AppState::new`] +
 //! [`AppState::install_generator`]), then [`router`] for in-process use or [`serve`] on a listener
 //! with a shutdown future; [`run`] / [`run_with_loader`] do the whole binary's job (bind, load, warm
-//! up, serve until SIGTERM or Ctrl-C, drain).
+//! up, serve until SIGTERM or Ctrl-C, drain). The in-process job path is re-exported here too
+//! (`prepare`, [`AppState::start_job`], `Chunk`, `encoder_for`), with typed errors (`JobError`,
+//! `EncodeError`) that the handlers map onto [`ApiError`].
 
-pub mod demo;
+pub mod connection;
 pub mod error;
 pub mod generation;
 pub mod handlers;
@@ -14,6 +16,7 @@ pub mod metrics;
 pub mod middleware;
 pub mod openapi;
 pub mod request;
+pub mod request_body;
 pub mod schema;
 pub mod shutdown;
 pub mod state;
@@ -21,6 +24,11 @@ pub mod workers;
 
 pub use error::{ApiError, ErrorKind, ErrorResponse};
 pub use state::{AppState, ServerConfig};
+// The in-process job path (what `fc4dfs bench` times without HTTP): a request's fields are
+// `prepare`d, [`AppState::start_job`] runs it, and its `Chunk`s carry the encoded bytes or a
+// typed `JobError`; `encoder_for` gives a format's `Encoder` alone.
+pub use generation::{Chunk, Document, EncodeError, Encoder, JobError, encoder_for};
+pub use request::{Format, Prepared, RequestFields, prepare};
 
 use crate::core::Generator;
 use anyhow::Context as _;
@@ -95,6 +103,7 @@ pub async fn serve(
         }
     };
     let upkeep = spawn_metrics_upkeep(&state);
+    let listener = connection::TimeoutListener::new(listener, state.config().write_timeout);
     let server = axum::serve(listener, router(state.clone()))
         .with_graceful_shutdown(signal)
         .into_future();

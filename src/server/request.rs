@@ -272,6 +272,19 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
     Ok(fields)
 }
 
+/// The scalar fields of a request object whose `neutral` was taken out (the streaming reader of
+/// [`super::request_body`]): unknown keys and field types are refused as [`parse_json_request`]
+/// refuses them.
+pub(crate) fn parse_fields_object(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
+    if let Some(unknown) = object.keys().find(|k| !SCALAR_FIELDS.contains(&k.as_str())) {
+        return Err(ApiError::validation(
+            unknown.clone(),
+            format!("unknown field `{unknown}`"),
+        ));
+    }
+    parse_scalars(object)
+}
+
 /// Parse the raw binary form: the query string's fields and the body's f32 LE vertices.
 pub fn parse_raw_request(
     query: &HashMap<String, String>,
@@ -303,7 +316,18 @@ fn query_value(key: &str, text: &str) -> Result<Value, ApiError> {
     };
     Ok(match key {
         "frames" => Value::from(text.parse::<u64>().map_err(|_| bad())?),
-        "fps" | "duration" | "intensity" => Value::from(text.parse::<f64>().map_err(|_| bad())?),
+        "fps" | "duration" | "intensity" => {
+            // `NaN` and `inf` parse as f64, but a JSON value cannot hold them (serde_json turns
+            // them into null, which would read as "not given" and take the default).
+            let number = text.parse::<f64>().map_err(|_| bad())?;
+            if !number.is_finite() {
+                return Err(ApiError::validation(
+                    key,
+                    format!("query parameter `{key}` must be a finite number, got `{text}`"),
+                ));
+            }
+            Value::from(number)
+        }
         "include_landmarks" => Value::from(text.parse::<bool>().map_err(|_| bad())?),
         _ => Value::from(text),
     })
@@ -416,7 +440,7 @@ fn parse_vertex_array(value: &Value) -> Result<Vec<[f32; 3]>, ApiError> {
 }
 
 /// Little-endian f32 triples; the byte count must be a multiple of 12.
-fn f32_triples(bytes: &[u8], field: &str) -> Result<Vec<[f32; 3]>, ApiError> {
+pub(crate) fn f32_triples(bytes: &[u8], field: &str) -> Result<Vec<[f32; 3]>, ApiError> {
     if !bytes.len().is_multiple_of(12) {
         return Err(ApiError::validation(
             field,
@@ -439,6 +463,16 @@ fn f32_triples(bytes: &[u8], field: &str) -> Result<Vec<[f32; 3]>, ApiError> {
 pub fn parse_obj_vertices(text: &str) -> Result<Vec<[f32; 3]>, ApiError> {
     crate::mesh::obj::parse_obj(text, "neutral.obj")
         .map(|mesh| mesh.vertices)
+        .map_err(|e| ApiError::validation("neutral.obj", e.to_string()))
+}
+
+/// The vertices of OBJ text, at most `max_vertices` (a request's neutral; faces are checked,
+/// never kept).
+pub fn parse_obj_vertices_capped(
+    text: &str,
+    max_vertices: usize,
+) -> Result<Vec<[f32; 3]>, ApiError> {
+    crate::mesh::obj::parse_obj_vertices(text, "neutral.obj", max_vertices)
         .map_err(|e| ApiError::validation("neutral.obj", e.to_string()))
 }
 

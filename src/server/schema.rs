@@ -22,6 +22,22 @@ pub struct ReadyResponse {
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct ModelLimits {
     pub max_frames: usize,
+    /// Fewest frames of a sequence.
+    pub min_frames: usize,
+    /// Accepted `intensity`, inclusive.
+    pub intensity_min: f32,
+    pub intensity_max: f32,
+    /// A neutral's bounding-box diagonal must be within 1/this..=this times the template's.
+    pub scale_tolerance: f32,
+    /// A neutral's centroid must be within this fraction of the template's bounding-box
+    /// diagonal from the template's centroid.
+    pub max_centre_offset: f32,
+    /// A neutral has exactly this many vertices (the template's).
+    pub neutral_vertices: usize,
+    /// Bytes of finished JSON/GLB documents held for their clients at once.
+    pub response_budget: usize,
+    /// Seconds a client may take no bytes before its connection is closed.
+    pub write_timeout_secs: u64,
     pub max_batch_items: usize,
     /// Generation requests served at once.
     pub max_concurrent: usize,

@@ -2,7 +2,7 @@
 //! flags, the inference pool, admission limits and metrics.
 
 use super::error::ApiError;
-use super::generation::{CHANNEL_FRAMES, Chunk, GenerationJob, encoder_for};
+use super::generation::{CHANNEL_FRAMES, Chunk, GenerationJob, ResponseBudget, encoder_for};
 use super::metrics::Metrics;
 use super::request::{Format, Prepared, RequestFields, RequestLimits};
 use super::workers::WorkerPool;
@@ -34,6 +34,11 @@ pub struct ServerConfig {
     pub api_key: Option<String>,
     /// How long in-flight streams may run after SIGTERM.
     pub drain_grace: Duration,
+    /// A connection whose client takes no bytes for this long is closed.
+    pub write_timeout: Duration,
+    /// Bytes of finished JSON/GLB documents held for their clients at once; a finished document
+    /// waits (on its worker, within the deadline) for room.
+    pub response_budget: usize,
 }
 
 impl Default for ServerConfig {
@@ -49,6 +54,8 @@ impl Default for ServerConfig {
             request_timeout: Duration::from_secs(120),
             api_key: None,
             drain_grace: Duration::from_secs(30),
+            write_timeout: Duration::from_secs(30),
+            response_budget: 256 * 1024 * 1024,
         }
     }
 }
@@ -67,6 +74,7 @@ struct Inner {
     draining: AtomicBool,
     pool: WorkerPool,
     admission: Arc<Semaphore>,
+    budget: Arc<ResponseBudget>,
     metrics: Arc<Metrics>,
 }
 
@@ -74,6 +82,12 @@ struct Inner {
 pub struct InFlight {
     metrics: Arc<Metrics>,
     _permit: OwnedSemaphorePermit,
+}
+
+impl InFlight {
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
+    }
 }
 
 impl Drop for InFlight {
@@ -94,6 +108,7 @@ impl AppState {
         Ok(Self {
             inner: Arc::new(Inner {
                 admission: Arc::new(Semaphore::new(config.max_concurrent.max(1))),
+                budget: Arc::new(ResponseBudget::new(config.response_budget)),
                 config,
                 api_key_digest,
                 generator: OnceLock::new(),
@@ -157,8 +172,8 @@ impl AppState {
             .await
             .map_err(|e| anyhow::anyhow!("warm-up could not start: {}", e.message))?;
         match receiver.recv().await {
-            Some(Chunk::Data(_)) => Ok(()),
-            Some(Chunk::Failed(e)) => anyhow::bail!("warm-up generation failed: {}", e.message),
+            Some(Chunk::Data(_) | Chunk::Document(_)) => Ok(()),
+            Some(Chunk::Failed(e)) => anyhow::bail!("warm-up generation failed: {e}"),
             None => anyhow::bail!("warm-up generation ended without a result"),
         }
     }
@@ -253,6 +268,8 @@ impl AppState {
             admitted_at: Instant::now(),
             deadline,
             timeout: self.config().request_timeout,
+            runtime: tokio::runtime::Handle::current(),
+            budget: self.inner.budget.clone(),
         };
         let job = Box::new(move || job.run());
         if wait {

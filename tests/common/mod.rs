@@ -210,6 +210,8 @@ pub fn config() -> ServerConfig {
         request_timeout: Duration::from_secs(30),
         api_key: None,
         drain_grace: Duration::from_secs(10),
+        write_timeout: Duration::from_secs(30),
+        response_budget: 64 * 1024 * 1024,
     }
 }
 
