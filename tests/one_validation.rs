@@ -48,7 +48,14 @@ fn args(extra: &[&str]) -> Vec<String> {
     a
 }
 
-fn cases(max_frames: usize, far_neutral: &[[f32; 3]], far_neutral_file: &Path) -> Vec<Case> {
+/// A neutral as the JSON body and the CLI get it: its vertices and its OBJ file.
+struct NeutralCase<'a> {
+    vertices: &'a [[f32; 3]],
+    file: &'a Path,
+}
+
+fn cases(max_frames: usize, far: NeutralCase, shifted: NeutralCase) -> Vec<Case> {
+    let (far_neutral, far_neutral_file) = (far.vertices, far.file);
     let too_many = max_frames + 1;
     let too_many_text = too_many.to_string();
     vec![
@@ -90,6 +97,16 @@ fn cases(max_frames: usize, far_neutral: &[[f32; 3]], far_neutral_file: &Path) -
             },
         },
         Case {
+            name: "a neutral whose centroid is far off the template's",
+            field: "neutral",
+            body: json!({"label": LABEL, "frames": 5, "fps": 30, "neutral": {"vertices": shifted.vertices}}),
+            args: args(&["--neutral", shifted.file.to_str().unwrap()]),
+            params: GenerateParams {
+                neutral: Some(shifted.vertices.to_vec()),
+                ..params(5)
+            },
+        },
+        Case {
             name: "an unknown label",
             field: "label",
             body: json!({"label": "grin", "frames": 5, "fps": 30}),
@@ -127,6 +144,19 @@ async fn server_cli_and_pipeline_refuse_alike() {
     let far_file = tmp.path().join("far.obj");
     fc4dfs::mesh::write_mesh(&far_file, &far).unwrap();
     let far_neutral = fc4dfs::mesh::read_mesh(&far_file).unwrap().vertices;
+    // The template's own size, moved sideways by one bounding-box diagonal.
+    let diagonal = template.bbox_diagonal();
+    let shifted = Mesh::new(
+        template
+            .vertices
+            .iter()
+            .map(|v| [v[0] + diagonal, v[1], v[2]])
+            .collect(),
+        template.faces.clone(),
+    );
+    let shifted_file = tmp.path().join("shifted.obj");
+    fc4dfs::mesh::write_mesh(&shifted_file, &shifted).unwrap();
+    let shifted_neutral = fc4dfs::mesh::read_mesh(&shifted_file).unwrap().vertices;
 
     // The server's own frame limit equals the model's, so the limit (and message) is the same.
     let config = ServerConfig {
@@ -145,7 +175,15 @@ async fn server_cli_and_pipeline_refuse_alike() {
     }));
     let client = reqwest::Client::new();
 
-    for case in cases(info.max_frames, &far_neutral, &far_file) {
+    let far = NeutralCase {
+        vertices: &far_neutral,
+        file: &far_file,
+    };
+    let shifted = NeutralCase {
+        vertices: &shifted_neutral,
+        file: &shifted_file,
+    };
+    for case in cases(info.max_frames, far, shifted) {
         // The pipeline: validate, and generate (which validates first).
         let want = generator.validate(&case.params).unwrap_err();
         let GenerateError::Validation { field, message } = want.clone() else {
@@ -198,4 +236,58 @@ async fn server_cli_and_pipeline_refuse_alike() {
     }
     let _ = stop.send(());
     serving.await.unwrap().unwrap();
+}
+
+/// The documents state the one set of limits: each figure below is built from the constants of
+/// `core::validate` (and the bundle's manifest), so changing a limit fails here until the model
+/// card and the API page say the same.
+#[test]
+fn the_documents_state_the_one_set_of_limits() {
+    use fc4dfs::core::validate::{
+        FPS_RANGE, INTENSITY_RANGE, MAX_CENTRE_OFFSET, MIN_FRAMES, SCALE_TOLERANCE,
+    };
+    let card = std::fs::read_to_string("models/default/MODEL_CARD.md").unwrap();
+    let api = std::fs::read_to_string("docs/api.md").unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string("models/default/manifest.json").unwrap())
+            .unwrap();
+    let bundle_max = manifest["limits"]["max_frames"].as_u64().unwrap();
+    let thousands = |n: u64| {
+        let s = n.to_string();
+        if s.len() > 3 {
+            format!("{},{}", &s[..s.len() - 3], &s[s.len() - 3..])
+        } else {
+            s
+        }
+    };
+    let card_says = [
+        format!("({}–{} accepted)", INTENSITY_RANGE.0, INTENSITY_RANGE.1),
+        format!("within {}×–{}×", 1.0 / SCALE_TOLERANCE, SCALE_TOLERANCE),
+        format!("{}–{} fps", FPS_RANGE.0, FPS_RANGE.1),
+        format!("{MIN_FRAMES} to {} frames", thousands(bundle_max)),
+    ];
+    for phrase in card_says {
+        assert!(card.contains(&phrase), "MODEL_CARD.md lacks `{phrase}`");
+    }
+    let api_says = [
+        format!(
+            "`intensity`: {} to {}",
+            INTENSITY_RANGE.0, INTENSITY_RANGE.1
+        ),
+        format!(
+            "more than {}x or less than\n  {}x the template's",
+            SCALE_TOLERANCE,
+            1.0 / SCALE_TOLERANCE
+        ),
+        format!("`fps`: {} to {}", FPS_RANGE.0, FPS_RANGE.1),
+        format!("`frames` ({MIN_FRAMES} up to"),
+    ];
+    for phrase in api_says {
+        assert!(api.contains(&phrase), "docs/api.md lacks `{phrase}`");
+    }
+    assert_eq!(
+        MAX_CENTRE_OFFSET, 0.5,
+        "docs/api.md says `half the template's diagonal`"
+    );
+    assert!(api.contains("half the template's"));
 }

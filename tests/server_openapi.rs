@@ -18,7 +18,11 @@ fn checked_in_path() -> PathBuf {
 fn checked_in_openapi_matches_the_code() {
     let generated = fc4dfs::server::openapi::spec_json();
     let path = checked_in_path();
-    if std::env::var_os("FC4DFS_UPDATE_OPENAPI").is_some_and(|v| v == "1") {
+    // Never in CI (which sets `CI`): there the checked-in file must match as it is, even if
+    // the variable leaked into the environment (`.ci/run` also unsets it).
+    let update = std::env::var_os("FC4DFS_UPDATE_OPENAPI").is_some_and(|v| v == "1")
+        && std::env::var_os("CI").is_none_or(|v| v.is_empty() || v == "false" || v == "0");
+    if update {
         std::fs::write(&path, generated).expect("write openapi/openapi.json");
         eprintln!("wrote {}", path.display());
         return;
