@@ -33,15 +33,21 @@ pub struct BenchArgs {
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let config = BenchConfig::new(&args.bundle, args.quick);
     let report = bench::run(&config)?;
-    let mut value = serde_json::to_value(&report).context("cannot serialise the report")?;
     let hostile = if args.hostile {
-        let figures = hostile_load(&args.bundle)?;
-        value["hostile_load"] = figures.clone();
-        Some(figures)
+        Some(hostile_load(&args.bundle)?)
     } else {
         None
     };
-    let json = serde_json::to_string_pretty(&value).context("cannot serialise the report")?;
+    let json = match &hostile {
+        // Through a `Value` only then: it sorts the keys, and the plain report keeps its order.
+        Some(figures) => {
+            let mut value = serde_json::to_value(&report).context("cannot serialise the report")?;
+            value["hostile_load"] = figures.clone();
+            serde_json::to_string_pretty(&value)
+        }
+        None => serde_json::to_string_pretty(&report),
+    }
+    .context("cannot serialise the report")?;
     if let Some(out) = &args.out {
         std::fs::write(out, format!("{json}\n"))
             .with_context(|| format!("cannot write {}", out.display()))?;
