@@ -32,6 +32,8 @@ async fn start() -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
         request_timeout: Duration::from_secs(120),
         api_key: None,
         drain_grace: Duration::from_secs(5),
+        write_timeout: Duration::from_secs(30),
+        response_budget: 256 * 1024 * 1024,
     };
     let state = AppState::with_generator(config, generator()).await.unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
