@@ -334,13 +334,28 @@ mod tests {
         assert!(err < 1e-3, "full-rank fit: {err}");
     }
 
+    /// Two fixed orthonormal rows `[2, n]`.
+    fn orthonormal_pair(n: usize) -> Tensor {
+        let a: Vec<f32> = (0..n).map(|i| (0.7 * i as f32 + 0.3).sin()).collect();
+        let b: Vec<f32> = (0..n).map(|i| (1.9 * i as f32 + 1.1).cos()).collect();
+        let dot = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>();
+        let na = dot(&a, &a).sqrt();
+        let a: Vec<f32> = a.iter().map(|x| x / na).collect();
+        let proj = dot(&a, &b);
+        let b: Vec<f32> = b.iter().zip(&a).map(|(y, x)| y - proj * x).collect();
+        let nb = dot(&b, &b).sqrt();
+        let rows: Vec<f32> = a.into_iter().chain(b.iter().map(|y| y / nb)).collect();
+        Tensor::from_vec(rows, (2, n), &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn a_low_rank_map_is_exact_at_its_rank_and_truncation_keeps_the_strongest_directions() {
         let dev = Device::Cpu;
         let (inputs, outputs, t) = (8, 30, 400);
-        // rank-2 map with one strong and one weak direction
-        let u = Tensor::randn(0f32, 1.0, (inputs, 2), &dev).unwrap();
-        let v = Tensor::randn(0f32, 1.0, (2, outputs), &dev).unwrap();
+        // rank-2 map with one strong and one weak direction, orthonormal on both sides so that
+        // the best rank-1 map is exactly the strong term (random directions would mix them)
+        let u = orthonormal_pair(inputs).t().unwrap().contiguous().unwrap();
+        let v = orthonormal_pair(outputs);
         let scale = Tensor::from_slice(&[10f32, 0.1], (2, 1), &dev).unwrap();
         let w = u.matmul(&v.broadcast_mul(&scale).unwrap()).unwrap();
         let mut fit = LinearMapFit::new(inputs, outputs).unwrap();
