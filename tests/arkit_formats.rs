@@ -3,6 +3,9 @@
 //! the `gltf` crate (and the Khronos validator when `FC4DFS_GLTF_VALIDATOR` is set), the NDJSON
 //! curve lines, batch items, and `/v1/model`'s rigs.
 
+mod common;
+
+use common::khronos_validate;
 use fc4dfs::arkit::ARKIT_NAMES;
 use fc4dfs::export::arkit::parse_timecode;
 use fc4dfs::pipeline::BundleGenerator;
@@ -22,18 +25,15 @@ fn generator() -> Arc<BundleGenerator> {
 
 async fn start() -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
     let config = ServerConfig {
-        addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-        workers: 2,
         queue_depth: 8,
         max_concurrent: 8,
         max_frames: 240,
         max_batch_items: 4,
         body_limit: 4 * 1024 * 1024,
         request_timeout: Duration::from_secs(120),
-        api_key: None,
         drain_grace: Duration::from_secs(5),
-        write_timeout: Duration::from_secs(30),
         response_budget: 256 * 1024 * 1024,
+        ..common::config()
     };
     let state = AppState::with_generator(config, generator()).await.unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -327,29 +327,4 @@ async fn arkit_formats_read_back() {
         let err: Value = resp.json().await.unwrap();
         assert_eq!(err["error"]["field"], json!("rig"), "{body}: {err}");
     }
-}
-
-/// With `FC4DFS_GLTF_VALIDATOR` set to a `node_modules` folder holding the npm package
-/// `gltf-validator`, run the Khronos glTF validator on the GLB and require no errors.
-fn khronos_validate(bytes: &[u8]) {
-    let Some(node_modules) = std::env::var_os("FC4DFS_GLTF_VALIDATOR") else {
-        eprintln!("FC4DFS_GLTF_VALIDATOR not set: skipping the Khronos glTF validator");
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("arkit.glb");
-    std::fs::write(&path, bytes).unwrap();
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/server_validate_glb.js");
-    let output = std::process::Command::new("node")
-        .arg(script)
-        .arg(&path)
-        .env("NODE_PATH", node_modules)
-        .output()
-        .expect("run node");
-    let report = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success() && report.contains(": 0 errors"),
-        "glTF validator: {report}"
-    );
 }

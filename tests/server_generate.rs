@@ -6,7 +6,8 @@ mod common;
 
 use base64::Engine as _;
 use common::{
-    LineReader, Req, TestGenerator, TestServer, assert_error, assert_frames_close, config, params,
+    LineReader, Req, TestGenerator, TestServer, assert_error, assert_frames_close, config,
+    khronos_validate, params,
 };
 use fc4dfs::core::{Frame, OutputKind, Profile};
 use fc4dfs::export::{fc4d, json, ndjson};
@@ -441,32 +442,4 @@ async fn batch_answers_each_item_and_one_bad_item_fails_only_itself() {
     let too_many = json!({"requests": vec![json!({"label": "smile", "frames": 2}); 9]});
     let response = server.post_json("/v1/batch", &too_many).await;
     assert_error(response, 422, "validation", Some("requests")).await;
-}
-
-/// With `FC4DFS_GLTF_VALIDATOR` set to a `node_modules` folder holding the npm package
-/// `gltf-validator`, run the Khronos glTF validator on the GLB and require no errors.
-fn khronos_validate(bytes: &[u8]) {
-    let Some(node_modules) = std::env::var_os("FC4DFS_GLTF_VALIDATOR") else {
-        eprintln!("FC4DFS_GLTF_VALIDATOR not set: skipping the Khronos glTF validator");
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("sequence.glb");
-    std::fs::write(&path, bytes).unwrap();
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/server_validate_glb.js");
-    let output = std::process::Command::new("node")
-        .arg(script)
-        .arg(&path)
-        .env("NODE_PATH", node_modules)
-        .output()
-        .expect("run node");
-    let report = String::from_utf8_lossy(&output.stdout);
-    eprintln!("{report}");
-    assert!(
-        output.status.success(),
-        "glTF validator: {report}{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    assert!(report.contains(": 0 errors"), "{report}");
 }

@@ -1,6 +1,7 @@
 //! Shared test support: a deterministic test generator over a tiny grid mesh, a helper that
 //! runs the real router on 127.0.0.1:0, the one request helper ([`TestServer::send`] with a
-//! [`Req`]) and the one error assertion ([`assert_error`]).
+//! [`Req`]), the one error assertion ([`assert_error`]) and the Khronos check of a GLB
+//! ([`khronos_validate`]).
 #![allow(dead_code)]
 
 use fc4dfs::core::{
@@ -473,4 +474,32 @@ pub fn assert_frames_close(got: &[Frame], want: &[Frame], tolerance: f32) {
         }
         assert_eq!(g.landmarks.is_some(), w.landmarks.is_some());
     }
+}
+
+/// With `FC4DFS_GLTF_VALIDATOR` set to a `node_modules` folder holding the npm package
+/// `gltf-validator`, run the Khronos glTF validator on the GLB and require no errors.
+pub fn khronos_validate(bytes: &[u8]) {
+    let Some(node_modules) = std::env::var_os("FC4DFS_GLTF_VALIDATOR") else {
+        eprintln!("FC4DFS_GLTF_VALIDATOR not set: skipping the Khronos glTF validator");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sequence.glb");
+    std::fs::write(&path, bytes).unwrap();
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/server_validate_glb.js");
+    let output = std::process::Command::new("node")
+        .arg(script)
+        .arg(&path)
+        .env("NODE_PATH", node_modules)
+        .output()
+        .expect("run node");
+    let report = String::from_utf8_lossy(&output.stdout);
+    eprintln!("{report}");
+    assert!(
+        output.status.success(),
+        "glTF validator: {report}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(report.contains(": 0 errors"), "{report}");
 }
