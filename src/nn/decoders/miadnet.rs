@@ -736,18 +736,7 @@ impl MeshDecoder for LinearPrior {
     }
 
     fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures> {
-        let v = self.vertices;
-        if neutral.elem_count() != 3 * v || neutral.dims().last() != Some(&3) {
-            return Err(DecoderError::Input(format!(
-                "neutral must be [{v}, 3], got {:?}",
-                neutral.dims()
-            )));
-        }
-        Ok(IdentityFeatures {
-            neutral: neutral.reshape((1, v, 3))?,
-            levels: Vec::new(),
-            skip_parts: Vec::new(),
-        })
+        IdentityFeatures::neutral_only(neutral, self.vertices)
     }
 
     fn decode(

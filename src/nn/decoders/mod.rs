@@ -39,6 +39,24 @@ pub struct IdentityFeatures {
     pub skip_parts: Vec<Option<Tensor>>,
 }
 
+impl IdentityFeatures {
+    /// The features of a decoder without an identity extractor: the neutral alone, checked to
+    /// be `[vertices, 3]` (any leading unit dimensions).
+    pub fn neutral_only(neutral: &Tensor, vertices: usize) -> Result<Self> {
+        if neutral.elem_count() != 3 * vertices || neutral.dims().last() != Some(&3) {
+            return Err(DecoderError::Input(format!(
+                "neutral must be [{vertices}, 3], got {:?}",
+                neutral.dims()
+            )));
+        }
+        Ok(Self {
+            neutral: neutral.reshape((1, vertices, 3))?,
+            levels: Vec::new(),
+            skip_parts: Vec::new(),
+        })
+    }
+}
+
 /// A per-frame mesh decoder: `encode` once per neutral, `decode` any number of frames.
 pub trait MeshDecoder {
     /// Vertex count of level 0.

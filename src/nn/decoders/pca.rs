@@ -442,18 +442,7 @@ impl MeshDecoder for PcaDecoder {
     }
 
     fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures, DecoderError> {
-        let v = self.vertex_count;
-        if neutral.elem_count() != 3 * v || neutral.dims().last() != Some(&3) {
-            return Err(DecoderError::Input(format!(
-                "neutral must be [{v}, 3], got {:?}",
-                neutral.dims()
-            )));
-        }
-        Ok(IdentityFeatures {
-            neutral: neutral.reshape((1, v, 3))?,
-            levels: Vec::new(),
-            skip_parts: Vec::new(),
-        })
+        IdentityFeatures::neutral_only(neutral, self.vertex_count)
     }
 
     fn decode(
