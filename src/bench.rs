@@ -11,7 +11,7 @@ use crate::bundle::model::{BundleError, Decoder};
 use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::decoders::IdentityFeatures;
-use crate::pipeline::{BundleGenerator, DECODE_CHUNK};
+use crate::pipeline::{BundleGenerator, ChunkPlan, DECODE_CHUNK};
 use crate::server::{
     self, AppState, Chunk, Document, EncodeError, Format, Prepared, RequestFields, ServerConfig,
     encoder_for, prepare,
@@ -42,6 +42,8 @@ pub const MATMUL_N: usize = 2048;
 /// Per-frame decode speed-up of batch 32 over batch 8 above which batching decode work across
 /// requests is judged worth building.
 pub const BATCHING_WORTH_IT: f64 = 1.15;
+/// Requests a latency cell needs before its 99th percentile is reported (else its maximum).
+pub const MIN_P99_SAMPLES: usize = 100;
 
 /// Why the benchmark could not finish.
 #[derive(Debug, thiserror::Error)]
@@ -93,8 +95,10 @@ pub struct BenchPlan {
     pub matmul_reps: usize,
     /// Each HTTP cell runs at least this long...
     pub http_cell: Duration,
-    /// ...and at least this many requests per client.
+    /// ...and at least this many requests per client...
     pub http_min_per_client: usize,
+    /// ...and at least this many in all (so that its p99 is one).
+    pub http_min_per_cell: usize,
 }
 
 impl BenchPlan {
@@ -106,6 +110,7 @@ impl BenchPlan {
             matmul_reps: 5,
             http_cell: Duration::from_secs(8),
             http_min_per_client: 3,
+            http_min_per_cell: MIN_P99_SAMPLES,
         }
     }
 
@@ -117,6 +122,7 @@ impl BenchPlan {
             matmul_reps: 2,
             http_cell: Duration::ZERO,
             http_min_per_client: 1,
+            http_min_per_cell: 1,
         }
     }
 }
@@ -149,6 +155,14 @@ pub struct BenchReport {
     pub meta: Meta,
     /// Reasons to distrust these figures (debug build, quick mode, busy machine, failed requests).
     pub warnings: Vec<String>,
+    /// The decoder's FLOPs per frame (work that grows with the frames only; 2 per
+    /// multiply-add); `null` for the PCA decoder.
+    pub decode_flops_per_frame: Option<u64>,
+    /// FLOPs done once per neutral (`encode`: the identity encoder and the skip joins'
+    /// identity shares), counted apart.
+    pub encode_flops: Option<u64>,
+    /// Time to the first *generated* frame (frame 1) of a 30-frame request on the template.
+    pub ttff_first_generated_ms: FirstGenerated,
     pub matmul: Matmul,
     pub rollout: Rollout,
     pub decoder: DecoderReport,
@@ -206,6 +220,16 @@ pub struct Meta {
     pub elapsed_s: f64,
 }
 
+/// Time to frame 1 (the first frame the networks make), medians.
+#[derive(Debug, Clone, Serialize)]
+pub struct FirstGenerated {
+    /// `BundleGenerator::generate` on this thread.
+    pub in_process: f64,
+    /// `ndjson` over HTTP on loopback, 1 client (send to the end of frame 1's line).
+    pub http: Option<f64>,
+}
+
+/// Thread counts, read from the runtimes the figures ran on.
 #[derive(Debug, Clone, Serialize)]
 pub struct Threads {
     pub rayon: usize,
@@ -242,16 +266,22 @@ pub struct RolloutCase {
 #[derive(Debug, Clone, Serialize)]
 pub struct DecoderReport {
     pub variant: String,
-    /// `MiadNet::flops_per_frame` (2 per multiply-add); `null` for the PCA decoder.
-    pub flops_per_frame: Option<u64>,
+    /// `MiadNet::decode_flops_per_frame`: per-frame work only (2 per multiply-add); `null`
+    /// for the PCA decoder.
+    pub decode_flops_per_frame: Option<u64>,
+    /// `MiadNet::encode_flops`: once per neutral; `null` for the PCA decoder.
+    pub encode_flops: Option<u64>,
     pub runs: usize,
-    /// `encode` of one neutral (once per request).
+    /// `encode` of one new neutral (once per neutral: the template's and recent custom
+    /// neutrals' features are cached).
     pub encode_ms: f64,
     pub batches: Vec<DecodeBatch>,
-    /// Frames per `decode` call in the pipeline (`DECODE_CHUNK`).
+    /// Frames per `decode` call in the pipeline: 1, then doubling up to this (`DECODE_CHUNK`).
     pub pipeline_chunk: usize,
-    /// The decode of a 30-frame request's 29 frames in pipeline-sized chunks.
+    /// The decode of a 30-frame request's 29 frames in the pipeline's chunks (1, 2, 4, 8, ...).
     pub pipeline_decode_ms: f64,
+    /// The same 29 frames in fixed chunks of `pipeline_chunk` (the decode before the ramp).
+    pub fixed_chunk_decode_ms: f64,
     /// Per-frame decode time at batch 1 over batch 8.
     pub batch8_speedup_over_1: f64,
     /// Per-frame decode time at batch 8 over batch 32: what batching decode work across
@@ -285,10 +315,10 @@ pub struct InProcess {
 /// Times from the start of a request, medians over the runs.
 #[derive(Debug, Clone, Serialize)]
 pub struct Timing {
-    /// Frame 0 (the neutral, sent after the rollout and the identity encode).
+    /// Frame 0: the neutral itself, which needs no model (sent after the rollout).
+    pub neutral_frame_ms: f64,
+    /// Frame 1, the first generated frame: time to first frame.
     pub ttff_ms: f64,
-    /// Frame 1, the first decoded frame.
-    pub first_decoded_frame_ms: f64,
     pub total_ms: f64,
     /// Response bytes (server job only).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -333,10 +363,12 @@ pub struct HttpCell {
     pub frames_per_s: f64,
     /// Send to last byte of the body.
     pub latency_ms_p50: f64,
-    pub latency_ms_p99: f64,
+    /// `null` when the cell has fewer than `MIN_P99_SAMPLES` requests (see `latency_ms_max`).
+    pub latency_ms_p99: Option<f64>,
+    pub latency_ms_max: f64,
     /// Send to the first body byte (the stream header, sent before any model work).
     pub ttfb_ms_p50: f64,
-    /// Send to the end of frame 0's bytes.
+    /// Send to the end of frame 1's bytes (the first generated frame; frame 0 is the neutral).
     pub ttff_ms_p50: f64,
     pub response_bytes: usize,
 }
@@ -406,10 +438,16 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         .thread_name("fc4dfs-bench")
         .build()
         .map_err(BenchError::Runtime)?;
+    let tokio_workers = runtime.metrics().num_workers();
     let dyn_generator: Arc<dyn Generator> = generator.clone();
     let (server_job, encoding, http) =
         runtime.block_on(bench_server(server_config, dyn_generator, &label, plan))?;
     drop(runtime);
+    let http_ttff = http
+        .cells
+        .iter()
+        .find(|c| c.format == Format::Ndjson.as_str() && c.clients == 1)
+        .map(|c| c.ttff_ms_p50);
 
     let breakdown = HTTP_FORMATS
         .iter()
@@ -465,7 +503,7 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
             rayon: rayon::current_num_threads(),
             candle: candle_core::utils::get_num_threads(),
             inference_workers: workers,
-            tokio_workers: cpus,
+            tokio_workers,
         },
         cpus,
         load_average_1m,
@@ -482,6 +520,12 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
     Ok(BenchReport {
         meta,
         warnings,
+        decode_flops_per_frame: decoder.decode_flops_per_frame,
+        encode_flops: decoder.encode_flops,
+        ttff_first_generated_ms: FirstGenerated {
+            in_process: pipeline.ttff_ms,
+            http: http_ttff,
+        },
         matmul,
         rollout,
         decoder,
@@ -749,7 +793,7 @@ impl<'a> Components<'a> {
         len: usize,
     ) -> Result<(), BenchError> {
         let frames = rolled.narrow(0, start, len).map_err(model_err("decode"))?;
-        self.decode_chunked(features, &frames, len)
+        self.decode_chunked(features, &frames, ChunkPlan::Fixed(len))
     }
 
     /// `landmarks` through the pipeline's one chunked decode, `chunk` frames per call.
@@ -757,7 +801,7 @@ impl<'a> Components<'a> {
         &self,
         features: &IdentityFeatures,
         landmarks: &Tensor,
-        chunk: usize,
+        plan: ChunkPlan,
     ) -> Result<(), BenchError> {
         let decoder = self.generator.bundle().decoder.as_dyn();
         crate::pipeline::decode_chunked(
@@ -765,7 +809,7 @@ impl<'a> Components<'a> {
             features,
             landmarks,
             &self.lm0_flat,
-            chunk,
+            plan,
             &mut |_, _, out| {
                 std::hint::black_box(out);
                 Ok(ControlFlow::Continue(()))
@@ -785,9 +829,12 @@ impl<'a> Components<'a> {
         let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
         let longest = DECODE_BATCHES.iter().copied().max().unwrap_or(1);
         let rolled = self.rollout(longest.max(REQUEST_FRAMES) + 1)?;
-        let flops = match &bundle.decoder {
-            Decoder::Miad(m) => Some(m.flops_per_frame() as u64),
-            Decoder::Pca(_) => None,
+        let (flops, encode_flops) = match &bundle.decoder {
+            Decoder::Miad(m) => (
+                Some(m.decode_flops_per_frame() as u64),
+                Some(m.encode_flops() as u64),
+            ),
+            Decoder::Pca(_) => (None, None),
         };
         let mut batches = Vec::new();
         for batch in DECODE_BATCHES {
@@ -804,11 +851,14 @@ impl<'a> Components<'a> {
             });
             tracing::info!(batch, ms_per_frame, "bench: decode");
         }
+        let request_frames = rolled
+            .narrow(0, 1, REQUEST_FRAMES - 1)
+            .map_err(model_err("decode"))?;
         let pipeline_decode_ms = median_ms(runs, || {
-            let frames = rolled
-                .narrow(0, 1, REQUEST_FRAMES - 1)
-                .map_err(model_err("decode"))?;
-            self.decode_chunked(&features, &frames, DECODE_CHUNK)
+            self.decode_chunked(&features, &request_frames, ChunkPlan::STREAM)
+        })?;
+        let fixed_chunk_decode_ms = median_ms(runs, || {
+            self.decode_chunked(&features, &request_frames, ChunkPlan::Fixed(DECODE_CHUNK))
         })?;
         let per_frame = |b: usize| {
             batches
@@ -820,12 +870,14 @@ impl<'a> Components<'a> {
         let batch8_speedup_over_1 = per_frame(1) / per_frame(8);
         Ok(DecoderReport {
             variant: bundle.decoder_variant_name().to_string(),
-            flops_per_frame: flops,
+            decode_flops_per_frame: flops,
+            encode_flops,
             runs: runs.max(1),
             encode_ms,
             batches,
             pipeline_chunk: DECODE_CHUNK,
             pipeline_decode_ms,
+            fixed_chunk_decode_ms,
             batch8_speedup_over_1,
             batch32_speedup_over_8,
             cross_request_batching_worth_it: batch32_speedup_over_8 > BATCHING_WORTH_IT,
@@ -871,8 +923,8 @@ fn bench_pipeline(
         }
     }
     Ok(Timing {
-        ttff_ms: median(&first),
-        first_decoded_frame_ms: median(&decoded),
+        neutral_frame_ms: median(&first),
+        ttff_ms: median(&decoded),
         total_ms: median(&total),
         bytes: None,
     })
@@ -995,8 +1047,8 @@ async fn bench_server_job(
         }
     }
     Ok(Timing {
-        ttff_ms: median(&first),
-        first_decoded_frame_ms: median(&decoded),
+        neutral_frame_ms: median(&first),
+        ttff_ms: median(&decoded),
         total_ms: median(&total),
         bytes: Some(bytes),
     })
@@ -1100,7 +1152,8 @@ async fn one_request(
         let reached = match first_frame {
             FirstFrame::Ndjson => {
                 newlines += chunk.iter().filter(|b| **b == b'\n').count();
-                newlines >= 2
+                // the header line, frame 0's, then frame 1's
+                newlines >= 3
             }
             FirstFrame::Bytes(n) => bytes >= n,
         };
@@ -1159,8 +1212,9 @@ async fn bench_http(
 ) -> Result<Http, BenchError> {
     let url = format!("http://{addr}/v1/generate");
     let vertex_count = generator.info().vertex_count as u32;
+    // the header, then the records of frames 0 and 1
     let fc4d_first = fc4d::HEADER_LEN
-        + Fc4dHeader::new(
+        + 2 * Fc4dHeader::new(
             vertex_count,
             None,
             REQUEST_FRAMES as u32,
@@ -1218,7 +1272,10 @@ async fn run_cell(
 ) -> Result<HttpCell, BenchError> {
     let start = Instant::now();
     let until = start + plan.http_cell;
-    let min = plan.http_min_per_client.max(1);
+    let min = plan
+        .http_min_per_client
+        .max(plan.http_min_per_cell.div_ceil(clients.max(1)))
+        .max(1);
     let mut tasks = Vec::with_capacity(clients);
     for _ in 0..clients {
         let client = http_client()?;
@@ -1275,7 +1332,8 @@ async fn run_cell(
         requests_per_s: rps,
         frames_per_s: rps * REQUEST_FRAMES as f64,
         latency_ms_p50: median(&latency),
-        latency_ms_p99: percentile(&latency, 99.0),
+        latency_ms_p99: (latency.len() >= MIN_P99_SAMPLES).then(|| percentile(&latency, 99.0)),
+        latency_ms_max: latency.iter().copied().fold(f64::NAN, f64::max),
         ttfb_ms_p50: median(&pick(|s| s.ttfb_ms)),
         ttff_ms_p50: median(&pick(|s| s.ttff_ms)),
         response_bytes: samples.last().map_or(0, |s| s.bytes),
@@ -1411,10 +1469,12 @@ pub fn render_table(report: &BenchReport) -> String {
     let d = &report.decoder;
     let _ = writeln!(
         out,
-        "decoder {}: encode {:.2} ms/neutral, {} FLOP/frame",
+        "decoder {}: encode {:.2} ms/neutral ({} FLOP once), {} FLOP/frame",
         d.variant,
         d.encode_ms,
-        d.flops_per_frame
+        d.encode_flops
+            .map_or_else(|| "n/a".to_string(), |f| format!("{:.3}e9", f as f64 / 1e9)),
+        d.decode_flops_per_frame
             .map_or_else(|| "n/a".to_string(), |f| format!("{:.3}e9", f as f64 / 1e9))
     );
     for b in &d.batches {
@@ -1440,13 +1500,13 @@ pub fn render_table(report: &BenchReport) -> String {
     let p = &report.in_process.pipeline;
     let _ = writeln!(
         out,
-        "in-process pipeline, {} frames: first frame {:.1} ms, first decoded {:.1} ms, total {:.1} ms",
-        report.in_process.frames, p.ttff_ms, p.first_decoded_frame_ms, p.total_ms
+        "in-process pipeline, {} frames: neutral frame 0 {:.1} ms, first generated frame {:.1} ms, total {:.1} ms",
+        report.in_process.frames, p.neutral_frame_ms, p.ttff_ms, p.total_ms
     );
     for (f, t) in &report.in_process.server_job {
         let _ = writeln!(
             out,
-            "in-process server job {f:>6}: first frame {:.1} ms, total {:.1} ms",
+            "in-process server job {f:>6}: first generated frame {:.1} ms, total {:.1} ms",
             t.ttff_ms, t.total_ms
         );
     }
@@ -1462,15 +1522,22 @@ pub fn render_table(report: &BenchReport) -> String {
         "HTTP {:>6} {:>7} {:>8} {:>9} {:>9} {:>9} {:>9}",
         "format", "clients", "req/s", "p50 ms", "p99 ms", "ttfb ms", "ttff ms"
     );
+    let _ = writeln!(
+        out,
+        "  (p99 needs {MIN_P99_SAMPLES} requests: a cell with fewer shows its maximum as \"max N\"; ttff: frame 1)"
+    );
     for c in &report.http.cells {
         let _ = writeln!(
             out,
-            "HTTP {:>6} {:>7} {:>8.2} {:>9.1} {:>9.1} {:>9.1} {:>9.1}{}",
+            "HTTP {:>6} {:>7} {:>8.2} {:>9.1} {:>9} {:>9.1} {:>9.1}{}",
             c.format,
             c.clients,
             c.requests_per_s,
             c.latency_ms_p50,
-            c.latency_ms_p99,
+            c.latency_ms_p99.map_or_else(
+                || format!("max {:.0}", c.latency_ms_max),
+                |p| format!("{p:.1}")
+            ),
             c.ttfb_ms_p50,
             c.ttff_ms_p50,
             if c.errors > 0 {

@@ -4,7 +4,7 @@
 
 use crate::arkit::{ArkitBasis, DEFAULT_CACHE_CAPACITY};
 use crate::core::validate::check_label;
-use crate::core::{Frame, GenerateError, Generator, ModelInfo, Profile, RigProvider};
+use crate::core::{Frame, GenerateError, Generator, ModelInfo, NeutralCache, Profile, RigProvider};
 use crate::mesh::Mesh;
 use crate::nn::decoders::{DecoderError, IdentityFeatures, MeshDecoder};
 use candle_core::Tensor;
@@ -17,12 +17,47 @@ pub use crate::core::{GenerateParams, OutputKind};
 /// Frames decoded per MIADNet call: large enough to batch the matmuls, small enough to stream.
 pub const DECODE_CHUNK: usize = 8;
 
+/// Custom neutrals whose identity features are kept (the template's are held apart).
+pub const FEATURE_CACHE_CAPACITY: usize = 16;
+
+/// How many frames each decoder call of [`decode_chunked`] takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkPlan {
+    /// Every call takes `n` frames (the last fewer): the evaluation's throughput decode.
+    Fixed(usize),
+    /// The first call takes one frame, each next one twice the last, up to `n`: the first
+    /// generated frame waits for one single-frame call, the rest decode at the efficient batch.
+    Ramp(usize),
+}
+
+impl ChunkPlan {
+    /// The streaming plan of the pipeline: a ramp up to [`DECODE_CHUNK`].
+    pub const STREAM: ChunkPlan = ChunkPlan::Ramp(DECODE_CHUNK);
+
+    /// Frames of call number `call` (0-based), at least 1.
+    pub fn len(self, call: usize) -> usize {
+        match self {
+            ChunkPlan::Fixed(n) => n.max(1),
+            ChunkPlan::Ramp(n) => {
+                let doubled = 1usize
+                    .checked_shl(call.min(63) as u32)
+                    .unwrap_or(usize::MAX);
+                doubled.min(n.max(1))
+            }
+        }
+    }
+}
+
 /// The real generator: FC-LSTM rollout, then MIADNet decoding in chunks, over a loaded bundle.
 pub struct BundleGenerator {
     bundle: crate::bundle::model::ModelBundle,
     info: ModelInfo,
     /// The ARKit rig's basis (template rig built, custom neutrals cached), if the bundle has one.
     arkit: Option<Arc<ArkitBasis>>,
+    /// The decoder's identity features of the template, encoded at load.
+    template_features: IdentityFeatures,
+    /// Those of custom neutrals, by a hash of their vertices.
+    features: NeutralCache<IdentityFeatures>,
 }
 
 impl BundleGenerator {
@@ -47,10 +82,18 @@ impl BundleGenerator {
             max_frames: bundle.limits.max_frames,
         };
         let arkit = arkit_basis_of(&bundle)?.map(Arc::new);
+        let template_features = encode_neutral(&bundle, &template.vertices).map_err(|e| {
+            crate::bundle::model::BundleError::Invalid {
+                file: bundle.dir.clone(),
+                message: format!("the decoder cannot encode the template: {e}"),
+            }
+        })?;
         Ok(Self {
             bundle,
             info,
             arkit,
+            template_features,
+            features: NeutralCache::new(FEATURE_CACHE_CAPACITY),
         })
     }
 
@@ -66,6 +109,24 @@ impl BundleGenerator {
 
     pub fn bundle(&self) -> &crate::bundle::model::ModelBundle {
         &self.bundle
+    }
+
+    /// The decoder's identity features of `neutral`: the template's (encoded at load), a cached
+    /// custom neutral's, or a new encode (then cached).
+    pub fn identity_features(
+        &self,
+        neutral: &[[f32; 3]],
+    ) -> Result<IdentityFeatures, GenerateError> {
+        if neutral == self.bundle.topology.template.vertices.as_slice() {
+            return Ok(self.template_features.clone());
+        }
+        self.features
+            .get_or_try_insert(neutral, || encode_neutral(&self.bundle, neutral))
+    }
+
+    /// Custom neutrals whose identity features are cached now.
+    pub fn cached_features(&self) -> usize {
+        self.features.len()
     }
 
     /// Generate a whole sequence into memory (offline use and tests).
@@ -114,6 +175,23 @@ fn arkit_basis_of(
     Ok(Some(basis))
 }
 
+/// The decoder's identity features of `neutral` (model units, normalised here), bound to its
+/// landmarks.
+fn encode_neutral(
+    bundle: &crate::bundle::model::ModelBundle,
+    neutral: &[[f32; 3]],
+) -> Result<IdentityFeatures, GenerateError> {
+    let norm = &bundle.normalizer;
+    let decoder = bundle.decoder.as_dyn();
+    let features = decoder
+        .encode(&normalized_tensor(norm, neutral)?)
+        .map_err(internal)?;
+    let lm0 = crate::mesh::gather_points(neutral, &bundle.topology.landmarks);
+    decoder
+        .bind_landmarks(features, &normalized_tensor(norm, &lm0)?)
+        .map_err(internal)
+}
+
 fn internal(e: impl std::fmt::Display) -> GenerateError {
     GenerateError::internal(e)
 }
@@ -132,7 +210,7 @@ pub type ChunkSink<'a> =
 
 /// The one chunked decode, used by the pipeline, the evaluation and the benchmark: decode
 /// `landmarks` (`[T, 68, 3]`, normalised) against `lm0` (`[68, 3]`) with `features` of one
-/// neutral, `chunk` frames per decoder call. Each call is reported to the thread's
+/// neutral, as many frames per decoder call as `plan` says. Each call is reported to the thread's
 /// [`GenerationObserver`](crate::core::GenerationObserver), then `on_chunk` gets the chunk's first
 /// row (an offset into `landmarks`), its landmark rows and the decoder's normalised displacements
 /// `[n, V, 3]`; `on_chunk` returning `Break` stops the decode.
@@ -141,14 +219,14 @@ pub fn decode_chunked(
     features: &IdentityFeatures,
     landmarks: &Tensor,
     lm0: &Tensor,
-    chunk: usize,
+    plan: ChunkPlan,
     on_chunk: &mut ChunkSink<'_>,
 ) -> Result<(), DecoderError> {
     let total = landmarks.dim(0)?;
-    let chunk = chunk.max(1);
-    let mut start = 0;
+    let (mut start, mut call) = (0, 0);
     while start < total {
-        let len = chunk.min(total - start);
+        let len = plan.len(call).min(total - start);
+        call += 1;
         crate::core::report_decode_batch(len);
         let lm_chunk = landmarks.narrow(0, start, len)?;
         let delta = lm_chunk.broadcast_sub(lm0)?;
@@ -217,9 +295,7 @@ impl Generator for BundleGenerator {
             .squeeze(0)
             .map_err(internal)?;
         let decoder = self.bundle.decoder.as_dyn();
-        let features = decoder
-            .encode(&normalized_tensor(norm, neutral)?)
-            .map_err(internal)?;
+        let features = self.identity_features(neutral)?;
         let lm0_flat = lm0_n.squeeze(0).map_err(internal)?;
         let frame_of = |index: usize, disp: Option<&[[f32; 3]]>, lm: Option<&[[f32; 3]]>| {
             let k = params.intensity;
@@ -274,10 +350,30 @@ impl Generator for BundleGenerator {
             &features,
             &rest,
             &lm0_flat,
-            DECODE_CHUNK,
+            ChunkPlan::STREAM,
             &mut emit,
         )
         .map_err(internal)?;
         Ok(sent)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ChunkPlan;
+
+    #[test]
+    fn chunk_plans() {
+        let ramp: Vec<usize> = (0..6).map(|c| ChunkPlan::Ramp(8).len(c)).collect();
+        assert_eq!(ramp, [1, 2, 4, 8, 8, 8]);
+        assert_eq!(ChunkPlan::Ramp(5).len(3), 5);
+        assert_eq!(
+            ChunkPlan::Ramp(8).len(usize::MAX),
+            8,
+            "no overflow far into a sequence"
+        );
+        assert_eq!(ChunkPlan::Fixed(8).len(0), 8);
+        assert_eq!(ChunkPlan::Fixed(0).len(0), 1, "at least one frame per call");
+        assert_eq!(ChunkPlan::Ramp(0).len(2), 1);
     }
 }

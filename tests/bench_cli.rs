@@ -74,18 +74,35 @@ fn quick_bench_reports_every_figure() {
         "/matmul/gflops",
         "/matmul/ms",
         "/rollout/ms_per_frame",
-        "/decoder/flops_per_frame",
+        "/decoder/decode_flops_per_frame",
+        "/decoder/encode_flops",
+        "/decoder/fixed_chunk_decode_ms",
+        "/decode_flops_per_frame",
+        "/encode_flops",
+        "/ttff_first_generated_ms/in_process",
+        "/ttff_first_generated_ms/http",
+        "/meta/threads/tokio_workers",
         "/decoder/encode_ms",
         "/decoder/pipeline_decode_ms",
         "/decoder/batch8_speedup_over_1",
         "/decoder/batch32_speedup_over_8",
+        "/in_process/pipeline/neutral_frame_ms",
         "/in_process/pipeline/ttff_ms",
-        "/in_process/pipeline/first_decoded_frame_ms",
         "/in_process/pipeline/total_ms",
     ] {
         positive(&report, p);
     }
     assert!(report["decoder"]["cross_request_batching_worth_it"].is_boolean());
+    assert_eq!(
+        report["decode_flops_per_frame"], report["decoder"]["decode_flops_per_frame"],
+        "the headline is the decoder's per-frame count"
+    );
+    let pipeline = &report["in_process"]["pipeline"];
+    assert!(pipeline["ttff_ms"].as_f64() > pipeline["neutral_frame_ms"].as_f64());
+    assert_eq!(
+        report["ttff_first_generated_ms"]["in_process"], pipeline["ttff_ms"],
+        "the headline is the pipeline's frame 1"
+    );
     assert!(report["warnings"].is_array());
 
     let cases = report["rollout"]["cases"].as_array().unwrap();
@@ -118,7 +135,7 @@ fn quick_bench_reports_every_figure() {
     }
 
     for format in ["ndjson", "fc4d"] {
-        for key in ["ttff_ms", "first_decoded_frame_ms", "total_ms", "bytes"] {
+        for key in ["neutral_frame_ms", "ttff_ms", "total_ms", "bytes"] {
             positive(&report, &format!("/in_process/server_job/{format}/{key}"));
         }
         for key in ["ms", "ms_per_frame", "bytes", "mb_per_s"] {
@@ -174,7 +191,7 @@ fn quick_bench_reports_every_figure() {
             "requests_per_s",
             "frames_per_s",
             "latency_ms_p50",
-            "latency_ms_p99",
+            "latency_ms_max",
             "ttfb_ms_p50",
             "ttff_ms_p50",
             "response_bytes",
@@ -182,7 +199,23 @@ fn quick_bench_reports_every_figure() {
             positive(&report, &format!("/http/cells/{i}/{key}"));
         }
         let p50 = cell["latency_ms_p50"].as_f64().unwrap();
-        let p99 = cell["latency_ms_p99"].as_f64().unwrap();
-        assert!(p99 >= p50, "cell {i}: p99 {p99} < p50 {p50}");
+        let max = cell["latency_ms_max"].as_f64().unwrap();
+        assert!(max >= p50, "cell {i}: max {max} < p50 {p50}");
+        // a quick cell has a handful of requests: too few for a p99, which must then be absent
+        let requests = cell["requests"].as_u64().unwrap();
+        assert_eq!(
+            cell["latency_ms_p99"].is_null(),
+            requests < fc4dfs::bench::MIN_P99_SAMPLES as u64,
+            "cell {i}: {requests} requests"
+        );
+        // frame 1 comes after frame 0, which comes after the header
+        let (ttfb, ttff) = (
+            cell["ttfb_ms_p50"].as_f64().unwrap(),
+            cell["ttff_ms_p50"].as_f64().unwrap(),
+        );
+        assert!(
+            ttff >= ttfb,
+            "cell {i}: first generated frame {ttff} before the first byte {ttfb}"
+        );
     }
 }

@@ -68,15 +68,109 @@ fn exact_frame_count_and_frame_zero_is_the_neutral() {
 
 #[test]
 fn every_decode_call_records_its_batch_size() {
-    // 30 frames: frame 0 is the neutral, 29 decoded in chunks of 8, 8, 8 and 5.
     // The core reports each decode call to the thread's observer; the server's metrics are one.
     let metrics = std::sync::Arc::new(fc4dfs::server::metrics::Metrics::new());
     fc4dfs::core::observe(metrics.clone(), || {
         generator().generate_all(&params(30)).unwrap()
     });
     let text = metrics.render();
-    assert!(text.contains("fc4dfs_decode_batch_size_count 4"), "{text}");
+    assert!(text.contains("fc4dfs_decode_batch_size_count 6"), "{text}");
     assert!(text.contains("fc4dfs_decode_batch_size_sum 29"), "{text}");
+}
+
+#[derive(Default)]
+struct Calls(std::sync::Mutex<Vec<usize>>);
+
+impl fc4dfs::core::GenerationObserver for Calls {
+    fn decode_batch(&self, frames: usize) {
+        self.0.lock().unwrap().push(frames);
+    }
+}
+
+#[test]
+fn decoding_ramps_from_one_frame_to_the_chunk() {
+    // 30 frames: frame 0 is the neutral; frame 1 is decoded alone, so it reaches the client after
+    // one single-frame call, then 2, 4 and 8 frames per call (DECODE_CHUNK).
+    let calls = std::sync::Arc::new(Calls::default());
+    let ramped = fc4dfs::core::observe(calls.clone(), || {
+        generator().generate_all(&params(30)).unwrap()
+    });
+    assert_eq!(*calls.0.lock().unwrap(), [1, 2, 4, 8, 8, 6]);
+    assert_eq!(fc4dfs::pipeline::DECODE_CHUNK, 8);
+    // the ramp changes only how frames are batched: the frames match the fixed-chunk decode
+    let lms: Vec<Vec<[f32; 3]>> = ramped
+        .iter()
+        .map(|f| f.landmarks.clone().unwrap())
+        .collect();
+    let bundle = generator().bundle();
+    let fixed = fc4dfs::eval::e2e::decode_meshes(
+        bundle.decoder.as_dyn(),
+        &bundle.normalizer,
+        &generator().template().vertices,
+        &lms,
+    )
+    .unwrap();
+    for (mesh, frame) in fixed.iter().zip(&ramped) {
+        for (a, b) in mesh.iter().flatten().zip(frame.values.iter().flatten()) {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "frame {}: {a} vs {b}",
+                frame.index
+            );
+        }
+    }
+}
+
+#[test]
+fn identity_features_are_cached_per_neutral() {
+    // A generator of its own, so that other tests' neutrals do not enter its cache.
+    let g = BundleGenerator::load(bundle_dir()).unwrap();
+    let mut p = params(5);
+    g.generate_all(&p).unwrap();
+    assert_eq!(
+        g.cached_features(),
+        0,
+        "the template's features are held apart"
+    );
+    let neutral: Vec<[f32; 3]> = g
+        .template()
+        .vertices
+        .iter()
+        .map(|v| [v[0] * 0.97, v[1] + 0.01, v[2]])
+        .collect();
+    p.neutral = Some(neutral.clone());
+    let first = g.generate_all(&p).unwrap();
+    assert_eq!(g.cached_features(), 1);
+    let again = g.generate_all(&p).unwrap();
+    assert_eq!(g.cached_features(), 1, "the same neutral is encoded once");
+    assert_eq!(first, again, "a cached encode gives the same bits");
+    // a cached neutral's features equal a fresh encode of it
+    let bundle = g.bundle();
+    let decoder = bundle.decoder.as_dyn();
+    let flat: Vec<f32> = bundle.normalizer.normalize_flat(&neutral);
+    let fresh = decoder
+        .encode(
+            &candle_core::Tensor::from_vec(flat, (1, neutral.len(), 3), &candle_core::Device::Cpu)
+                .unwrap(),
+        )
+        .unwrap();
+    let cached = g.identity_features(&neutral).unwrap();
+    assert_eq!(cached.levels.len(), fresh.levels.len());
+    for (a, b) in cached.levels.iter().zip(&fresh.levels) {
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
+    }
+    // a different neutral is a new entry
+    p.neutral = Some(neutral.iter().map(|v| [v[0], v[1], v[2] + 0.02]).collect());
+    g.generate_all(&p).unwrap();
+    assert_eq!(g.cached_features(), 2);
 }
 
 #[test]

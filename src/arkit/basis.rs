@@ -4,12 +4,11 @@
 
 use super::names::{ARKIT_COUNT, ARKIT_NAMES, ict_sources};
 use super::rig::{ArkitError, ArkitFrame, ArkitRig};
+use crate::core::NeutralCache;
 use crate::core::{GenerateError, Rig, RigFrame, RigProvider, RigSolver};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::Mesh;
-use sha2::{Digest, Sha256};
-use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 /// Custom neutrals whose rigs are kept (each about 8 MB for the default template).
 pub const DEFAULT_CACHE_CAPACITY: usize = 8;
@@ -32,7 +31,7 @@ pub struct ArkitBasis {
     mm_per_unit: f64,
     template_vertices: Vec<[f32; 3]>,
     template: Arc<ArkitRig>,
-    cache: RigCache,
+    cache: NeutralCache<Arc<ArkitRig>>,
 }
 
 impl std::fmt::Debug for ArkitBasis {
@@ -74,7 +73,7 @@ impl ArkitBasis {
             mm_per_unit,
             template_vertices: template.to_vec(),
             template: Arc::new(template_rig),
-            cache: RigCache::new(cache_capacity),
+            cache: NeutralCache::new(cache_capacity),
         })
     }
 
@@ -93,13 +92,8 @@ impl ArkitBasis {
         if neutral == self.template_vertices.as_slice() {
             return Ok(self.template.clone());
         }
-        let key = vertex_hash(neutral);
-        if let Some(rig) = self.cache.get(&key) {
-            return Ok(rig);
-        }
-        let rig = Arc::new(self.build_rig(neutral)?);
-        self.cache.put(key, rig.clone());
-        Ok(rig)
+        self.cache
+            .get_or_try_insert(neutral, || self.build_rig(neutral).map(Arc::new))
     }
 
     /// A new rig for `neutral`, uncached (the transfer runs every time).
@@ -137,59 +131,6 @@ fn build_rig(
         shapes.push(sum);
     }
     ArkitRig::new(&shapes, mm_per_unit)
-}
-
-/// sha256 of the vertices' little-endian bytes.
-fn vertex_hash(vertices: &[[f32; 3]]) -> [u8; 32] {
-    let mut h = Sha256::new();
-    for v in vertices {
-        for x in v {
-            h.update(x.to_le_bytes());
-        }
-    }
-    h.finalize().into()
-}
-
-/// A least-recently-used map from vertex hashes to rigs, with a size limit.
-struct RigCache {
-    capacity: usize,
-    entries: Mutex<VecDeque<([u8; 32], Arc<ArkitRig>)>>,
-}
-
-impl RigCache {
-    fn new(capacity: usize) -> Self {
-        Self {
-            capacity,
-            entries: Mutex::new(VecDeque::new()),
-        }
-    }
-
-    fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<([u8; 32], Arc<ArkitRig>)>> {
-        self.entries.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    fn get(&self, key: &[u8; 32]) -> Option<Arc<ArkitRig>> {
-        let mut entries = self.lock();
-        let at = entries.iter().position(|(k, _)| k == key)?;
-        let entry = entries.remove(at)?;
-        let rig = entry.1.clone();
-        entries.push_front(entry);
-        Some(rig)
-    }
-
-    fn put(&self, key: [u8; 32], rig: Arc<ArkitRig>) {
-        if self.capacity == 0 {
-            return;
-        }
-        let mut entries = self.lock();
-        entries.retain(|(k, _)| *k != key);
-        entries.push_front((key, rig));
-        entries.truncate(self.capacity);
-    }
-
-    fn len(&self) -> usize {
-        self.lock().len()
-    }
 }
 
 fn rig_error(e: ArkitError) -> GenerateError {
@@ -245,37 +186,6 @@ impl RigProvider for ArkitBasis {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn rig() -> Arc<ArkitRig> {
-        let shapes: Vec<Vec<[f32; 3]>> = (0..ARKIT_COUNT)
-            .map(|j| vec![[j as f32 + 1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-            .collect();
-        Arc::new(ArkitRig::new(&shapes, 10.0).unwrap())
-    }
-
-    #[test]
-    fn cache_keeps_the_most_recent_within_its_limit() {
-        let cache = RigCache::new(2);
-        let (a, b, c) = (
-            vertex_hash(&[[1.0; 3]]),
-            vertex_hash(&[[2.0; 3]]),
-            vertex_hash(&[[3.0; 3]]),
-        );
-        assert_ne!(a, b);
-        cache.put(a, rig());
-        cache.put(b, rig());
-        assert!(cache.get(&a).is_some()); // a is now the most recent
-        cache.put(c, rig());
-        assert_eq!(cache.len(), 2);
-        assert!(
-            cache.get(&b).is_none(),
-            "the least recently used entry goes first"
-        );
-        assert!(cache.get(&a).is_some() && cache.get(&c).is_some());
-        let none = RigCache::new(0);
-        none.put(a, rig());
-        assert_eq!(none.len(), 0);
-    }
 
     #[test]
     fn units_convert_to_millimetres() {

@@ -5,10 +5,12 @@
 //! It sits just above `mesh/` and knows nothing of HTTP, files or networks: the server and the
 //! command line are two faces on it (see `docs/architecture.md`).
 
+pub mod cache;
 pub mod observe;
 pub mod rig;
 pub mod validate;
 
+pub use cache::{NeutralCache, vertex_hash};
 pub use observe::{GenerationObserver, observe, report_decode_batch};
 pub use rig::{Rig, RigFrame, RigProvider, RigSolver};
 pub use validate::{RequestSpec, resolve};

@@ -228,7 +228,7 @@ pub fn decode_meshes(
     }
     let data: Vec<f32> = lms[1..].iter().flat_map(|f| flat(f)).collect();
     let rest = Tensor::from_vec(data, (lms.len() - 1, l, 3), &dev).map_err(model_err)?;
-    let chunk = crate::pipeline::DECODE_CHUNK;
+    let chunk = crate::pipeline::ChunkPlan::Fixed(crate::pipeline::DECODE_CHUNK);
     crate::pipeline::decode_chunked(decoder, &features, &rest, &lm0, chunk, &mut |_, _, disp| {
         let disp = (disp * f64::from(norm.scale))?;
         for frame in disp.to_vec3::<f32>()? {

@@ -146,7 +146,13 @@ impl SpiralConv {
 
     /// FLOPs of the layer's matmul for one frame (2 * V * L * C_in * C_out).
     pub fn flops_per_frame(&self) -> usize {
-        2 * self.index.vertex_count() * self.index.len() * self.in_channels * self.out_channels
+        self.flops_of_channels(self.in_channels)
+    }
+
+    /// FLOPs of the share of the matmul over `channels` of the input channels
+    /// (2 * V * L * channels * C_out): what [`Self::linear_part`] of those channels costs.
+    pub fn flops_of_channels(&self, channels: usize) -> usize {
+        2 * self.index.vertex_count() * self.index.len() * channels * self.out_channels
     }
 
     /// `[B, V, C_in] -> [B, V, C_out]`.

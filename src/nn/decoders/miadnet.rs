@@ -513,35 +513,90 @@ impl MiadNet {
         &self.hierarchy
     }
 
-    /// Approximate multiply-add FLOPs of [`MeshDecoder::decode`] per frame (convs, attention, MLPs, resampling).
-    pub fn flops_per_frame(&self) -> usize {
+    /// FLOPs (2 per multiply-add) of [`MeshDecoder::decode`] that grow with the frames: the
+    /// decoder convs (over the decoder channels only at skip-joined levels, whose identity share
+    /// `encode` computes once per sequence), the cross-attention, the landmark MLP and the linear
+    /// prior. The gathers' interpolation weights (up-sampling, spirals) are not counted.
+    pub fn decode_flops_per_frame(&self) -> usize {
         let convs: usize = self
             .decoder
             .iter()
-            .chain([&self.output])
-            .map(SpiralConv::flops_per_frame)
+            .zip(&self.joins)
+            .enumerate()
+            .map(|(level, (conv, join))| match join {
+                Join::Skip => {
+                    conv.flops_of_channels(conv.in_channels() - self.identity_channels(level))
+                }
+                Join::None | Join::Attention(_) => conv.flops_per_frame(),
+            })
+            .sum::<usize>()
+            + self.output.flops_per_frame();
+        let attention: usize = self
+            .joins
+            .iter()
+            .enumerate()
+            .map(|(level, join)| match join {
+                Join::Attention(wq) => {
+                    let v = self.hierarchy.level(level).vertex_count();
+                    let (d, c) = wq.weight().dims2().unwrap_or((0, 0));
+                    2 * v * c * d + 4 * v * v * d
+                }
+                Join::None | Join::Skip => 0,
+            })
             .sum();
-        let mut attention = 0;
-        for (level, join) in self.joins.iter().enumerate() {
-            if let Join::Attention(wq) = join {
-                let v = self.hierarchy.level(level).vertex_count();
-                let (d, c) = wq.weight().dims2().unwrap_or((0, 0));
-                attention += 2 * v * c * d + 4 * v * v * d;
-            }
-        }
-        let lm_dim = self.config.landmark_count * 3;
+        let prior = self.config.prior_components
+            * 2
+            * (self.landmark_dim() * (self.config.prior_identity_modes + 1)
+                + 3 * self.hierarchy.level(0).vertex_count());
+        convs + attention + self.mlp_flops() + prior
+    }
+
+    /// FLOPs done once per sequence (per neutral): the identity encoder's convs, the skip-joined
+    /// decoder convs' identity shares, and the neutral-landmark MLP of the landmark
+    /// decomposition (`mlp_n`, paid once per decode call). The pooling gathers are not counted.
+    pub fn encode_flops(&self) -> usize {
+        let encoder: usize = self.encoder.iter().map(SpiralConv::flops_per_frame).sum();
+        let skip_shares: usize = self
+            .decoder
+            .iter()
+            .zip(&self.joins)
+            .enumerate()
+            .map(|(level, (conv, join))| match join {
+                Join::Skip => conv.flops_of_channels(self.identity_channels(level)),
+                Join::None | Join::Attention(_) => 0,
+            })
+            .sum();
+        let mlp_n = if self.mlp_n.is_some() {
+            self.mlp_flops()
+        } else {
+            0
+        };
+        encoder + skip_shares + mlp_n
+    }
+
+    /// FLOPs of one landmark MLP (204 -> hidden -> the coarsest level's features) per row.
+    fn mlp_flops(&self) -> usize {
         let z_dim = self
             .hierarchy
             .level(self.hierarchy.level_count() - 1)
             .vertex_count()
             * self.config.decoder_filters[0];
-        let mlps = 2 * (lm_dim * self.config.mlp_hidden + self.config.mlp_hidden * z_dim);
-        let mlps = if self.mlp_n.is_some() { mlps } else { mlps / 2 };
-        let prior = self.config.prior_components
-            * 2
-            * (lm_dim * (self.config.prior_identity_modes + 1)
-                + 3 * self.hierarchy.level(0).vertex_count());
-        convs + attention + mlps + prior
+        2 * (self.landmark_dim() * self.config.mlp_hidden + self.config.mlp_hidden * z_dim)
+    }
+
+    fn landmark_dim(&self) -> usize {
+        self.config.landmark_count * 3
+    }
+
+    /// Channels of `F_en` joined at `level` (0 for variants without the identity extractor).
+    fn identity_channels(&self, level: usize) -> usize {
+        if !self.config.variant.uses_identity() {
+            return 0;
+        }
+        encoder_channels(&self.config.encoder_filters)
+            .get(level)
+            .copied()
+            .unwrap_or(0)
     }
 
     /// The linear prior alone as a decoder (`miad-lp` only): what the network improves on.
@@ -574,8 +629,8 @@ impl MiadNet {
         };
         let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
         let mut z = self.mlp_m.forward(&delta)?;
-        if let (Some(mlp_n), Some(lambda)) = (&self.mlp_n, &self.lambda) {
-            z = z.broadcast_add(&mlp_n.forward(&lm0)?.broadcast_mul(lambda)?)?;
+        if let Some(part) = self.landmark_part(features, &lm0)? {
+            z = z.broadcast_add(&part)?;
         }
         let v_top = self.hierarchy.level(top).vertex_count();
         let mut x = z.reshape((frames, v_top, self.config.decoder_filters[0]))?;
@@ -640,6 +695,21 @@ impl MiadNet {
             }
         };
         Ok(y)
+    }
+
+    /// `lambda * MLP_n(lm0)` (`[1, z]`) of the landmark decomposition: the one `features` carry
+    /// when it was bound to these same `lm0` values, else computed now; `None` for variants
+    /// without the decomposition.
+    fn landmark_part(&self, features: &IdentityFeatures, lm0: &Tensor) -> Result<Option<Tensor>> {
+        let (Some(mlp_n), Some(lambda)) = (&self.mlp_n, &self.lambda) else {
+            return Ok(None);
+        };
+        if let Some((bound, part)) = &features.landmark_part {
+            if bound.flatten_all()?.to_vec1::<f32>()? == lm0.flatten_all()?.to_vec1::<f32>()? {
+                return Ok(Some(part.clone()));
+            }
+        }
+        Ok(Some(mlp_n.forward(lm0)?.broadcast_mul(lambda)?))
     }
 
     /// The skip-join shares of the decoder convs for encoder maps `levels`.
@@ -717,6 +787,24 @@ impl MeshDecoder for MiadNet {
             neutral,
             levels,
             skip_parts,
+            landmark_part: None,
+        })
+    }
+
+    fn bind_landmarks(&self, features: IdentityFeatures, lm0: &Tensor) -> Result<IdentityFeatures> {
+        let n = self.config.landmark_count * 3;
+        if lm0.elem_count() != n {
+            return Err(DecoderError::Input(format!(
+                "neutral landmarks must be [{}, 3], got {:?}",
+                self.config.landmark_count,
+                lm0.dims()
+            )));
+        }
+        let lm0 = lm0.reshape((1, n))?;
+        let part = self.landmark_part(&features, &lm0)?;
+        Ok(IdentityFeatures {
+            landmark_part: part.map(|p| (lm0, p)),
+            ..features
         })
     }
 
@@ -860,6 +948,54 @@ mod tests {
             .unwrap()
             .to_scalar()
             .unwrap()
+    }
+
+    #[test]
+    fn flops_split_per_frame_and_per_sequence() {
+        let (h, _) = hierarchy();
+        let (model, _vars) = MiadNet::fresh(small_config(Variant::Miad), h.clone()).unwrap();
+        // levels 168/42/12/4, spirals 9/9/7/5; attention at 42, 12 and 4 vertices, skip at 168
+        let (conv3, att3) = (2 * 4 * 5 * 16 * 8, 2 * 4 * 8 * 8 + 4 * 4 * 4 * 8);
+        let (conv2, att2) = (2 * 12 * 7 * 14 * 6, 2 * 12 * 8 * 6 + 4 * 12 * 12 * 6);
+        let (conv1, att1) = (2 * 42 * 9 * 10 * 4, 2 * 42 * 6 * 4 + 4 * 42 * 42 * 4);
+        let (conv0_own, conv0_identity) = (2 * 168 * 9 * 4 * 4, 2 * 168 * 9 * 4 * 4);
+        let output = 2 * 168 * 9 * 4 * 3;
+        let mlp = 2 * (15 * 16 + 16 * 4 * 8);
+        assert_eq!(
+            model.decode_flops_per_frame(),
+            conv3 + att3 + conv2 + att2 + conv1 + att1 + conv0_own + output + mlp
+        );
+        let encoder = 2 * 168 * 9 * 3 * 4 + 2 * 42 * 9 * 4 * 6 + 2 * 12 * 7 * 6 * 8;
+        assert_eq!(model.encode_flops(), encoder + conv0_identity + mlp);
+        // without the identity extractor and the neutral-landmark MLP, every conv is per frame
+        let (plain, _vars) = MiadNet::fresh(small_config(Variant::S2d), h).unwrap();
+        let plain_convs = 2 * 4 * 5 * 8 * 8 + 2 * 12 * 7 * 8 * 6 + 2 * 42 * 9 * 6 * 4;
+        assert_eq!(
+            plain.decode_flops_per_frame(),
+            plain_convs + 2 * 168 * 9 * 4 * 4 + output + mlp
+        );
+        assert_eq!(plain.encode_flops(), 0);
+    }
+
+    #[test]
+    fn bound_landmarks_decode_the_same_and_only_for_their_own_lm0() {
+        let (h, pos) = hierarchy();
+        let (model, _vars) = MiadNet::fresh(small_config(Variant::Miad), h).unwrap();
+        let (neutral, lm0, delta) = inputs(2, &pos);
+        let feats = model.encode(&neutral).unwrap();
+        let bound = model.bind_landmarks(feats.clone(), &lm0).unwrap();
+        assert!(bound.landmark_part.is_some());
+        let plain = model.decode(&feats, &delta, &lm0).unwrap();
+        assert!(diff(&plain, &model.decode(&bound, &delta, &lm0).unwrap()) < 1e-6);
+        // another neutral's landmarks: the bound share must not be reused
+        let other = (&lm0 + 0.5).unwrap();
+        let fresh = model.decode(&feats, &delta, &other).unwrap();
+        assert!(diff(&fresh, &plain) > 1e-4, "lm0 changes the output");
+        assert!(diff(&fresh, &model.decode(&bound, &delta, &other).unwrap()) < 1e-6);
+        assert!(matches!(
+            model.bind_landmarks(feats, &delta),
+            Err(DecoderError::Input(_))
+        ));
     }
 
     #[test]
@@ -1279,6 +1415,7 @@ mod tests {
             neutral: feats.neutral.clone(),
             levels: vec![],
             skip_parts: vec![],
+            landmark_part: None,
         };
         assert!(matches!(
             model.decode(&empty, &delta, &lm0),

@@ -37,6 +37,10 @@ pub struct IdentityFeatures {
     /// decoding pays it once per sequence. Tied to the weights at encode time; `None` (or an
     /// empty vector) means "compute it in decode".
     pub skip_parts: Vec<Option<Tensor>>,
+    /// The share of the decode that depends on the neutral's landmarks alone (MIADNet's
+    /// `lambda * MLP_n(lm0)`), with the `lm0` `[1, 3L]` it was computed for: set by
+    /// [`MeshDecoder::bind_landmarks`], used by `decode` only for that same `lm0`.
+    pub landmark_part: Option<(Tensor, Tensor)>,
 }
 
 impl IdentityFeatures {
@@ -53,6 +57,7 @@ impl IdentityFeatures {
             neutral: neutral.reshape((1, vertices, 3))?,
             levels: Vec::new(),
             skip_parts: Vec::new(),
+            landmark_part: None,
         })
     }
 }
@@ -63,6 +68,13 @@ pub trait MeshDecoder {
     fn vertex_count(&self) -> usize;
     /// `neutral` `[V, 3]` or `[1, V, 3]` -> the features reused by every frame of the sequence.
     fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures>;
+    /// `features` with the share of the decode that depends only on the neutral's landmarks
+    /// `lm0` computed once, for a sequence decoded in several calls. Decoders without such a
+    /// share return the features as they are.
+    fn bind_landmarks(&self, features: IdentityFeatures, lm0: &Tensor) -> Result<IdentityFeatures> {
+        let _ = lm0;
+        Ok(features)
+    }
     /// `delta_lm` `[T, 68, 3]` (or `[T, 204]`) and `lm0` `[68, 3]` -> displacements `[T, V, 3]`.
     fn decode(
         &self,

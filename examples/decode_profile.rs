@@ -1,0 +1,50 @@
+//! The shipped bundle's decode at several batch sizes, for profiling (`perf record`).
+//!
+//! `cargo run --release --example decode_profile [BUNDLE] [BATCH SECONDS]`: with a batch and a
+//! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use fc4dfs::pipeline::BundleGenerator;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let dir = args.first().map_or("models/default", String::as_str);
+    let generator = BundleGenerator::load(std::path::Path::new(dir))?;
+    let bundle = generator.bundle();
+    let template = &bundle.topology.template.vertices;
+    let lm = fc4dfs::mesh::gather_points(template, &bundle.topology.landmarks);
+    let norm = &bundle.normalizer;
+    let lm0 = Tensor::from_vec(norm.normalize_flat(&lm), (lm.len(), 3), &Device::Cpu)?;
+    let features = generator.identity_features(template)?;
+    let decoder = bundle.decoder.as_dyn();
+    let delta = |b: usize| Tensor::randn(0f32, 0.02, (b, lm.len(), 3), &Device::Cpu);
+    if let (Some(b), Some(secs)) = (args.get(1), args.get(2)) {
+        let (b, secs): (usize, f64) = (b.parse()?, secs.parse()?);
+        let d = delta(b)?;
+        let t = Instant::now();
+        let mut calls = 0;
+        while t.elapsed().as_secs_f64() < secs {
+            std::hint::black_box(decoder.decode(&features, &d, &lm0)?);
+            calls += 1;
+        }
+        let ms = t.elapsed().as_secs_f64() * 1e3 / (calls * b) as f64;
+        eprintln!("batch {b}: {calls} calls, {ms:.3} ms/frame");
+        return Ok(());
+    }
+    for b in [1, 2, 4, 8, 16] {
+        let d = delta(b)?;
+        decoder.decode(&features, &d, &lm0)?;
+        let mut times: Vec<f64> = (0..15)
+            .map(|_| {
+                let t = Instant::now();
+                let _ = std::hint::black_box(decoder.decode(&features, &d, &lm0));
+                t.elapsed().as_secs_f64() * 1e3 / b as f64
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        eprintln!("batch {b:>2}: {:.3} ms/frame (median of 15)", times[7]);
+    }
+    Ok(())
+}
