@@ -2,6 +2,8 @@
 //!
 //! `cargo run --release --example decode_profile [BUNDLE] [BATCH SECONDS]`: with a batch and a
 //! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16.
+//! A duration `#N` makes exactly N calls (for instruction counts under callgrind).
+//! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare.
 
 use std::time::Instant;
 
@@ -11,7 +13,16 @@ use fc4dfs::pipeline::BundleGenerator;
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args.first().map_or("models/default", String::as_str);
-    let generator = BundleGenerator::load(std::path::Path::new(dir))?;
+    let mut bundle = fc4dfs::bundle::model::ModelBundle::load(std::path::Path::new(dir))?;
+    if let fc4dfs::bundle::model::Decoder::Miad(m) = &mut bundle.decoder {
+        m.set_frozen(std::env::var_os("FC4DFS_THAWED").is_none());
+        eprintln!(
+            "frozen {}: {} FLOP/frame",
+            m.is_frozen(),
+            m.decode_flops_per_frame()
+        );
+    }
+    let generator = BundleGenerator::new(bundle)?;
     let bundle = generator.bundle();
     let template = &bundle.topology.template.vertices;
     let lm = fc4dfs::mesh::gather_points(template, &bundle.topology.landmarks);
@@ -21,11 +32,16 @@ fn main() -> anyhow::Result<()> {
     let decoder = bundle.decoder.as_dyn();
     let delta = |b: usize| Tensor::randn(0f32, 0.02, (b, lm.len(), 3), &Device::Cpu);
     if let (Some(b), Some(secs)) = (args.get(1), args.get(2)) {
-        let (b, secs): (usize, f64) = (b.parse()?, secs.parse()?);
+        // `#N`: exactly N calls (instruction counts under callgrind), else seconds
+        let b: usize = b.parse()?;
+        let (secs, max_calls) = match secs.strip_prefix('#') {
+            Some(n) => (f64::INFINITY, n.parse()?),
+            None => (secs.parse()?, usize::MAX),
+        };
         let d = delta(b)?;
         let t = Instant::now();
         let mut calls = 0;
-        while t.elapsed().as_secs_f64() < secs {
+        while t.elapsed().as_secs_f64() < secs && calls < max_calls {
             std::hint::black_box(decoder.decode(&features, &d, &lm0)?);
             calls += 1;
         }

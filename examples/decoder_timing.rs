@@ -148,7 +148,7 @@ impl Workload {
     }
 
     fn report(&self, label: &str) -> anyhow::Result<()> {
-        let flops = self.model.flops_per_frame() as f64;
+        let flops = self.model.decode_flops_per_frame() as f64;
         let features = self.model.encode(&self.neutral)?;
         let encode = median_ms(5, || {
             self.model.encode(&self.neutral).unwrap();

@@ -326,7 +326,8 @@ pub fn load_decoder_file(
     let hierarchy = hierarchy_of(topology).map_err(|m| invalid(path, format!("topology: {m}")))?;
     let (model, _) = MiadNet::load(config, Arc::new(hierarchy), path)
         .map_err(|e| invalid(path, e.to_string()))?;
-    Ok(Decoder::Miad(model))
+    // a bundle's decoder only ever runs inference
+    Ok(Decoder::Miad(model.frozen()))
 }
 
 fn load_classifier(

@@ -187,6 +187,39 @@ impl SpiralConv {
         up_spiral: &GatherLinear,
         identity_part: Option<&Tensor>,
     ) -> Result<Tensor> {
+        let (weight, bias) = self.up_operands(coarse, up_spiral, identity_part)?;
+        up_spiral.apply(coarse, &weight, &bias, self.activation())
+    }
+
+    /// [`Self::forward_up`] for inference: the same values (up to rounding) from fewer FLOPs,
+    /// the weights applied to the coarse rows before the up-sampling
+    /// ([`GatherLinear::apply_slot_first`]); no gradient flows through it.
+    pub fn forward_up_frozen(
+        &self,
+        coarse: &Tensor,
+        up_spiral: &GatherLinear,
+        identity_part: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (weight, bias) = self.up_operands(coarse, up_spiral, identity_part)?;
+        up_spiral.apply_slot_first(coarse, &weight, &bias, self.activation())
+    }
+
+    /// FLOPs per frame of [`Self::forward_up_frozen`] over `channels` input channels: the GEMM
+    /// on the coarse rows and the weighted gather (its multiply-adds counted too).
+    pub fn flops_up_frozen(&self, up_spiral: &GatherLinear, channels: usize) -> usize {
+        let coarse = up_spiral.input_rows();
+        2 * coarse * channels * self.index.len() * self.out_channels
+            + 2 * up_spiral.composed_entries() * self.out_channels
+    }
+
+    /// The weight columns of `coarse`'s channels and the (joined) bias of an up-sampling conv,
+    /// after checking that `coarse` and `up_spiral` fit it.
+    fn up_operands(
+        &self,
+        coarse: &Tensor,
+        up_spiral: &GatherLinear,
+        identity_part: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
         let (_, rows, c_x) = coarse.dims3()?;
         let map = up_spiral.map();
         let fits = map.rows_out() == self.index.vertex_count()
@@ -205,7 +238,7 @@ impl SpiralConv {
             Some(part) => self.joined_bias(part)?,
             None => self.bias.clone(),
         };
-        up_spiral.apply(coarse, &weight, &bias, self.activation())
+        Ok((weight, bias))
     }
 
     /// The per-vertex bias `[V, C_out]` of a joined conv: a per-sequence `identity_part`

@@ -269,6 +269,9 @@ pub struct MiadNet {
     joins: Vec<Join>,
     output: SpiralConv,
     prior: Option<Box<LinearPrior>>,
+    /// Inference only: the up-sampling convs run slot first (`SpiralConv::forward_up_frozen`),
+    /// which has no backward. Set by [`Self::frozen`]; training never sets it.
+    frozen: bool,
 }
 
 /// The frozen linear prior of `miad-lp`: `D = ((x - mu_L) C) B + mu_M`, a reduced-rank
@@ -478,7 +481,28 @@ impl MiadNet {
             joins,
             output,
             prior,
+            frozen: false,
         })
+    }
+
+    /// The same model for inference only: the up-sampling convs of levels without attention
+    /// apply their weights to the coarse rows before up-sampling (the same outputs up to float
+    /// rounding, about 4x fewer FLOPs at those levels); no gradient flows through them.
+    pub fn frozen(self) -> Self {
+        Self {
+            frozen: true,
+            ..self
+        }
+    }
+
+    /// Whether the model is [`Self::frozen`].
+    pub fn is_frozen(&self) -> bool {
+        self.frozen
+    }
+
+    /// Freeze or thaw in place (thawed: the training path, e.g. to compare the two).
+    pub fn set_frozen(&mut self, frozen: bool) {
+        self.frozen = frozen;
     }
 
     /// A freshly initialised model and its variables.
@@ -518,16 +542,33 @@ impl MiadNet {
     /// `encode` computes once per sequence), the cross-attention, the landmark MLP and the linear
     /// prior. The gathers' interpolation weights (up-sampling, spirals) are not counted.
     pub fn decode_flops_per_frame(&self) -> usize {
+        self.per_frame_flops(self.frozen)
+    }
+
+    /// [`Self::decode_flops_per_frame`] of the layers' maths as written, every conv a gather then
+    /// a dense product over the fine rows (what an unfrozen model, or a plain ONNX graph, does).
+    pub fn dense_decode_flops_per_frame(&self) -> usize {
+        self.per_frame_flops(false)
+    }
+
+    fn per_frame_flops(&self, slot_first: bool) -> usize {
+        let top = self.hierarchy.level_count() - 1;
         let convs: usize = self
             .decoder
             .iter()
             .zip(&self.joins)
             .enumerate()
-            .map(|(level, (conv, join))| match join {
-                Join::Skip => {
-                    conv.flops_of_channels(conv.in_channels() - self.identity_channels(level))
+            .map(|(level, (conv, join))| {
+                let own = match join {
+                    Join::Skip => conv.in_channels() - self.identity_channels(level),
+                    Join::None | Join::Attention(_) => conv.in_channels(),
+                };
+                match join {
+                    Join::None | Join::Skip if slot_first && level < top => {
+                        conv.flops_up_frozen(self.hierarchy.up_spiral(level), own)
+                    }
+                    _ => conv.flops_of_channels(own),
                 }
-                Join::None | Join::Attention(_) => conv.flops_per_frame(),
             })
             .sum::<usize>()
             + self.output.flops_per_frame();
@@ -663,8 +704,12 @@ impl MiadNet {
         let conv = &self.decoder[level];
         let c_de = x.dim(2)?;
         let up_spiral = upsample.then(|| self.hierarchy.up_spiral(level));
+        let up = |x: &Tensor, map, identity: Option<&Tensor>| match self.frozen {
+            true => conv.forward_up_frozen(x, map, identity),
+            false => conv.forward_up(x, map, identity),
+        };
         let y = match (&self.joins[level], up_spiral) {
-            (Join::None, Some(map)) => conv.forward_up(x, map, None)?,
+            (Join::None, Some(map)) => up(x, map, None)?,
             (Join::None, None) => conv.forward(x)?,
             (Join::Skip, up_spiral) => {
                 let identity = match features.skip_parts.get(level) {
@@ -672,7 +717,7 @@ impl MiadNet {
                     _ => conv.linear_part(&features.levels[level], c_de..conv.in_channels())?,
                 };
                 match up_spiral {
-                    Some(map) => conv.forward_up(x, map, Some(&identity))?,
+                    Some(map) => up(x, map, Some(&identity))?,
                     None => conv.forward_joined(x, &identity)?,
                 }
             }
@@ -704,10 +749,10 @@ impl MiadNet {
         let (Some(mlp_n), Some(lambda)) = (&self.mlp_n, &self.lambda) else {
             return Ok(None);
         };
-        if let Some((bound, part)) = &features.landmark_part {
-            if bound.flatten_all()?.to_vec1::<f32>()? == lm0.flatten_all()?.to_vec1::<f32>()? {
-                return Ok(Some(part.clone()));
-            }
+        if let Some((bound, part)) = &features.landmark_part
+            && bound.flatten_all()?.to_vec1::<f32>()? == lm0.flatten_all()?.to_vec1::<f32>()?
+        {
+            return Ok(Some(part.clone()));
         }
         Ok(Some(mlp_n.forward(lm0)?.broadcast_mul(lambda)?))
     }
@@ -996,6 +1041,37 @@ mod tests {
             model.bind_landmarks(feats, &delta),
             Err(DecoderError::Input(_))
         ));
+    }
+
+    #[test]
+    fn a_frozen_model_decodes_the_same_with_fewer_flops() {
+        let (h, pos) = hierarchy();
+        for variant in [Variant::S2d, Variant::Miad] {
+            let (model, _vars) = MiadNet::fresh(small_config(variant), h.clone()).unwrap();
+            let frozen = model.clone().frozen();
+            assert!(frozen.is_frozen() && !model.is_frozen());
+            let (neutral, lm0, delta) = inputs(3, &pos);
+            let feats = model.encode(&neutral).unwrap();
+            let a = model.decode(&feats, &delta, &lm0).unwrap();
+            let b = frozen.decode(&feats, &delta, &lm0).unwrap();
+            let scale = a
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                diff(&a, &b) <= 1e-5 * (1.0 + scale),
+                "{variant}: {}",
+                diff(&a, &b)
+            );
+            assert_eq!(
+                frozen.dense_decode_flops_per_frame(),
+                model.decode_flops_per_frame()
+            );
+            assert!(frozen.decode_flops_per_frame() < model.decode_flops_per_frame());
+        }
     }
 
     #[test]

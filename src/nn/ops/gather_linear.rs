@@ -97,7 +97,7 @@ fn gather_outer(
 }
 
 /// The activation applied in [`GatherLinear`]'s epilogue.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Activation {
     None,
     /// ELU with alpha 1.
@@ -106,7 +106,7 @@ pub enum Activation {
 
 impl Activation {
     #[inline]
-    fn apply(self, v: f32) -> f32 {
+    pub(super) fn apply(self, v: f32) -> f32 {
         match self {
             Activation::None => v,
             Activation::Elu if v > 0.0 => v,
@@ -120,10 +120,12 @@ impl Activation {
 /// `[rows_out, N]` (broadcast over the batch). Forward and backward are tile-fused.
 #[derive(Debug, Clone)]
 pub struct GatherLinear {
-    map: Arc<RowMap>,
+    pub(super) map: Arc<RowMap>,
     adjoint: Arc<RowMap>,
     /// An optional one-slot map applied to the input first (e.g. up-sampling), with its transpose.
-    pre: Option<(Arc<RowMap>, Arc<RowMap>)>,
+    pub(super) pre: Option<(Arc<RowMap>, Arc<RowMap>)>,
+    /// The map composed with the pre-map, built on the first slot-first application.
+    pub(super) composed: std::sync::OnceLock<Arc<super::slot_first::Composed>>,
 }
 
 /// One application of a [`GatherLinear`] (its activation) as a candle op.
@@ -160,6 +162,7 @@ impl GatherLinear {
             map: Arc::new(map),
             adjoint: Arc::new(adjoint),
             pre: None,
+            composed: std::sync::OnceLock::new(),
         })
     }
 
@@ -175,6 +178,7 @@ impl GatherLinear {
         }
         let pre_t = Arc::new(pre.transpose());
         self.pre = Some((Arc::new(pre), pre_t));
+        self.composed = std::sync::OnceLock::new();
         Ok(self)
     }
 

@@ -6,6 +6,8 @@
 //!   differentiable op with a race-free, deterministic backward (its precomputed transpose).
 //! - [`gather_linear`]: [`GatherLinear`], a gather fused with the linear layer, bias and
 //!   activation that follow it (the SpiralConv), forward and backward tile-fused.
+//! - [`slot_first`]: the up-sampling spiral conv for inference with the weights applied to the
+//!   coarse rows first (fewer FLOPs, no backward).
 //! - [`attention`]: [`cross_attention`], fused per block of query rows.
 //! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
 //! - `tiles`: the two drivers the fused kernels share (a parallel pass over output tiles, a
@@ -22,6 +24,7 @@ pub mod attention;
 pub mod gather;
 pub mod gather_linear;
 pub mod gemm;
+pub mod slot_first;
 pub mod softmax;
 mod tiles;
 
