@@ -61,6 +61,9 @@ pub struct ServeArgs {
     /// waits (within the request deadline) for room.
     #[arg(long, env = "FC4DFS_RESPONSE_BUDGET_MB", default_value_t = 256)]
     pub response_budget_mb: usize,
+    /// Do not serve the web playground at `/` (its paths then answer 404 like unknown routes).
+    #[arg(long, env = "FC4DFS_NO_UI")]
+    pub no_ui: bool,
 }
 
 impl ServeArgs {
@@ -82,6 +85,7 @@ impl ServeArgs {
             drain_grace: Duration::from_secs(self.drain_grace),
             write_timeout: Duration::from_secs(self.write_timeout.max(1)),
             response_budget: self.response_budget_mb.max(1).saturating_mul(1024 * 1024),
+            ui: !self.no_ui,
         })
     }
 }

@@ -12,6 +12,7 @@ use subtle::ConstantTimeEq;
 
 /// Routes named in metrics; anything else is counted as `other` (bounded label values).
 const KNOWN_ROUTES: &[&str] = &[
+    "/",
     "/health",
     "/ready",
     "/metrics",
@@ -21,6 +22,19 @@ const KNOWN_ROUTES: &[&str] = &[
     "/v1/generate",
     "/v1/batch",
 ];
+
+/// The `route` label of a request's path: a known route, `/ui/*` for the playground's files,
+/// else `other`.
+pub fn route_label(path: &str) -> &'static str {
+    if path.starts_with("/ui/") {
+        return "/ui/*";
+    }
+    KNOWN_ROUTES
+        .iter()
+        .find(|r| **r == path)
+        .copied()
+        .unwrap_or("other")
+}
 
 /// Guards `/v1/*` with `Authorization: Bearer <key>` when a key is configured. Keys are compared
 /// as SHA-256 digests in constant time, so neither content nor length leaks through timing.
@@ -76,11 +90,7 @@ pub async fn track_metrics(
 ) -> Response {
     let started = Instant::now();
     let path = request.uri().path();
-    let route = KNOWN_ROUTES
-        .iter()
-        .find(|r| **r == path)
-        .copied()
-        .unwrap_or("other");
+    let route = route_label(path);
     let method = method_label(request.method());
     let response = next.run(request).await;
     state

@@ -20,6 +20,7 @@ pub mod request_body;
 pub mod schema;
 pub mod shutdown;
 pub mod state;
+pub mod ui;
 pub mod workers;
 
 pub use error::{ApiError, ErrorKind, ErrorResponse};
@@ -52,7 +53,7 @@ const METRICS_UPKEEP: Duration = Duration::from_secs(5);
 /// panic catching, API key, body limit, JSON 404/405).
 pub fn router(state: AppState) -> Router {
     let body_limit = state.config().body_limit;
-    Router::new()
+    let routes = Router::new()
         .route("/health", get(handlers::health))
         .route("/ready", get(handlers::ready))
         .route("/metrics", get(handlers::metrics))
@@ -60,7 +61,17 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/model", get(handlers::model))
         .route("/v1/template", get(handlers::template))
         .route("/v1/generate", post(handlers::generate))
-        .route("/v1/batch", post(handlers::batch))
+        .route("/v1/batch", post(handlers::batch));
+    // The playground is a client of the API above, not part of it, so it is not in the OpenAPI
+    // document; off, its paths are unknown routes (JSON 404).
+    let routes = if state.config().ui {
+        routes
+            .route("/", get(ui::index))
+            .route("/ui/{*path}", get(ui::asset))
+    } else {
+        routes
+    };
+    routes
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed)
         .layer(DefaultBodyLimit::max(body_limit))

@@ -39,6 +39,8 @@ pub struct ServerConfig {
     /// Bytes of finished JSON/GLB documents held for their clients at once; a finished document
     /// waits (on its worker, within the deadline) for room.
     pub response_budget: usize,
+    /// Serve the web playground at `/` (its files under `/ui/`).
+    pub ui: bool,
 }
 
 impl Default for ServerConfig {
@@ -56,6 +58,7 @@ impl Default for ServerConfig {
             drain_grace: Duration::from_secs(30),
             write_timeout: Duration::from_secs(30),
             response_budget: 256 * 1024 * 1024,
+            ui: true,
         }
     }
 }

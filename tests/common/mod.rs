@@ -213,6 +213,7 @@ pub fn config() -> ServerConfig {
         drain_grace: Duration::from_secs(10),
         write_timeout: Duration::from_secs(30),
         response_budget: 64 * 1024 * 1024,
+        ui: true,
     }
 }
 

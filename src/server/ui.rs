@@ -1,0 +1,209 @@
+//! The web playground (`docs/api.md`, "Playground"): one HTML page at `/`, our ES modules and
+//! stylesheet under `/ui/`, and three.js vendored from npm (`assets/ui/vendor/`), all embedded in
+//! the binary so the page works offline and in the Docker image. It calls the public `/v1/*` API
+//! like any client (with the API key the user types), so it needs no route of its own.
+
+use super::error::ApiError;
+use axum::extract::Path;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
+use std::sync::OnceLock;
+
+/// The vendored three.js folder (its npm version is in the name, so its files never change).
+const THREE_DIR: &str = "vendor/three-0.180.0";
+
+/// How a file may be cached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Caching {
+    /// Our own files: revalidated on every use (`no-cache` with an `ETag`), so a new binary's page
+    /// is seen at once.
+    Revalidate,
+    /// Vendored files under a versioned path: cached for a year without asking.
+    Immutable,
+}
+
+/// One embedded file, by its path under `/ui/` (`""` is the page at `/`).
+struct Asset {
+    path: &'static str,
+    content_type: &'static str,
+    caching: Caching,
+    body: &'static [u8],
+}
+
+const JS: &str = "text/javascript; charset=utf-8";
+
+macro_rules! asset {
+    ($path:expr, $file:expr, $content_type:expr, $caching:expr) => {
+        Asset {
+            path: $path,
+            content_type: $content_type,
+            caching: $caching,
+            body: include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/ui/", $file)),
+        }
+    };
+}
+
+macro_rules! three {
+    ($file:expr, $content_type:expr) => {
+        asset!(
+            concat!("vendor/three-0.180.0/", $file),
+            concat!("vendor/three-0.180.0/", $file),
+            $content_type,
+            Caching::Immutable
+        )
+    };
+}
+
+static ASSETS: &[Asset] = &[
+    asset!(
+        "",
+        "index.html",
+        "text/html; charset=utf-8",
+        Caching::Revalidate
+    ),
+    asset!("app.js", "app.js", JS, Caching::Revalidate),
+    asset!("viewer.js", "viewer.js", JS, Caching::Revalidate),
+    asset!(
+        "style.css",
+        "style.css",
+        "text/css; charset=utf-8",
+        Caching::Revalidate
+    ),
+    three!("build/three.module.min.js", JS),
+    three!("build/three.core.min.js", JS),
+    three!("examples/jsm/controls/OrbitControls.js", JS),
+    three!("examples/jsm/loaders/GLTFLoader.js", JS),
+    three!("examples/jsm/utils/BufferGeometryUtils.js", JS),
+    three!("LICENSE", "text/plain; charset=utf-8"),
+];
+
+/// The page's security policy: only this origin's scripts, styles and API (the import map is the
+/// one inline script), no framing.
+const CONTENT_SECURITY_POLICY: &str = "default-src 'self'; script-src 'self' 'unsafe-inline'; \
+     style-src 'self'; img-src 'self' data: blob:; connect-src 'self' data: blob:; \
+     object-src 'none'; base-uri 'none'; frame-ancestors 'none'";
+
+/// The paths served under `/ui/`.
+pub fn asset_paths() -> impl Iterator<Item = &'static str> {
+    ASSETS.iter().map(|a| a.path).filter(|p| !p.is_empty())
+}
+
+/// The folder of the vendored three.js under `/ui/`.
+pub fn three_dir() -> &'static str {
+    THREE_DIR
+}
+
+/// `GET /`: the playground page.
+pub async fn index(headers: HeaderMap) -> Response {
+    serve_asset("", &headers)
+}
+
+/// `GET /ui/{*path}`: one of the page's files, or the JSON 404 of any unknown route.
+pub async fn asset(Path(path): Path<String>, headers: HeaderMap) -> Response {
+    serve_asset(&path, &headers)
+}
+
+fn serve_asset(path: &str, request: &HeaderMap) -> Response {
+    let Some((index, asset)) = ASSETS.iter().enumerate().find(|(_, a)| a.path == path) else {
+        return ApiError::not_found("no such route").into_response();
+    };
+    let etag = etag(index);
+    let mut response = if if_none_match(request, etag) {
+        StatusCode::NOT_MODIFIED.into_response()
+    } else {
+        let mut ok = asset.body.into_response();
+        ok.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(asset.content_type),
+        );
+        ok
+    };
+    let headers = response.headers_mut();
+    headers.insert(header::ETAG, etag.clone());
+    headers.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static(match asset.caching {
+            Caching::Revalidate => "no-cache",
+            Caching::Immutable => "public, max-age=31536000, immutable",
+        }),
+    );
+    headers.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    if asset.path.is_empty() {
+        headers.insert(
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CONTENT_SECURITY_POLICY),
+        );
+    }
+    response
+}
+
+/// Whether the client's `If-None-Match` names `etag` (or is `*`).
+fn if_none_match(request: &HeaderMap, etag: &HeaderValue) -> bool {
+    let Some(tags) = request
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+    else {
+        return false;
+    };
+    let ours = etag.to_str().unwrap_or_default();
+    tags.split(',')
+        .map(|t| t.trim().trim_start_matches("W/"))
+        .any(|t| t == "*" || t == ours)
+}
+
+/// The strong `ETag` of asset `index`: the first 128 bits of its SHA-256, computed once.
+fn etag(index: usize) -> &'static HeaderValue {
+    static TAGS: OnceLock<Vec<HeaderValue>> = OnceLock::new();
+    let tags = TAGS.get_or_init(|| {
+        ASSETS
+            .iter()
+            .map(|a| {
+                let digest = Sha256::digest(a.body);
+                let hex: String = digest[..16].iter().map(|b| format!("{b:02x}")).collect();
+                HeaderValue::from_str(&format!("\"{hex}\""))
+                    .unwrap_or(HeaderValue::from_static("\"0\""))
+            })
+            .collect()
+    });
+    &tags[index]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_vendored_asset_is_under_the_versioned_folder_and_immutable() {
+        for asset in ASSETS {
+            let vendored = asset.path.starts_with("vendor/");
+            assert_eq!(
+                vendored,
+                asset.caching == Caching::Immutable,
+                "{}",
+                asset.path
+            );
+            if vendored {
+                assert!(asset.path.starts_with(THREE_DIR), "{}", asset.path);
+            }
+        }
+    }
+
+    #[test]
+    fn if_none_match_accepts_lists_weak_tags_and_star() {
+        let etag = HeaderValue::from_static("\"abc\"");
+        let with = |v: &'static str| {
+            let mut h = HeaderMap::new();
+            h.insert(header::IF_NONE_MATCH, HeaderValue::from_static(v));
+            if_none_match(&h, &etag)
+        };
+        assert!(with("\"abc\""));
+        assert!(with("\"x\", W/\"abc\""));
+        assert!(with("*"));
+        assert!(!with("\"abd\""));
+        assert!(!if_none_match(&HeaderMap::new(), &etag));
+    }
+}
