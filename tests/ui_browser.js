@@ -1,8 +1,9 @@
 // The playground in a real headless Chromium (run by .ci/run; needs NODE_PATH with puppeteer-core):
-// starts `fc4dfs serve` on the shipped bundle, loads `/`, generates `surprise` (30 frames), checks
-// the canvas is not blank and the frame counter advances, sends an OBJ with the wrong vertex count
-// and checks the API's error text on the page, saves screenshots, and prints the time from the
-// click to the first frame on screen and the page's weight.
+// starts `fc4dfs serve` on the shipped bundle with an API key, loads `/`, gives the page the key,
+// generates `surprise` (30 frames), checks the canvas is not blank and the frame counter
+// advances, downloads the GLB and the Live Link CSV, plays the ARKit rig, sends an OBJ with the
+// wrong vertex count and checks the API's error text on the page, saves screenshots, and prints
+// the time from the click to the first frame on screen and the page's weight.
 //
 //   node tests/ui_browser.js [--binary target/debug/fc4dfs] [--model models/default]
 //                            [--chromium /usr/bin/chromium] [--out target/ui-screenshots]
@@ -25,6 +26,7 @@ const args = parseArgs(process.argv.slice(2), {
 const MIN_VARIANCE = 30;
 const FRAMES = 30;
 const LABEL = 'surprise';
+const API_KEY = 'ui-test-key-5f2c';
 
 function parseArgs(argv, defaults) {
   const out = { ...defaults };
@@ -52,12 +54,16 @@ function freePort() {
   });
 }
 
-async function startServer(port) {
+async function startServer(port, keyFile) {
   const log = fs.openSync(path.join(args.out, 'server.log'), 'w');
-  const child = spawn(args.binary, ['serve', '--model', args.model, '--addr', `127.0.0.1:${port}`, '--workers', '2'], {
+  const serve = ['serve', '--model', args.model, '--addr', `127.0.0.1:${port}`, '--workers', '2', '--api-key-file', keyFile];
+  const child = spawn(args.binary, serve, {
     stdio: ['ignore', log, log],
   });
-  const exited = new Promise((resolve) => child.once('exit', (code) => resolve(code)));
+  const exited = new Promise((resolve) => {
+    child.once('exit', (code) => resolve(code));
+    child.once('error', (e) => resolve(e.message));
+  });
   const deadline = Date.now() + 120_000;
   while (Date.now() < deadline) {
     const code = await Promise.race([exited, new Promise((r) => setTimeout(() => r(undefined), 250))]);
@@ -96,8 +102,10 @@ async function frameNumber(page) {
 async function main() {
   fs.mkdirSync(args.out, { recursive: true });
   const port = await freePort();
-  const server = await startServer(port);
   const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'fc4dfs-chromium-'));
+  const keyFile = path.join(profile, 'api-key');
+  fs.writeFileSync(keyFile, `${API_KEY}\n`);
+  const server = await startServer(port, keyFile);
   const browser = await puppeteer.launch({
     executablePath: args.chromium,
     userDataDir: profile,
@@ -110,7 +118,7 @@ async function main() {
     ],
   });
   try {
-    await run(browser, `http://127.0.0.1:${port}/`);
+    await run(browser, `http://127.0.0.1:${port}/`, path.join(profile, 'downloads'));
   } finally {
     await browser.close();
     server.kill('SIGTERM');
@@ -118,12 +126,27 @@ async function main() {
   }
 }
 
-async function run(browser, url) {
+async function waitForFile(file, timeoutMs = 30_000) {
+  const deadline = Date.now() + timeoutMs;
+  while (Date.now() < deadline) {
+    if (fs.existsSync(file) && fs.statSync(file).size > 0) {
+      await new Promise((r) => setTimeout(r, 200));
+      return fs.readFileSync(file);
+    }
+    await new Promise((r) => setTimeout(r, 100));
+  }
+  throw new Error(`no download ${file} within ${timeoutMs} ms`);
+}
+
+async function run(browser, url, downloads) {
   const page = await browser.newPage();
+  fs.mkdirSync(downloads, { recursive: true });
+  const cdp = await page.createCDPSession();
+  await cdp.send('Browser.setDownloadBehavior', { behavior: 'allow', downloadPath: downloads });
   await page.setViewport({ width: 1280, height: 800 });
   const problems = [];
   page.on('pageerror', (e) => problems.push(`page error: ${e.message}`));
-  page.on('console', (m) => { if (m.type() === 'error' && !m.text().includes('status of 422')) problems.push(`console: ${m.text()}`); });
+  page.on('console', (m) => { if (m.type() === 'error' && !/status of (401|422)/.test(m.text())) problems.push(`console: ${m.text()}`); });
   const weights = new Map();
   page.on('response', async (r) => {
     if (!r.url().startsWith(url) || r.url().includes('/v1/')) return;
@@ -137,6 +160,11 @@ async function run(browser, url) {
     return g ? g.getParameter(e ? e.UNMASKED_RENDERER_WEBGL : g.RENDERER) : 'no WebGL2';
   });
   console.log(`WebGL: ${renderer}`);
+  // the server has a key: the page asks for it, then reads the model with it
+  await page.waitForFunction(() => document.getElementById('message').textContent.includes('API key'), { timeout: 30_000 });
+  check(await page.$eval('#generate', (e) => e.disabled), 'without the key the page asks for it and cannot generate');
+  await page.type('#api-key', API_KEY);
+  await page.click('#connect');
   await page.waitForFunction(() => !document.getElementById('generate').disabled, { timeout: 30_000 });
   const pageBytes = [...weights.values()].reduce((a, b) => a + b, 0);
   const vendored = [...weights].filter(([u]) => u.includes('/ui/vendor/')).reduce((a, [, b]) => a + b, 0);
@@ -157,6 +185,9 @@ async function run(browser, url) {
   console.log(`click -> first frame on screen: ${firstFrameMs} ms (measured by this script); page's own figure ${pageFirstFrame} ms; `
     + `first byte ${timing[0]}, whole answer ${timing[1]}, GLB ${timing[3]}`);
 
+  const curl = await page.$eval('#curl', (e) => e.textContent);
+  check(curl.includes('Authorization: Bearer $FC4DFS_API_KEY') && !curl.includes(API_KEY) && curl.includes('"label":"surprise"'),
+    'the curl command names the key as $FC4DFS_API_KEY, never the key itself');
   const frames = await page.$eval('#scrub', (e) => Number(e.max) + 1);
   check(frames === FRAMES, `the scrub slider spans ${FRAMES} frames (${frames})`);
   const seen = [];
@@ -191,12 +222,31 @@ async function run(browser, url) {
   await page.screenshot({ path: path.join(args.out, 'ui-1280x800-displacement.png') });
   await page.select('#colour', 'shaded');
 
+  await page.click('#download-glb');
+  const glb = await waitForFile(path.join(downloads, `${LABEL}.glb`));
+  check(glb.subarray(0, 4).toString() === 'glTF' && glb.readUInt32LE(8) === glb.length, `the GLB download is a whole GLB (${glb.length} bytes)`);
+  await page.click('#download-csv');
+  const csv = (await waitForFile(path.join(downloads, `${LABEL}.csv`))).toString();
+  const rows = csv.trim().split('\n');
+  check(rows[0].startsWith('Timecode,BlendShapeCount,') && rows.length === FRAMES + 1,
+    `the Live Link CSV download has a header and ${FRAMES} rows (${rows.length - 1})`);
+
   await page.setViewport({ width: 800, height: 1000 });
   await new Promise((r) => setTimeout(r, 400));
   const overflow = await page.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
   check(overflow <= 0, `no horizontal scrolling at 800 px wide (overflow ${overflow} px)`);
   await page.screenshot({ path: path.join(args.out, 'ui-800-wide.png'), fullPage: true });
   await page.setViewport({ width: 1280, height: 800 });
+
+  // the ARKit rig: 52 blendshapes whose weights the animation drives
+  await page.select('#rig', 'arkit');
+  await page.click('#generate');
+  await page.waitForFunction(() => document.body.dataset.state !== 'generating', { timeout: 120_000 });
+  await page.waitForFunction(() => document.body.dataset.state === 'playing' || document.body.dataset.state === 'error', { timeout: 120_000 });
+  const targets = await page.evaluate(() => window.fc4dfsViewer.mesh.morphTargetInfluences.length);
+  check(await page.evaluate(() => document.body.dataset.state) === 'playing' && targets === 52,
+    `the arkit rig GLB plays with ${targets} morph targets`);
+  await page.select('#rig', 'vertex');
 
   // an OBJ with the wrong vertex count, sent as a template-topology neutral: the API's 422
   const obj = path.join(args.out, 'tetrahedron.obj');
