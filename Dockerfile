@@ -1,8 +1,9 @@
 # fc4dfs inference server image.
 #   docker build -t fc4dfs:0.1.0 .
-#   docker run --rm -p 8080:8080 fc4dfs:0.1.0
+#   docker run --rm -p 8080:8080 fc4dfs:0.1.0      # the playground at http://localhost:8080/
 # Every `serve` flag is an FC4DFS_* environment variable (see `fc4dfs serve --help`), e.g.
 #   docker run -e FC4DFS_WORKERS=4 -e FC4DFS_API_KEY_FILE=/run/secrets/api-key ...
+# (FC4DFS_NO_UI=true turns the playground off; its files are inside the binary.)
 
 FROM rust:1-bookworm AS build
 WORKDIR /src

@@ -128,3 +128,27 @@ pub fn load_generator(dir: &Path) -> anyhow::Result<Arc<dyn Generator>> {
         .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display()))?;
     Ok(Arc::new(generator))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn config(args: &[&str]) -> ServerConfig {
+        let cli = Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))
+            .expect("the flags parse");
+        cli.serve.config().expect("a config")
+    }
+
+    #[test]
+    fn the_playground_is_on_unless_no_ui_is_given() {
+        assert!(config(&[]).ui);
+        assert!(!config(&["--no-ui"]).ui);
+    }
+}

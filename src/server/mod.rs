@@ -1,5 +1,5 @@
 //! The HTTP server (`docs/api.md`): axum router, handlers, streaming, batch, the inference worker
-//! pool, metrics, API key, errors, graceful drain.
+//! pool, metrics, API key, errors, graceful drain, and the web playground at `/` (`ui`).
 //!
 //! Library API: build an [`AppState`] (with [`AppState::with_generator`] or [`AppState::new`] +
 //! [`AppState::install_generator`]), then [`router`] for in-process use or [`serve`] on a listener
