@@ -5,6 +5,8 @@ import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 
 const SKIN = 0xd8b4a0;
+// The most animation time one drawn frame advances, in seconds.
+const MAX_STEP_S = 0.25;
 
 // A perceptual colormap (viridis), sampled at 9 stops; t in [0, 1].
 const VIRIDIS = [
@@ -230,7 +232,8 @@ export class Viewer {
   }
 
   tick() {
-    const dt = this.clock.getDelta();
+    // a long stall (the first draw compiles the shaders) would otherwise skip frames
+    const dt = Math.min(this.clock.getDelta(), MAX_STEP_S);
     if (this.mixer && this.playing) this.mixer.update(dt);
     this.controls.update();
     if (this.mesh && this.colourMode === 'displacement') {
