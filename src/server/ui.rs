@@ -10,9 +10,6 @@ use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
 use std::sync::OnceLock;
 
-/// The vendored three.js folder (its npm version is in the name, so its files never change).
-const THREE_DIR: &str = "vendor/three-0.180.0";
-
 /// How a file may be cached.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Caching {
@@ -33,6 +30,7 @@ struct Asset {
 
 const JS: &str = "text/javascript; charset=utf-8";
 
+/// An embedded file of `assets/ui/`.
 macro_rules! asset {
     ($path:expr, $file:expr, $content_type:expr, $caching:expr) => {
         Asset {
@@ -44,6 +42,7 @@ macro_rules! asset {
     };
 }
 
+/// A file of the vendored three.js: its npm version is in the path, so it never changes.
 macro_rules! three {
     ($file:expr, $content_type:expr) => {
         asset!(
@@ -87,11 +86,6 @@ const CONTENT_SECURITY_POLICY: &str = "default-src 'self'; script-src 'self' 'un
 /// The paths served under `/ui/`.
 pub fn asset_paths() -> impl Iterator<Item = &'static str> {
     ASSETS.iter().map(|a| a.path).filter(|p| !p.is_empty())
-}
-
-/// The folder of the vendored three.js under `/ui/`.
-pub fn three_dir() -> &'static str {
-    THREE_DIR
 }
 
 /// `GET /`: the playground page.
@@ -175,6 +169,9 @@ fn etag(index: usize) -> &'static HeaderValue {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The vendored three.js folder (its npm version is in the name, so its files never change).
+    const THREE_DIR: &str = "vendor/three-0.180.0";
 
     #[test]
     fn every_vendored_asset_is_under_the_versioned_folder_and_immutable() {
