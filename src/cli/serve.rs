@@ -61,6 +61,9 @@ pub struct ServeArgs {
     /// waits (within the request deadline) for room.
     #[arg(long, env = "FC4DFS_RESPONSE_BUDGET_MB", default_value_t = 256)]
     pub response_budget_mb: usize,
+    /// Do not serve the web playground at `/` (its paths then answer 404 like unknown routes).
+    #[arg(long, env = "FC4DFS_NO_UI")]
+    pub no_ui: bool,
 }
 
 impl ServeArgs {
@@ -82,6 +85,7 @@ impl ServeArgs {
             drain_grace: Duration::from_secs(self.drain_grace),
             write_timeout: Duration::from_secs(self.write_timeout.max(1)),
             response_budget: self.response_budget_mb.max(1).saturating_mul(1024 * 1024),
+            ui: !self.no_ui,
         })
     }
 }
@@ -123,4 +127,28 @@ pub fn load_generator(dir: &Path) -> anyhow::Result<Arc<dyn Generator>> {
     let generator = fc4dfs::pipeline::BundleGenerator::load(dir)
         .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display()))?;
     Ok(Arc::new(generator))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn config(args: &[&str]) -> ServerConfig {
+        let cli = Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))
+            .expect("the flags parse");
+        cli.serve.config().expect("a config")
+    }
+
+    #[test]
+    fn the_playground_is_on_unless_no_ui_is_given() {
+        assert!(config(&[]).ui);
+        assert!(!config(&["--no-ui"]).ui);
+    }
 }
