@@ -35,6 +35,8 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Datasets: make ICT-4D, import CoMA, print figures.
     Data(cli::data::DataArgs),
+    /// Export the networks: ONNX graphs for ONNX Runtime, Unity Sentis, Unreal NNE.
+    Export(cli::export::ExportArgs),
 }
 
 fn main() {
@@ -57,6 +59,7 @@ fn main() {
         Command::Generate(args) => cli::generate::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Data(args) => cli::data::run(args),
+        Command::Export(args) => cli::export::run(args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");

@@ -1,5 +1,6 @@
 //! Sequence exporters: NDJSON lines, the FC4D binary stream, one JSON document, GLB with morph-target
 //! animation, and a folder of OBJ files. Shared by the server and the offline `generate` command.
+//! Also the networks themselves as ONNX graphs ([`onnx`], `fc4dfs export onnx`).
 
 pub mod arkit;
 pub mod fc4d;
@@ -7,6 +8,7 @@ pub mod glb;
 pub mod json;
 pub mod ndjson;
 pub mod obj_dir;
+pub mod onnx;
 
 use crate::core::{Frame, OutputKind};
 use serde::{Deserialize, Serialize};
