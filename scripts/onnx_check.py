@@ -3,14 +3,14 @@
 ONNX Runtime's outputs against Candle's (reference.safetensors) on the template and on random
 inputs: the encoder, the decoder and 3 FC-LSTM steps (the step fed its own state, as an engine
 would loop it). Errors are max abs in normalised units (the decoder's bundle-unit displacement
-divided by the normaliser's scale). Prints one JSON object; exits 1 on any failure.
+divided by the normaliser's scale); the decoder's generator feature maps are compared too, before
+the output scaling shrinks the network's share. Prints one JSON object; exits 1 on any failure.
 
 Needs numpy, onnx and onnxruntime (PyPI).
 """
 
 import argparse
 import json
-import struct
 import sys
 from pathlib import Path
 
@@ -18,46 +18,41 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from safetensors_np import read_safetensors
+
 GRAPHS = {
     "encoder": "miadnet_encoder.onnx",
     "decoder": "miadnet_decoder.onnx",
     "fc_lstm_step": "fc_lstm_step.onnx",
 }
-DTYPES = {"F32": np.float32, "U32": np.uint32, "I64": np.int64}
 
 
-def read_safetensors(path):
-    """{name: array} and the metadata of a safetensors file (no extra dependency)."""
-    data = Path(path).read_bytes()
-    (n,) = struct.unpack("<Q", data[:8])
-    header = json.loads(data[8 : 8 + n])
-    meta = header.pop("__metadata__", {})
-    body = data[8 + n :]
-    tensors = {}
-    for name, info in header.items():
-        start, end = info["data_offsets"]
-        arr = np.frombuffer(body[start:end], dtype=DTYPES[info["dtype"]])
-        tensors[name] = arr.reshape(info["shape"])
-    return tensors, meta
-
-
-def session(path, threads):
+def session(model, threads):
+    """An ORT session on a model file path or serialised model bytes."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
 
 
-def case_tensors(ref, graph, case):
-    """The case's inputs and expected outputs: {name: array} each."""
-    ins, outs = {}, {}
+def case_tensors(ref, graph, case, part_names=("in", "out")):
+    """The case's tensors by part ("in", "out", "inner"): {name: array} each."""
+    parts = {p: {} for p in part_names}
     prefix = f"{graph}.{case}."
     for key, value in ref.items():
-        if key.startswith(prefix + "in."):
-            ins[key[len(prefix) + 3 :]] = value
-        elif key.startswith(prefix + "out."):
-            outs[key[len(prefix) + 4 :]] = value
-    return ins, outs
+        for part in part_names:
+            if key.startswith(f"{prefix}{part}."):
+                parts[part][key[len(prefix) + len(part) + 1 :]] = value
+    return tuple(parts[p] for p in part_names)
+
+
+def with_inner_outputs(path, names):
+    """The model at `path` with the named inner values made outputs too (serialised)."""
+    model = onnx.load(str(path))
+    for name in names:
+        model.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
+    return model.SerializeToString()
 
 
 def max_abs(a, b):
@@ -69,12 +64,18 @@ def check_encoder(sess, ins, outs):
     return {name: max_abs(got[name], want) for name, want in outs.items()}, got
 
 
-def check_decoder(sess, ins, outs, encoded, scale):
+def check_decoder(sess, ins, outs, inner, encoded, scale):
+    """The displacement (bundle units, compared normalised) and the generator's feature maps
+    before the output scaling (normalised network features)."""
     feed = {}
     for i in sess.get_inputs():
         feed[i.name] = ins[i.name] if i.name in ins else encoded[i.name]
-    (got,) = sess.run(["displacement"], feed)
-    return {"displacement": max_abs(got, outs["displacement"]) / scale}
+    names = ["displacement", *sorted(inner)]
+    got = dict(zip(names, sess.run(names, feed)))
+    errors = {"displacement": max_abs(got["displacement"], outs["displacement"]) / scale}
+    for name in sorted(inner):
+        errors[name] = max_abs(got[name], inner[name])
+    return errors
 
 
 def check_lstm(sess, ins, outs):
@@ -131,14 +132,18 @@ def main():
             "checker": "ok",
             "max_abs": {},
         }
-        sessions[graph] = session(path, args.threads)
+        if graph == "decoder":
+            inner = {k.split(".")[-1] for k in ref if k.startswith("decoder.") and ".inner." in k}
+            sessions[graph] = session(with_inner_outputs(path, sorted(inner)), args.threads)
+        else:
+            sessions[graph] = session(path, args.threads)
 
     for case in ("template", "random"):
         ins, outs = case_tensors(ref, "encoder", case)
         errors, encoded = check_encoder(sessions["encoder"], ins, outs)
         report["graphs"]["encoder"]["max_abs"][case] = errors
-        ins, outs = case_tensors(ref, "decoder", case)
-        errors = check_decoder(sessions["decoder"], ins, outs, encoded, scale)
+        ins, outs, inner = case_tensors(ref, "decoder", case, ("in", "out", "inner"))
+        errors = check_decoder(sessions["decoder"], ins, outs, inner, encoded, scale)
         report["graphs"]["decoder"]["max_abs"][case] = errors
         ins, outs = case_tensors(ref, "fc_lstm_step", case)
         report["graphs"]["fc_lstm_step"]["max_abs"][case] = check_lstm(

@@ -25,6 +25,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+pub mod ort_peer;
+
 /// Frames of the end-to-end request (in-process and HTTP).
 pub const REQUEST_FRAMES: usize = 30;
 /// Frame rate of every benchmarked request.

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use fc4dfs::bench::{self, BenchConfig};
+use fc4dfs::bench::ort_peer::{OrtKeys, OrtPeerRequest, ort_peer};
+use fc4dfs::bench::{self, BenchConfig, BenchReport};
+use serde::Serialize;
 
 /// `fc4dfs bench`.
 #[derive(Debug, Args)]
@@ -28,26 +30,53 @@ pub struct BenchArgs {
     /// 400 s, its peak RSS added to the report as `hostile_load`. Needs python3; takes ~7 minutes.
     #[arg(long)]
     pub hostile: bool,
+    /// Require the ONNX Runtime peer (`scripts/ort_bench.py` on this bundle's ONNX export, same
+    /// inputs and threads): fail if Python or onnxruntime is missing. Without it the peer runs
+    /// when `python3` (or `FC4DFS_ORT_PYTHON`) imports onnxruntime, and is recorded as absent
+    /// with the reason otherwise.
+    #[arg(long)]
+    pub ort: bool,
+}
+
+/// The report with the peer's keys and the hostile-load figures after its own, in order.
+#[derive(Serialize)]
+struct FullReport<'a> {
+    #[serde(flatten)]
+    report: &'a BenchReport,
+    #[serde(flatten)]
+    ort: &'a OrtKeys,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    hostile_load: Option<&'a serde_json::Value>,
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let config = BenchConfig::new(&args.bundle, args.quick);
     let report = bench::run(&config)?;
+    let ort = OrtKeys::from(ort_peer(
+        &OrtPeerRequest {
+            bundle: &args.bundle,
+            label: &report.meta.label,
+            runs: config.plan.reps,
+            fc4dfs_ms_per_frame: report
+                .decoder
+                .batches
+                .iter()
+                .map(|b| (b.batch, b.ms_per_frame))
+                .collect(),
+        },
+        args.ort,
+    )?);
     let hostile = if args.hostile {
         Some(hostile_load(&args.bundle)?)
     } else {
         None
     };
-    let json = match &hostile {
-        // Through a `Value` only then: it sorts the keys, and the plain report keeps its order.
-        Some(figures) => {
-            let mut value = serde_json::to_value(&report).context("cannot serialise the report")?;
-            value["hostile_load"] = figures.clone();
-            serde_json::to_string_pretty(&value)
-        }
-        None => serde_json::to_string_pretty(&report),
-    }
-    .context("cannot serialise the report")?;
+    let full = FullReport {
+        report: &report,
+        ort: &ort,
+        hostile_load: hostile.as_ref(),
+    };
+    let json = serde_json::to_string_pretty(&full).context("cannot serialise the report")?;
     if let Some(out) = &args.out {
         std::fs::write(out, format!("{json}\n"))
             .with_context(|| format!("cannot write {}", out.display()))?;
@@ -56,11 +85,38 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         println!("{json}");
     } else {
         print!("{}", bench::render_table(&report));
+        println!("{}", ort_line(&ort));
         if let Some(figures) = hostile {
             println!("hostile load (16 slow readers of 600-frame json): {figures}");
         }
     }
     Ok(())
+}
+
+/// The peer's line of the table.
+fn ort_line(ort: &OrtKeys) -> String {
+    let peer = &ort.ort_peer;
+    match &ort.ort_decode_ms_per_frame {
+        Some(ms) => {
+            let cells: Vec<String> = ms
+                .iter()
+                .map(|(b, ms)| {
+                    let ratio = peer.fc4dfs_over_ort.get(b).copied().unwrap_or(f64::NAN);
+                    format!("batch {b}: {ms:.3} ms/frame (fc4dfs {ratio:.2}x)")
+                })
+                .collect();
+            format!(
+                "ONNX Runtime {} peer, {} threads: {}",
+                peer.onnxruntime.as_deref().unwrap_or("?"),
+                peer.threads,
+                cells.join(", ")
+            )
+        }
+        None => format!(
+            "ONNX Runtime peer absent: {}",
+            peer.reason.as_deref().unwrap_or("?")
+        ),
+    }
 }
 
 /// Run `scripts/hostile_load.py rss` against this binary and return its JSON figures.

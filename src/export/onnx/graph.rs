@@ -133,6 +133,14 @@ impl GraphBuilder {
         self.outputs.push(value_info(name, elem, dims, doc));
     }
 
+    /// `value` under the fixed name `name` (an `Identity`), so that a checker can make it an
+    /// output; returns `name`.
+    pub fn name_value(&mut self, value: &str, name: &str) -> String {
+        self.names.insert(name.to_string());
+        self.node("Identity", &[value], &[name], &[]);
+        name.to_string()
+    }
+
     /// A fresh value name starting with `hint`.
     fn fresh(&mut self, hint: &str) -> String {
         loop {

@@ -61,6 +61,13 @@ pub fn join_of(cfg: &MiadConfig, vertices: usize) -> Join {
     }
 }
 
+/// The name of the generator's feature map after `level` inside the decoder (not an output:
+/// `scripts/onnx_check.py` makes it one to compare it with Candle's before the output scaling,
+/// which shrinks the network's share of the displacement).
+pub fn generator_level_name(level: usize) -> String {
+    format!("generator_level_{level}")
+}
+
 /// Name of the prior's identity-code output (prior identity modes only).
 pub const PRIOR_CODE: &str = "prior_code";
 
@@ -381,6 +388,7 @@ impl<'a> MiadGraphs<'a> {
                 );
             }
             x = self.generator_level(&mut g, &x, level, identity[level].as_deref())?;
+            x = g.name_value(&x, &generator_level_name(level));
         }
         let last = self.cfg.decoder_filters[self.top()];
         let conv = Conv {

@@ -40,6 +40,7 @@ pub const ALLOWED_OPS: [&str; 21] = [
     "Div",
     "Elu",
     "Gather",
+    "Gemm",
     "Identity",
     "MatMul",
     "Mul",
@@ -54,7 +55,6 @@ pub const ALLOWED_OPS: [&str; 21] = [
     "Tanh",
     "Transpose",
     "Unsqueeze",
-    "Gemm",
 ];
 
 /// Why an export failed.

@@ -1,14 +1,16 @@
 //! Candle's outputs on fixed inputs, beside the exported graphs (`export onnx
 //! --with-reference`): `reference.safetensors` holds, per graph and case, the inputs
 //! (`<graph>.<case>.in.<input>`) and what the bundle's own networks answer
-//! (`<graph>.<case>.out.<output>`), for `scripts/onnx_check.py` to compare ONNX Runtime with.
+//! (`<graph>.<case>.out.<output>`; the decoder's inner feature maps as
+//! `decoder.<case>.inner.generator_level_<i>`), for `scripts/onnx_check.py` to compare ONNX
+//! Runtime with.
 //!
 //! Cases: `template` (the bundle's template; the decoder on 8 frames of a real rollout) and
 //! `random` (a seeded perturbation of the template, random landmark displacements, random
 //! labels and profiles). The landmark step's reference is the rollout's frames 1 to 3.
 
 use super::OnnxExportError;
-use super::miadnet::{Join, identity_output, join_of};
+use super::miadnet::{Join, generator_level_name, identity_output, join_of};
 use crate::bundle::model::{Decoder, ModelBundle};
 use crate::nn::decoders::MeshDecoder;
 use crate::tensors::{NamedTensor, serialize};
@@ -132,13 +134,17 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
             }
             _ => random_delta(5, face.lm0.dim(1).map_err(reference_err)?, 18)?,
         };
-        let displacement = miad
-            .decode(&features, &delta, &face.lm0)
-            .and_then(|d| Ok((d * f64::from(bundle.normalizer.scale))?))
+        let (displacement, levels) = miad
+            .decode_with_levels(&features, &delta, &face.lm0)
             .map_err(reference_err)?;
+        let displacement =
+            (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
         tensors.push(named(dec("in", "delta_lm"), &delta)?);
         tensors.push(named(dec("in", "lm0"), &face.lm0)?);
         tensors.push(named(dec("out", "displacement"), &displacement)?);
+        for (level, map) in levels.iter().enumerate() {
+            tensors.push(named(dec("inner", &generator_level_name(level)), map)?);
+        }
     }
     tensors.extend(lstm_reference(
         bundle,
