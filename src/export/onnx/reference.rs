@@ -12,7 +12,8 @@
 use super::OnnxExportError;
 use super::miadnet::{Join, generator_level_name, identity_output, join_of};
 use crate::bundle::model::{Decoder, ModelBundle};
-use crate::nn::decoders::MeshDecoder;
+use crate::nn::decoders::miadnet::MiadNet;
+use crate::nn::decoders::{IdentityFeatures, MeshDecoder};
 use crate::tensors::{NamedTensor, serialize};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -88,68 +89,27 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
         .iter()
         .position(|l| l == "high_smile")
         .unwrap_or(0) as u32;
+    let template_face = Face::new(bundle, template.clone())?;
+    let random_face = Face::new(bundle, perturbed(&template, 0.1, 17)?)?;
+    let template_delta = rollout(bundle, &template_face.lm0, &[label], &[0])?
+        .narrow(1, 1, 8)
+        .and_then(|r| r.squeeze(0))
+        .and_then(|r| r.broadcast_sub(&template_face.lm0))
+        .map_err(reference_err)?;
+    let landmarks = bundle.topology.landmarks.len();
+    let random_delta = random_delta(5, landmarks, 18)?;
     let mut tensors = Vec::new();
-    let cases = [
-        ("template", Face::new(bundle, template.clone())?),
-        ("random", Face::new(bundle, perturbed(&template, 0.1, 17)?)?),
-    ];
-    for (case, face) in &cases {
-        let features = miad.encode(&face.neutral).map_err(reference_err)?;
-        let mut identity = Vec::new();
-        for level in 0..features.levels.len() {
-            let vertices = bundle.topology.levels[level].vertex_count;
-            let join = join_of(miad.config(), vertices);
-            let Some(name) = identity_output(level, join) else {
-                continue;
-            };
-            let value = match join {
-                Join::Skip => features
-                    .skip_parts
-                    .get(level)
-                    .cloned()
-                    .flatten()
-                    .ok_or_else(|| reference_err(format!("no skip part at level {level}")))?,
-                _ => features.levels[level].clone(),
-            };
-            identity.push((name, value));
-        }
-        let enc = |io: &str, name: &str| format!("encoder.{case}.{io}.{name}");
-        let dec = |io: &str, name: &str| format!("decoder.{case}.{io}.{name}");
-        let neutral_cm: Vec<f32> = face.neutral_cm.iter().flatten().copied().collect();
-        let neutral_cm = tensor(neutral_cm, &[face.neutral_cm.len(), 3])?;
-        tensors.push(named(enc("in", "neutral"), &neutral_cm)?);
-        tensors.push(named(enc("out", "lm0"), &face.lm0)?);
-        for (name, value) in &identity {
-            tensors.push(named(enc("out", name), value)?);
-            tensors.push(named(dec("in", name), value)?);
-        }
-        let delta = match *case {
-            "template" => {
-                let rolled = rollout(bundle, &face.lm0, &[label], &[0])?;
-                rolled
-                    .narrow(1, 1, 8)
-                    .and_then(|r| r.squeeze(0))
-                    .and_then(|r| r.broadcast_sub(&face.lm0))
-                    .map_err(reference_err)?
-            }
-            _ => random_delta(5, face.lm0.dim(1).map_err(reference_err)?, 18)?,
-        };
-        let (displacement, levels) = miad
-            .decode_with_levels(&features, &delta, &face.lm0)
-            .map_err(reference_err)?;
-        let displacement =
-            (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
-        tensors.push(named(dec("in", "delta_lm"), &delta)?);
-        tensors.push(named(dec("in", "lm0"), &face.lm0)?);
-        tensors.push(named(dec("out", "displacement"), &displacement)?);
-        for (level, map) in levels.iter().enumerate() {
-            tensors.push(named(dec("inner", &generator_level_name(level)), map)?);
-        }
+    for (case, face, delta) in [
+        ("template", &template_face, &template_delta),
+        ("random", &random_face, &random_delta),
+    ] {
+        tensors.extend(decoder_case(bundle, miad, case, face, delta)?);
     }
+    let pair = [&template_face, &template_face];
     tensors.extend(lstm_reference(
         bundle,
         "template",
-        &[&cases[0].1, &cases[0].1],
+        &pair,
         &[label, 0],
         &[0, 1],
     )?);
@@ -169,11 +129,74 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
     );
     meta.insert("lstm_steps".to_string(), LSTM_STEPS.to_string());
     let bytes = serialize(&tensors, &meta).map_err(reference_err)?;
-    let path = out.join(super::reference::REFERENCE_FILE);
+    let path = out.join(REFERENCE_FILE);
     crate::files::write_atomic(&path, &bytes).map_err(|e| OnnxExportError::Io {
         path,
         source: std::io::Error::other(e.to_string()),
     })
+}
+
+/// The encoder's outputs the decoder reads, by name, from Candle's features.
+fn identity_tensors(
+    bundle: &ModelBundle,
+    miad: &MiadNet,
+    features: &IdentityFeatures,
+) -> Result<Vec<(String, Tensor)>, OnnxExportError> {
+    let mut identity = Vec::new();
+    for level in 0..features.levels.len() {
+        let join = join_of(miad.config(), bundle.topology.levels[level].vertex_count);
+        let Some(name) = identity_output(level, join) else {
+            continue;
+        };
+        let value = match join {
+            Join::Skip => features
+                .skip_parts
+                .get(level)
+                .cloned()
+                .flatten()
+                .ok_or_else(|| reference_err(format!("no skip part at level {level}")))?,
+            _ => features.levels[level].clone(),
+        };
+        identity.push((name, value));
+    }
+    Ok(identity)
+}
+
+/// The encoder's and the decoder's case on one face: the neutral, its features, the frames'
+/// landmark displacements `delta` and what Candle decodes from them (with the generator's
+/// feature maps).
+fn decoder_case(
+    bundle: &ModelBundle,
+    miad: &MiadNet,
+    case: &str,
+    face: &Face,
+    delta: &Tensor,
+) -> Result<Vec<NamedTensor>, OnnxExportError> {
+    let features = miad.encode(&face.neutral).map_err(reference_err)?;
+    let enc = |io: &str, name: &str| format!("encoder.{case}.{io}.{name}");
+    let dec = |io: &str, name: &str| format!("decoder.{case}.{io}.{name}");
+    let neutral_cm: Vec<f32> = face.neutral_cm.iter().flatten().copied().collect();
+    let neutral_cm = tensor(neutral_cm, &[face.neutral_cm.len(), 3])?;
+    let mut tensors = vec![
+        named(enc("in", "neutral"), &neutral_cm)?,
+        named(enc("out", "lm0"), &face.lm0)?,
+    ];
+    for (name, value) in identity_tensors(bundle, miad, &features)? {
+        tensors.push(named(enc("out", &name), &value)?);
+        tensors.push(named(dec("in", &name), &value)?);
+    }
+    let (displacement, levels) = miad
+        .decode_with_levels(&features, delta, &face.lm0)
+        .map_err(reference_err)?;
+    let displacement =
+        (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
+    tensors.push(named(dec("in", "delta_lm"), delta)?);
+    tensors.push(named(dec("in", "lm0"), &face.lm0)?);
+    tensors.push(named(dec("out", "displacement"), &displacement)?);
+    for (level, map) in levels.iter().enumerate() {
+        tensors.push(named(dec("inner", &generator_level_name(level)), map)?);
+    }
+    Ok(tensors)
 }
 
 /// `[B, n, L, 3]` of the bundle's landmark generator.
