@@ -45,11 +45,11 @@ pub struct OrtPeer {
     /// `intra_op_num_threads` given to ORT: our rayon pool's size.
     pub threads: usize,
     /// By batch size.
-    pub ort_decode_ms_per_frame: BTreeMap<String, f64>,
+    pub ort_decode_ms_per_frame: BTreeMap<usize, f64>,
     /// The same run's fc4dfs decode figures the ratios use.
-    pub fc4dfs_decode_ms_per_frame: BTreeMap<String, f64>,
+    pub fc4dfs_decode_ms_per_frame: BTreeMap<usize, f64>,
     /// fc4dfs frames/s over ORT frames/s (ORT ms per frame over ours), by batch size.
-    pub fc4dfs_over_ort: BTreeMap<String, f64>,
+    pub fc4dfs_over_ort: BTreeMap<usize, f64>,
     /// The script's whole answer (per-call times, runs, ORT settings).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub script: Option<Value>,
@@ -70,7 +70,7 @@ pub struct OrtPeerRequest<'a> {
 /// peer is absent) and the whole [`OrtPeer`] under `ort_peer`.
 #[derive(Debug, Clone, Serialize)]
 pub struct OrtKeys {
-    pub ort_decode_ms_per_frame: Option<BTreeMap<String, f64>>,
+    pub ort_decode_ms_per_frame: Option<BTreeMap<usize, f64>>,
     pub fc4dfs_over_ort_b1: Option<f64>,
     pub fc4dfs_over_ort_b8: Option<f64>,
     pub ort_peer: OrtPeer,
@@ -78,12 +78,12 @@ pub struct OrtKeys {
 
 impl From<OrtPeer> for OrtKeys {
     fn from(peer: OrtPeer) -> Self {
-        let ratio = |b: &str| peer.fc4dfs_over_ort.get(b).copied();
+        let ratio = |b: usize| peer.fc4dfs_over_ort.get(&b).copied();
         Self {
             ort_decode_ms_per_frame: (peer.status == "measured")
                 .then(|| peer.ort_decode_ms_per_frame.clone()),
-            fc4dfs_over_ort_b1: ratio("1"),
-            fc4dfs_over_ort_b8: ratio("8"),
+            fc4dfs_over_ort_b1: ratio(1),
+            fc4dfs_over_ort_b8: ratio(8),
             ort_peer: peer,
         }
     }
@@ -97,11 +97,7 @@ fn python() -> String {
 pub fn ort_peer(req: &OrtPeerRequest, required: bool) -> Result<OrtPeer, OrtPeerError> {
     let python = python();
     let threads = rayon::current_num_threads();
-    let ours: BTreeMap<String, f64> = req
-        .fc4dfs_ms_per_frame
-        .iter()
-        .map(|(b, ms)| (b.to_string(), *ms))
-        .collect();
+    let ours = req.fc4dfs_ms_per_frame.clone();
     let absent = |reason: String| OrtPeer {
         status: "absent",
         reason: Some(reason),
@@ -124,16 +120,16 @@ pub fn ort_peer(req: &OrtPeerRequest, required: bool) -> Result<OrtPeer, OrtPeer
     let result = measure(req, &python, threads, &dir);
     let _ = std::fs::remove_dir_all(&dir);
     let script = result.map_err(OrtPeerError::Failed)?;
-    let ort_ms: BTreeMap<String, f64> = script
+    let ort_ms: BTreeMap<usize, f64> = script
         .get("decode_ms_per_frame")
         .and_then(Value::as_object)
         .into_iter()
         .flatten()
-        .filter_map(|(b, v)| Some((b.clone(), v.as_f64()?)))
+        .filter_map(|(b, v)| Some((b.parse().ok()?, v.as_f64()?)))
         .collect();
     let fc4dfs_over_ort = ort_ms
         .iter()
-        .filter_map(|(b, ort)| Some((b.clone(), ort / ours.get(b)?)))
+        .filter_map(|(b, ort)| Some((*b, ort / ours.get(b)?)))
         .collect();
     Ok(OrtPeer {
         status: "measured",
@@ -252,13 +248,13 @@ fn write_inputs(bundle: &ModelBundle, label: &str, dir: &Path) -> Result<PathBuf
 mod tests {
     use super::*;
 
-    fn peer(status: &'static str, ort: &[(&str, f64)], ours: &[(&str, f64)]) -> OrtPeer {
-        let map = |v: &[(&str, f64)]| v.iter().map(|(k, x)| (k.to_string(), *x)).collect();
-        let ort: BTreeMap<String, f64> = map(ort);
-        let ours: BTreeMap<String, f64> = map(ours);
+    fn peer(status: &'static str, ort: &[(usize, f64)], ours: &[(usize, f64)]) -> OrtPeer {
+        let map = |v: &[(usize, f64)]| v.iter().copied().collect();
+        let ort: BTreeMap<usize, f64> = map(ort);
+        let ours: BTreeMap<usize, f64> = map(ours);
         let ratios = ort
             .iter()
-            .filter_map(|(b, o)| Some((b.clone(), o / ours.get(b)?)))
+            .filter_map(|(b, o)| Some((*b, o / ours.get(b)?)))
             .collect();
         OrtPeer {
             status,
@@ -275,17 +271,13 @@ mod tests {
 
     #[test]
     fn the_headline_keys_are_the_ratios_of_the_same_run() {
-        let measured = peer(
-            "measured",
-            &[("1", 5.0), ("8", 6.0)],
-            &[("1", 4.0), ("8", 4.0)],
-        );
+        let measured = peer("measured", &[(1, 5.0), (8, 6.0)], &[(1, 4.0), (8, 4.0)]);
         let keys = serde_json::to_value(OrtKeys::from(measured)).unwrap();
         assert_eq!(keys["fc4dfs_over_ort_b1"], 1.25);
         assert_eq!(keys["fc4dfs_over_ort_b8"], 1.5);
         assert_eq!(keys["ort_decode_ms_per_frame"]["8"], 6.0);
         assert_eq!(keys["ort_peer"]["status"], "measured");
-        let keys = serde_json::to_value(OrtKeys::from(peer("absent", &[], &[("1", 4.0)]))).unwrap();
+        let keys = serde_json::to_value(OrtKeys::from(peer("absent", &[], &[(1, 4.0)]))).unwrap();
         assert!(keys["fc4dfs_over_ort_b1"].is_null());
         assert!(keys["ort_decode_ms_per_frame"].is_null());
         assert_eq!(keys["ort_peer"]["fc4dfs_decode_ms_per_frame"]["1"], 4.0);
