@@ -1,0 +1,255 @@
+//! Candle's outputs on fixed inputs, beside the exported graphs (`export onnx
+//! --with-reference`): `reference.safetensors` holds, per graph and case, the inputs
+//! (`<graph>.<case>.in.<input>`) and what the bundle's own networks answer
+//! (`<graph>.<case>.out.<output>`; the decoder's inner feature maps as
+//! `decoder.<case>.inner.generator_level_<i>`), for `scripts/onnx_check.py` to compare ONNX
+//! Runtime with.
+//!
+//! Cases: `template` (the bundle's template; the decoder on 8 frames of a real rollout) and
+//! `random` (a seeded perturbation of the template, random landmark displacements, random
+//! labels and profiles). The landmark step's reference is the rollout's frames 1 to 3.
+
+use super::OnnxExportError;
+use super::miadnet::{Join, generator_level_name, identity_output, join_of};
+use crate::bundle::model::{Decoder, ModelBundle};
+use crate::nn::decoders::miadnet::MiadNet;
+use crate::nn::decoders::{IdentityFeatures, MeshDecoder};
+use crate::tensors::{NamedTensor, serialize};
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// File name of the reference tensors.
+pub const REFERENCE_FILE: &str = "reference.safetensors";
+/// Landmark steps compared.
+pub const LSTM_STEPS: usize = 3;
+/// Frames of the rollouts the references are taken from.
+const ROLLOUT_FRAMES: usize = 30;
+const FPS: f32 = 30.0;
+
+fn reference_err(e: impl std::fmt::Display) -> OnnxExportError {
+    OnnxExportError::Reference(e.to_string())
+}
+
+/// A tensor's values with its shape.
+fn named(name: String, t: &Tensor) -> Result<NamedTensor, OnnxExportError> {
+    let values = t
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(reference_err)?;
+    Ok(NamedTensor::f32(name, t.dims().to_vec(), values))
+}
+
+fn tensor(values: Vec<f32>, dims: &[usize]) -> Result<Tensor, OnnxExportError> {
+    Tensor::from_vec(values, dims, &Device::Cpu).map_err(reference_err)
+}
+
+/// `points` with seeded Gaussian noise of `sigma` on every coordinate.
+fn perturbed(points: &[[f32; 3]], sigma: f32, seed: u64) -> Result<Vec<[f32; 3]>, OnnxExportError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let normal = Normal::new(0.0, sigma).map_err(reference_err)?;
+    Ok(points
+        .iter()
+        .map(|p| std::array::from_fn(|k| p[k] + normal.sample(&mut rng)))
+        .collect())
+}
+
+/// The bundle's networks on one neutral: its normalised tensors and landmarks.
+struct Face {
+    neutral_cm: Vec<[f32; 3]>,
+    neutral: Tensor,
+    lm0: Tensor,
+}
+
+impl Face {
+    fn new(bundle: &ModelBundle, neutral_cm: Vec<[f32; 3]>) -> Result<Self, OnnxExportError> {
+        let norm = &bundle.normalizer;
+        let lms = crate::mesh::gather_points(&neutral_cm, &bundle.topology.landmarks);
+        let neutral = tensor(norm.normalize_flat(&neutral_cm), &[1, neutral_cm.len(), 3])?;
+        let lm0 = tensor(norm.normalize_flat(&lms), &[1, lms.len(), 3])?;
+        Ok(Self {
+            neutral_cm,
+            neutral,
+            lm0,
+        })
+    }
+}
+
+/// Computes every reference and writes [`REFERENCE_FILE`] into `out`.
+pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExportError> {
+    let Decoder::Miad(miad) = &bundle.decoder else {
+        return Err(OnnxExportError::Unsupported("the pca decoder".into()));
+    };
+    let template = bundle.topology.template.vertices.clone();
+    let label = bundle
+        .labels
+        .iter()
+        .position(|l| l == "high_smile")
+        .unwrap_or(0) as u32;
+    let template_face = Face::new(bundle, template.clone())?;
+    let random_face = Face::new(bundle, perturbed(&template, 0.1, 17)?)?;
+    let template_delta = rollout(bundle, &template_face.lm0, &[label], &[0])?
+        .narrow(1, 1, 8)
+        .and_then(|r| r.squeeze(0))
+        .and_then(|r| r.broadcast_sub(&template_face.lm0))
+        .map_err(reference_err)?;
+    let landmarks = bundle.topology.landmarks.len();
+    let random_delta = random_delta(5, landmarks, 18)?;
+    let mut tensors = Vec::new();
+    for (case, face, delta) in [
+        ("template", &template_face, &template_delta),
+        ("random", &random_face, &random_delta),
+    ] {
+        tensors.extend(decoder_case(bundle, miad, case, face, delta)?);
+    }
+    let pair = [&template_face, &template_face];
+    tensors.extend(lstm_reference(
+        bundle,
+        "template",
+        &pair,
+        &[label, 0],
+        &[0, 1],
+    )?);
+    let faces: Vec<Face> = (0..3)
+        .map(|i| Face::new(bundle, perturbed(&template, 0.2, 30 + i)?))
+        .collect::<Result<_, _>>()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    let n_labels = bundle.labels.len() as u32;
+    let labels: Vec<u32> = (0..3).map(|_| rng.random_range(0..n_labels)).collect();
+    let profiles: Vec<u32> = (0..3).map(|_| rng.random_range(0..2)).collect();
+    let refs: Vec<&Face> = faces.iter().collect();
+    tensors.extend(lstm_reference(bundle, "random", &refs, &labels, &profiles)?);
+    let mut meta = BTreeMap::new();
+    meta.insert(
+        "normalizer_scale".to_string(),
+        bundle.normalizer.scale.to_string(),
+    );
+    meta.insert("lstm_steps".to_string(), LSTM_STEPS.to_string());
+    let bytes = serialize(&tensors, &meta).map_err(reference_err)?;
+    let path = out.join(REFERENCE_FILE);
+    crate::files::write_atomic(&path, &bytes).map_err(|e| OnnxExportError::Io {
+        path,
+        source: std::io::Error::other(e.to_string()),
+    })
+}
+
+/// The encoder's outputs the decoder reads, by name, from Candle's features.
+fn identity_tensors(
+    bundle: &ModelBundle,
+    miad: &MiadNet,
+    features: &IdentityFeatures,
+) -> Result<Vec<(String, Tensor)>, OnnxExportError> {
+    let mut identity = Vec::new();
+    for level in 0..features.levels.len() {
+        let join = join_of(miad.config(), bundle.topology.levels[level].vertex_count);
+        let Some(name) = identity_output(level, join) else {
+            continue;
+        };
+        let value = match join {
+            Join::Skip => features
+                .skip_parts
+                .get(level)
+                .cloned()
+                .flatten()
+                .ok_or_else(|| reference_err(format!("no skip part at level {level}")))?,
+            _ => features.levels[level].clone(),
+        };
+        identity.push((name, value));
+    }
+    Ok(identity)
+}
+
+/// The encoder's and the decoder's case on one face: the neutral, its features, the frames'
+/// landmark displacements `delta` and what Candle decodes from them (with the generator's
+/// feature maps).
+fn decoder_case(
+    bundle: &ModelBundle,
+    miad: &MiadNet,
+    case: &str,
+    face: &Face,
+    delta: &Tensor,
+) -> Result<Vec<NamedTensor>, OnnxExportError> {
+    let features = miad.encode(&face.neutral).map_err(reference_err)?;
+    let enc = |io: &str, name: &str| format!("encoder.{case}.{io}.{name}");
+    let dec = |io: &str, name: &str| format!("decoder.{case}.{io}.{name}");
+    let neutral_cm: Vec<f32> = face.neutral_cm.iter().flatten().copied().collect();
+    let neutral_cm = tensor(neutral_cm, &[face.neutral_cm.len(), 3])?;
+    let mut tensors = vec![
+        named(enc("in", "neutral"), &neutral_cm)?,
+        named(enc("out", "lm0"), &face.lm0)?,
+    ];
+    for (name, value) in identity_tensors(bundle, miad, &features)? {
+        tensors.push(named(enc("out", &name), &value)?);
+        tensors.push(named(dec("in", &name), &value)?);
+    }
+    let (displacement, levels) = miad
+        .decode_with_levels(&features, delta, &face.lm0)
+        .map_err(reference_err)?;
+    let displacement =
+        (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
+    tensors.push(named(dec("in", "delta_lm"), delta)?);
+    tensors.push(named(dec("in", "lm0"), &face.lm0)?);
+    tensors.push(named(dec("out", "displacement"), &displacement)?);
+    for (level, map) in levels.iter().enumerate() {
+        tensors.push(named(dec("inner", &generator_level_name(level)), map)?);
+    }
+    Ok(tensors)
+}
+
+/// `[B, n, L, 3]` of the bundle's landmark generator.
+fn rollout(
+    bundle: &ModelBundle,
+    lm0: &Tensor,
+    labels: &[u32],
+    profiles: &[u32],
+) -> Result<Tensor, OnnxExportError> {
+    bundle
+        .landmarks
+        .rollout(lm0, labels, profiles, ROLLOUT_FRAMES, FPS)
+        .map_err(reference_err)
+}
+
+/// Seeded landmark displacements `[frames, L, 3]` of the size seen in training (normalised).
+fn random_delta(frames: usize, landmarks: usize, seed: u64) -> Result<Tensor, OnnxExportError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let normal = Normal::new(0.0f32, 0.05).map_err(reference_err)?;
+    let values = (0..frames * landmarks * 3)
+        .map(|_| normal.sample(&mut rng))
+        .collect();
+    tensor(values, &[frames, landmarks, 3])
+}
+
+/// The landmark step's case: a batch of faces, labels and profiles, and the rollout's frames
+/// 1..=[`LSTM_STEPS`] `[steps, B, L, 3]`.
+fn lstm_reference(
+    bundle: &ModelBundle,
+    case: &str,
+    faces: &[&Face],
+    labels: &[u32],
+    profiles: &[u32],
+) -> Result<Vec<NamedTensor>, OnnxExportError> {
+    let lms: Vec<&Tensor> = faces.iter().map(|f| &f.lm0).collect();
+    let lm0 = Tensor::cat(&lms, 0).map_err(reference_err)?;
+    let rolled = rollout(bundle, &lm0, labels, profiles)?;
+    let steps = rolled
+        .narrow(1, 1, LSTM_STEPS)
+        .and_then(|s| s.transpose(0, 1))
+        .and_then(|s| s.contiguous())
+        .map_err(reference_err)?;
+    let key = |io: &str, name: &str| format!("fc_lstm_step.{case}.{io}.{name}");
+    let batch = labels.len();
+    Ok(vec![
+        named(key("in", "lm0"), &lm0)?,
+        NamedTensor::u32(key("in", "label"), vec![batch], labels.to_vec()),
+        NamedTensor::u32(key("in", "profile"), vec![batch], profiles.to_vec()),
+        NamedTensor::f32(
+            key("in", "frame_count"),
+            vec![batch],
+            vec![ROLLOUT_FRAMES as f32; batch],
+        ),
+        named(key("out", "lm_steps"), &steps)?,
+    ])
+}
