@@ -157,9 +157,11 @@ pub struct BenchReport {
     pub meta: Meta,
     /// Reasons to distrust these figures (debug build, quick mode, busy machine, failed requests).
     pub warnings: Vec<String>,
-    /// The decoder's FLOPs per frame (work that grows with the frames only; 2 per
+    /// The decoder's FLOPs per frame as it runs (work that grows with the frames only; 2 per
     /// multiply-add); `null` for the PCA decoder.
     pub decode_flops_per_frame: Option<u64>,
+    /// The same for the layers' maths as written (`decoder.dense_decode_flops_per_frame`).
+    pub dense_decode_flops_per_frame: Option<u64>,
     /// FLOPs done once per neutral (`encode`: the identity encoder and the skip joins'
     /// identity shares), counted apart.
     pub encode_flops: Option<u64>,
@@ -273,6 +275,10 @@ pub struct DecoderReport {
     pub decode_flops_per_frame: Option<u64>,
     /// `MiadNet::encode_flops`: once per neutral; `null` for the PCA decoder.
     pub encode_flops: Option<u64>,
+    /// `MiadNet::dense_decode_flops_per_frame`: the layers' maths as written (every conv a
+    /// gather, then a product over the fine rows), what the training path and a plain ONNX graph
+    /// do; the frozen decoder's slot-first up-sampling does `decode_flops_per_frame`.
+    pub dense_decode_flops_per_frame: Option<u64>,
     pub runs: usize,
     /// `encode` of one new neutral (once per neutral: the template's and recent custom
     /// neutrals' features are cached).
@@ -523,6 +529,7 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         meta,
         warnings,
         decode_flops_per_frame: decoder.decode_flops_per_frame,
+        dense_decode_flops_per_frame: decoder.dense_decode_flops_per_frame,
         encode_flops: decoder.encode_flops,
         ttff_first_generated_ms: FirstGenerated {
             in_process: pipeline.ttff_ms,
@@ -831,12 +838,13 @@ impl<'a> Components<'a> {
         let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
         let longest = DECODE_BATCHES.iter().copied().max().unwrap_or(1);
         let rolled = self.rollout(longest.max(REQUEST_FRAMES) + 1)?;
-        let (flops, encode_flops) = match &bundle.decoder {
+        let (flops, encode_flops, dense_flops) = match &bundle.decoder {
             Decoder::Miad(m) => (
                 Some(m.decode_flops_per_frame() as u64),
                 Some(m.encode_flops() as u64),
+                Some(m.dense_decode_flops_per_frame() as u64),
             ),
-            Decoder::Pca(_) => (None, None),
+            Decoder::Pca(_) => (None, None, None),
         };
         let mut batches = Vec::new();
         for batch in DECODE_BATCHES {
@@ -874,6 +882,7 @@ impl<'a> Components<'a> {
             variant: bundle.decoder_variant_name().to_string(),
             decode_flops_per_frame: flops,
             encode_flops,
+            dense_decode_flops_per_frame: dense_flops,
             runs: runs.max(1),
             encode_ms,
             batches,

@@ -78,6 +78,7 @@ fn quick_bench_reports_every_figure() {
         "/decoder/encode_flops",
         "/decoder/fixed_chunk_decode_ms",
         "/decode_flops_per_frame",
+        "/dense_decode_flops_per_frame",
         "/encode_flops",
         "/ttff_first_generated_ms/in_process",
         "/ttff_first_generated_ms/http",
@@ -96,6 +97,10 @@ fn quick_bench_reports_every_figure() {
     assert_eq!(
         report["decode_flops_per_frame"], report["decoder"]["decode_flops_per_frame"],
         "the headline is the decoder's per-frame count"
+    );
+    // a bundle's decoder is frozen: its slot-first up-sampling does less than the dense maths
+    assert!(
+        report["decode_flops_per_frame"].as_f64() < report["dense_decode_flops_per_frame"].as_f64()
     );
     let pipeline = &report["in_process"]["pipeline"];
     assert!(pipeline["ttff_ms"].as_f64() > pipeline["neutral_frame_ms"].as_f64());
