@@ -12,6 +12,7 @@ pub mod eval;
 pub mod export;
 pub mod face_model;
 pub mod files;
+pub mod fit;
 pub mod mesh;
 pub mod nn;
 pub mod pipeline;

@@ -36,6 +36,8 @@ pub enum ObjErrorKind {
     TooManyVertices,
     #[error("more than {limit} vertices (the most this reader was asked to accept)")]
     VertexLimit { limit: usize },
+    #[error("more than {limit} triangles (the most this reader was asked to accept)")]
+    FaceLimit { limit: usize },
 }
 
 /// An OBJ reading failure; each names the file (or the caller's name for a string).
@@ -99,6 +101,20 @@ pub fn parse_obj_vertices(
     parse_lines(text.as_bytes(), parser).map(|mesh| mesh.vertices)
 }
 
+/// [`parse_obj`] with at most `max_vertices` vertices and `max_faces` triangles (after
+/// triangulation): more is an error at the first line past a limit (a user's mesh).
+pub fn parse_obj_limited(
+    text: &str,
+    name: &str,
+    max_vertices: usize,
+    max_faces: usize,
+) -> Result<Mesh, ObjError> {
+    let mut parser = Parser::new(name);
+    parser.max_vertices = max_vertices;
+    parser.max_faces = max_faces;
+    parse_lines(text.as_bytes(), parser)
+}
+
 /// Read OBJ from any buffered reader; `name` appears in error messages.
 ///
 /// Bytes that are not UTF-8 are tolerated in ignored statements and comments.
@@ -139,6 +155,8 @@ struct Parser<'n> {
     corners: Vec<u32>,
     /// Vertices past this many are an error.
     max_vertices: usize,
+    /// Triangles past this many are an error.
+    max_faces: usize,
     /// Whether faces are triangulated and kept, or only checked.
     keep_faces: bool,
 }
@@ -152,6 +170,7 @@ impl<'n> Parser<'n> {
             line_no: 0,
             corners: Vec::new(),
             max_vertices: u32::MAX as usize,
+            max_faces: usize::MAX,
             keep_faces: true,
         }
     }
@@ -213,6 +232,11 @@ impl<'n> Parser<'n> {
             return Err(ObjErrorKind::TooFewFaceVertices { count });
         }
         if self.keep_faces {
+            if self.mesh.faces.len() + count - 2 > self.max_faces {
+                return Err(ObjErrorKind::FaceLimit {
+                    limit: self.max_faces,
+                });
+            }
             fan_triangulate(&self.corners, &mut self.mesh.faces);
         }
         Ok(())

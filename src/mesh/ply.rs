@@ -95,6 +95,12 @@ pub enum PlyErrorKind {
     IndexOutOfRange { index: i64, vertex_count: usize },
     #[error("face has {count} vertices, expected at least 3")]
     TooFewFaceVertices { count: usize },
+    #[error("{count} {what}, more than the {limit} this reader was asked to accept")]
+    Limit {
+        what: &'static str,
+        count: u64,
+        limit: usize,
+    },
 }
 
 /// A PLY reading failure; each names the file (or the caller's name).
@@ -159,6 +165,53 @@ pub fn parse_ply(bytes: &[u8], name: &str) -> Result<Mesh, PlyError> {
         at,
         kind,
     })
+}
+
+/// [`parse_ply`] with at most `max_vertices` vertices and `max_faces` triangles: the header's
+/// counts are checked before anything is read or reserved (a user's mesh: `docs/api.md`).
+pub fn parse_ply_limited(
+    bytes: &[u8],
+    name: &str,
+    max_vertices: usize,
+    max_faces: usize,
+) -> Result<Mesh, PlyError> {
+    let fail = |(at, kind)| PlyError::Parse {
+        file: name.to_string(),
+        at,
+        kind,
+    };
+    let header = parse_header(bytes).map_err(fail)?;
+    for (element, what, limit) in [
+        ("vertex", "vertices", max_vertices),
+        ("face", "faces", max_faces),
+    ] {
+        if let Some(e) = header.elements.iter().find(|e| e.name == element)
+            && e.count > limit as u64
+        {
+            let at = Location::Line(header.end_line);
+            return Err(fail((
+                at,
+                PlyErrorKind::Limit {
+                    what,
+                    count: e.count,
+                    limit,
+                },
+            )));
+        }
+    }
+    let mesh = parse_inner(bytes).map_err(fail)?;
+    if mesh.faces.len() > max_faces {
+        let at = Location::Line(header.end_line);
+        return Err(fail((
+            at,
+            PlyErrorKind::Limit {
+                what: "triangles",
+                count: mesh.faces.len() as u64,
+                limit: max_faces,
+            },
+        )));
+    }
+    Ok(mesh)
 }
 
 fn parse_inner(bytes: &[u8]) -> Result<Mesh, Fail> {

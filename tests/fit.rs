@@ -1,0 +1,189 @@
+//! The any-topology fit on meshes made from the ICT model (an identity's face cut to another
+//! region, re-triangulated, shuffled and moved by a random similarity): the fitted surface
+//! against the original, the carried-back animation against the template-topology animation of
+//! the same identity, with landmarks and without, and the refusals (sphere, cube, upside down).
+
+use fc4dfs::core::{GenerateParams, Generator, OutputKind, Profile};
+use fc4dfs::face_model::{FaceModel, Region};
+use fc4dfs::fit::synthetic::{Recipe, SyntheticFace, make};
+use fc4dfs::fit::{Fit, FitError, FitModel, FitOptions, Similarity, fit};
+use fc4dfs::mesh::Mesh;
+use fc4dfs::mesh::sampling::TriangleGrid;
+use fc4dfs::pipeline::BundleGenerator;
+use std::sync::OnceLock;
+
+struct Models {
+    full: FaceModel,
+    narrow: FaceModel,
+    fit: FitModel,
+}
+
+fn models() -> Option<&'static Models> {
+    static CELL: OnceLock<Option<Models>> = OnceLock::new();
+    CELL.get_or_init(|| {
+        let path = fc4dfs::face_model_path();
+        if !path.exists() {
+            assert!(
+                std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
+                "face model required but missing at {}",
+                path.display()
+            );
+            eprintln!(
+                "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
+                path.display()
+            );
+            return None;
+        }
+        let full = FaceModel::load(&path, Region::Full).unwrap();
+        let narrow = FaceModel::load(&path, Region::Narrow).unwrap();
+        let fit = FitModel::from_face_model(&narrow).unwrap();
+        Some(Models { full, narrow, fit })
+    })
+    .as_ref()
+}
+
+fn generator() -> &'static BundleGenerator {
+    static GEN: OnceLock<BundleGenerator> = OnceLock::new();
+    GEN.get_or_init(|| BundleGenerator::load(std::path::Path::new("models/default")).unwrap())
+}
+
+/// Identity `id`'s face on a region of the model.
+fn identity_face(model: &FaceModel, id: u64) -> Mesh {
+    let c = model.sample_identity(11, id);
+    Mesh::new(
+        model.identity_neutral(&c).unwrap(),
+        model.neutral.faces.clone(),
+    )
+}
+
+fn recipe(trim_rings: usize, split: usize, seed: u64) -> Recipe {
+    Recipe {
+        trim_rings,
+        split,
+        scale: (0.01, 100.0),
+        max_yaw_degrees: 30.0,
+        translation: 50.0,
+        seed,
+    }
+}
+
+/// The template's 68 landmark points on the made mesh (where they lie on the original).
+fn landmarks_of(face: &SyntheticFace, original: &Mesh, ids: &[u32]) -> Vec<[f32; 3]> {
+    ids.iter()
+        .map(|&i| {
+            let p = original.vertices[i as usize].map(f64::from);
+            face.truth.apply(p).map(|x| x as f32)
+        })
+        .collect()
+}
+
+/// Distances (mm) of the fitted neutral's vertices to the original surface, in the original's
+/// frame and units, sorted.
+fn surface_errors(fit: &Fit, truth: &Similarity, original: &Mesh, mm: f64) -> Vec<f64> {
+    let grid = TriangleGrid::new(original).unwrap();
+    let mut d: Vec<f64> = fit
+        .neutral_in_user_frame()
+        .iter()
+        .map(|p| {
+            let q = truth.invert(p.map(f64::from));
+            let (t, b) = grid.nearest(q);
+            let f = original.faces[t].map(|i| original.vertices[i as usize].map(f64::from));
+            let c: [f64; 3] =
+                std::array::from_fn(|k| b[0] * f[0][k] + b[1] * f[1][k] + b[2] * f[2][k]);
+            ((0..3).map(|k| (q[k] - c[k]).powi(2)).sum::<f64>()).sqrt() * mm
+        })
+        .collect();
+    d.sort_by(f64::total_cmp);
+    d
+}
+
+fn mean(d: &[f64]) -> f64 {
+    d.iter().sum::<f64>() / d.len().max(1) as f64
+}
+
+fn p95(sorted: &[f64]) -> f64 {
+    sorted[((sorted.len() as f64 * 0.95) as usize).min(sorted.len() - 1)]
+}
+
+fn displacements(neutral: &[[f32; 3]]) -> Vec<Vec<[f32; 3]>> {
+    let params = GenerateParams {
+        label: "mouth_open".into(),
+        profile: Profile::Hold,
+        frames: 4,
+        fps: 30.0,
+        neutral: Some(neutral.to_vec()),
+        intensity: 1.0,
+        output: OutputKind::Displacements,
+        include_landmarks: false,
+    };
+    generator()
+        .generate_all(&params)
+        .unwrap()
+        .into_iter()
+        .map(|f| f.values)
+        .collect()
+}
+
+/// Mean distance (mm, original units) between the carried-back animation and the template
+/// animation of the true identity interpolated to the user's vertices.
+fn carry_error(fit: &Fit, face: &SyntheticFace, truth_neutral: &[[f32; 3]], mm: f64) -> f64 {
+    let want = displacements(truth_neutral);
+    let got = displacements(&fit.neutral);
+    let mut total = 0.0;
+    let mut count = 0usize;
+    for (w, g) in want.iter().zip(&got).skip(1) {
+        let carried = fit.correspondence.carry(g);
+        for (u, (ids, weights)) in face.origin.iter().enumerate() {
+            let truth: [f64; 3] = std::array::from_fn(|k| {
+                (0..3)
+                    .map(|c| f64::from(weights[c]) * f64::from(w[ids[c] as usize][k]))
+                    .sum()
+            });
+            let back = face.truth.invert_direction(carried[u].map(f64::from));
+            let back = back.map(|x| x / face.truth.scale);
+            total += ((0..3).map(|k| (back[k] - truth[k]).powi(2)).sum::<f64>()).sqrt();
+            count += 1;
+        }
+    }
+    total / count.max(1) as f64 * mm
+}
+
+fn check_consistency(trim: usize, split: usize, seed: u64, with_landmarks: bool) {
+    let Some(m) = models() else { return };
+    let narrow = identity_face(&m.narrow, seed);
+    let face = make(&narrow, &recipe(trim, split, seed));
+    let landmarks = with_landmarks.then(|| landmarks_of(&face, &narrow, &m.fit.landmarks));
+    let started = std::time::Instant::now();
+    let fit = fit(
+        &m.fit,
+        &face.mesh,
+        landmarks.as_deref(),
+        &FitOptions::default(),
+    )
+    .unwrap();
+    let surface = surface_errors(&fit, &face.truth, &narrow, m.fit.mm_per_unit);
+    let carry = carry_error(&fit, &face, &narrow.vertices, m.fit.mm_per_unit);
+    eprintln!(
+        "trim {trim} split {split} seed {seed} landmarks {with_landmarks}: {} vertices, scale {:.3}, surface {:.3} mm mean {:.3} p95, carry {carry:.3} mm, report {:?}, {:.1}s",
+        face.mesh.vertices.len(),
+        face.truth.scale,
+        mean(&surface),
+        p95(&surface),
+        fit.report,
+        started.elapsed().as_secs_f64()
+    );
+    assert!(mean(&surface) < 0.5, "surface mean {}", mean(&surface));
+    assert!(p95(&surface) < 2.0, "surface p95 {}", p95(&surface));
+    assert!(carry < 0.3, "carry {carry}");
+    assert!((fit.to_user.scale / face.truth.scale - 1.0).abs() < 0.05);
+}
+
+#[test]
+fn trimmed_narrow_face_split_in_two_fits_without_landmarks() {
+    check_consistency(3, 2, 1, false);
+}
+
+#[test]
+fn trimmed_narrow_face_split_in_two_fits_with_landmarks() {
+    check_consistency(3, 2, 2, true);
+}
