@@ -29,6 +29,8 @@ enum Command {
     Bundle(cli::bundle::BundleArgs),
     /// Performance figures (docs/performance.md): model, pipeline and loopback HTTP benchmarks.
     Bench(cli::bench::BenchArgs),
+    /// Fit the template to a user's face mesh of any topology (docs/fitting.md).
+    Fit(cli::fit::FitArgs),
     /// Generate one sequence offline through the serving pipeline.
     Generate(cli::generate::GenerateArgs),
     /// Train a network of the bundle.
@@ -55,6 +57,7 @@ fn main() {
         Command::Bundle(args) => cli::bundle::run(args),
         Command::Bench(args) => cli::bench::run(args),
         Command::Generate(args) => cli::generate::run(args),
+        Command::Fit(args) => cli::fit::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Data(args) => cli::data::run(args),
     };

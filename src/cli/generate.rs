@@ -12,6 +12,8 @@ use fc4dfs::arkit::ARKIT_NAMES;
 use fc4dfs::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec, RigFrame};
 use fc4dfs::export::arkit::{self, ArkitDocument, CurveHeader, live_link_csv};
 use fc4dfs::export::{SequenceHeader, fc4d, glb, ndjson, obj_dir, output_kind_name};
+use fc4dfs::fit::{Fit, FitOptions};
+use fc4dfs::mesh::Mesh;
 use fc4dfs::pipeline::BundleGenerator;
 
 /// Output formats of `generate`.
@@ -58,9 +60,14 @@ pub struct GenerateArgs {
     pub duration: Option<f32>,
     #[arg(long, default_value_t = 30.0, env = "FC4DFS_FPS")]
     pub fps: f32,
-    /// Neutral mesh (OBJ/PLY in template vertex order, bundle units); omitted: the template.
+    /// Neutral mesh: OBJ/PLY in template vertex order (bundle units), or a face mesh of any
+    /// topology, units and frame (OBJ, PLY, GLB), which is fitted first (docs/fitting.md) and
+    /// answered in its own topology; omitted: the template.
     #[arg(long, env = "FC4DFS_NEUTRAL")]
     pub neutral: Option<PathBuf>,
+    /// 68 landmarks of an any-topology neutral (see `fc4dfs fit --landmarks`).
+    #[arg(long, env = "FC4DFS_LANDMARKS", requires = "neutral")]
+    pub landmarks: Option<PathBuf>,
     #[arg(long, default_value_t = 1.0, env = "FC4DFS_INTENSITY")]
     pub intensity: f32,
     /// Write displacements from the neutral instead of positions (ndjson, fc4d).
@@ -81,6 +88,42 @@ pub struct GenerateArgs {
     /// Model bundle directory.
     #[arg(long, default_value = "models/default", env = "FC4DFS_MODEL")]
     pub model: PathBuf,
+    #[command(flatten)]
+    pub fit: super::fit::FitSource,
+}
+
+/// A neutral of another topology: its mesh and its fit.
+struct Retarget {
+    mesh: Mesh,
+    fit: Fit,
+}
+
+/// The neutral of `--neutral`: template-order vertices as they are, anything else fitted.
+fn neutral_of(
+    args: &GenerateArgs,
+    generator: &BundleGenerator,
+) -> anyhow::Result<(Option<Vec<[f32; 3]>>, Option<Retarget>)> {
+    let Some(path) = &args.neutral else {
+        return Ok((None, None));
+    };
+    let mesh = super::fit::read_mesh_file(path, args.fit.limits())?;
+    let template = generator.template();
+    if args.landmarks.is_none() && mesh.faces == template.faces {
+        return Ok((Some(mesh.vertices), None));
+    }
+    let region = generator.bundle().manifest.topology.region.clone();
+    let model = super::fit::load_fit_model(&args.fit.face_model, &region, template)?;
+    let landmarks = match &args.landmarks {
+        Some(p) => Some(super::fit::read_landmarks(p, &mesh, model.landmarks.len())?),
+        None => None,
+    };
+    let fit = fc4dfs::fit::fit(&model, &mesh, landmarks.as_deref(), &FitOptions::default())?;
+    tracing::info!(
+        residual_mm_mean = fit.report.residual_mm_mean,
+        coverage = fit.report.coverage,
+        "neutral fitted"
+    );
+    Ok((Some(fit.neutral.clone()), Some(Retarget { mesh, fit })))
 }
 
 fn format_of(args: &GenerateArgs) -> FormatArg {
@@ -99,10 +142,7 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     let generator = BundleGenerator::load(&args.model)
         .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", args.model.display()))?;
     let format = format_of(&args);
-    let neutral = match &args.neutral {
-        Some(path) => Some(fc4dfs::mesh::read_mesh(path)?.vertices),
-        None => None,
-    };
+    let (neutral, retarget) = neutral_of(&args, &generator)?;
     let curves =
         args.rig == RigArg::Arkit || matches!(format, FormatArg::Arkit | FormatArg::LivelinkCsv);
     if curves && matches!(format, FormatArg::ObjDir | FormatArg::Fc4d) {
@@ -136,17 +176,38 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     generator.validate(&params)?;
     let started = std::time::Instant::now();
     let frames = generator.generate_all(&params)?;
+    let frame_count = frames.len();
     let base: Vec<[f32; 3]> = params
         .neutral
         .clone()
         .unwrap_or_else(|| generator.template().vertices.clone());
     if curves {
-        write_curves(&generator, &params, &base, &frames, format, &args.out)?;
+        write_curves(
+            &generator,
+            &params,
+            &base,
+            &frames,
+            format,
+            &args.out,
+            retarget.as_ref(),
+        )?;
     } else {
-        write_output(&generator, &params, &base, &frames, format, &args.out)?;
+        let (frames, base, faces) = match &retarget {
+            Some(r) => (
+                frames
+                    .iter()
+                    .map(|f| r.fit.carry_frame(&r.mesh.vertices, f, params.output))
+                    .collect(),
+                r.mesh.vertices.clone(),
+                r.mesh.faces.clone(),
+            ),
+            None => (frames, base, generator.template().faces.clone()),
+        };
+        let mesh = Mesh::new(base, faces);
+        write_output(&generator, &params, &mesh, &frames, format, &args.out)?;
     }
     tracing::info!(
-        frames = frames.len(),
+        frames = frame_count,
         seconds = started.elapsed().as_secs_f64(),
         out = %args.out.display(),
         "generated"
@@ -162,6 +223,7 @@ fn write_curves(
     frames: &[Frame],
     format: FormatArg,
     out: &std::path::Path,
+    retarget: Option<&Retarget>,
 ) -> anyhow::Result<()> {
     let basis = generator.arkit().ok_or_else(|| {
         anyhow::anyhow!("this bundle has no ARKit basis (arkit_basis.safetensors); rebuild it with `fc4dfs template build`")
@@ -213,12 +275,20 @@ fn write_curves(
             write(&text)?
         }
         FormatArg::Glb => {
-            let targets = rig.shapes();
+            let mut targets = rig.shapes();
+            let (mut neutral, mut faces) = (neutral, &generator.template().faces);
+            if let Some(r) = retarget {
+                targets = targets
+                    .iter()
+                    .map(|t| r.fit.correspondence.carry(t))
+                    .collect();
+                (neutral, faces) = (&r.mesh.vertices, &r.mesh.faces);
+            }
             let weights: Vec<Vec<f32>> = solved.iter().map(|f| f.weights.clone()).collect();
             let bytes = glb::write_rig_glb(&glb::RigGlbInput {
                 name: &params.label,
                 neutral,
-                faces: &generator.template().faces,
+                faces,
                 target_names: &ARKIT_NAMES,
                 targets: &targets,
                 weights: &weights,
@@ -234,23 +304,24 @@ fn write_curves(
     Ok(())
 }
 
+/// Vertex outputs on `mesh` (the neutral and the faces of the frames' topology).
 fn write_output(
     generator: &BundleGenerator,
     params: &GenerateParams,
-    neutral: &[[f32; 3]],
+    mesh: &Mesh,
     frames: &[Frame],
     format: FormatArg,
     out: &std::path::Path,
 ) -> anyhow::Result<()> {
     let info = generator.info();
-    let faces = &generator.template().faces;
+    let (neutral, faces) = (mesh.vertices.as_slice(), &mesh.faces);
     let header = SequenceHeader {
         model: info.name.clone(),
         label: params.label.clone(),
         profile: params.profile.as_str().to_string(),
         frames: frames.len(),
         fps: params.fps,
-        vertex_count: info.vertex_count,
+        vertex_count: mesh.vertices.len(),
         landmark_count: if params.include_landmarks {
             info.landmark_count
         } else {
@@ -288,7 +359,7 @@ fn write_output(
         }
         FormatArg::Fc4d => {
             let h = fc4d::Fc4dHeader::new(
-                info.vertex_count as u32,
+                mesh.vertices.len() as u32,
                 params
                     .include_landmarks
                     .then_some(info.landmark_count as u32),

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bundle;
 pub mod data;
 pub mod eval;
+pub mod fit;
 pub mod generate;
 pub mod render;
 pub mod serve;

@@ -61,6 +61,13 @@ pub struct ServeArgs {
     /// waits (within the request deadline) for room.
     #[arg(long, env = "FC4DFS_RESPONSE_BUDGET_MB", default_value_t = 256)]
     pub response_budget_mb: usize,
+    /// The face model and limits of `neutral.mesh` requests (any topology, docs/fitting.md);
+    /// without the face model file the server answers them 422.
+    #[command(flatten)]
+    pub fit: super::fit::FitSource,
+    /// Fits of `neutral.mesh` requests kept, by a hash of the mesh.
+    #[arg(long, env = "FC4DFS_FIT_CACHE", default_value_t = fc4dfs::server::fitting::DEFAULT_FIT_CACHE)]
+    pub fit_cache: usize,
 }
 
 impl ServeArgs {
@@ -103,10 +110,36 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .thread_name("fc4dfs-http")
         .build()
         .map_err(|e| anyhow::anyhow!("cannot start the async runtime: {e}"))?;
-    let model = args.model.clone();
-    runtime.block_on(server::run_with_loader(config, move || {
-        load_generator(&model)
+    runtime.block_on(server::run_with_fitting_loader(config, move || {
+        let generator = load_generator(&args.model)?;
+        let fitting = load_fitting(&args, generator.as_ref())?;
+        Ok((generator, fitting))
     }))
+}
+
+/// The fitting of `neutral.mesh` requests, when the face model is there.
+fn load_fitting(
+    args: &ServeArgs,
+    generator: &dyn Generator,
+) -> anyhow::Result<Option<fc4dfs::server::fitting::Fitting>> {
+    if !args.fit.face_model.is_file() {
+        tracing::warn!(
+            face_model = %args.fit.face_model.display(),
+            "no face model: neutrals of other topologies (neutral.mesh) are refused"
+        );
+        return Ok(None);
+    }
+    let manifest = fc4dfs::bundle::manifest::Manifest::load(&args.model.join("manifest.json"))?;
+    let model = super::fit::load_fit_model(
+        &args.fit.face_model,
+        &manifest.topology.region,
+        generator.template(),
+    )?;
+    Ok(Some(fc4dfs::server::fitting::Fitting::new(
+        Arc::new(model),
+        args.fit.limits(),
+        args.fit_cache,
+    )))
 }
 
 /// Loads the bundle and wraps it in the generation pipeline. Called on a blocking thread after

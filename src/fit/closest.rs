@@ -56,19 +56,20 @@ impl Surface {
         })
     }
 
-    pub fn closest(&self, p: [f64; 3]) -> Closest {
-        let (triangle, b) = self.grid.nearest(p);
+    /// The closest point within `radius` (user units), if any.
+    pub fn closest(&self, p: [f64; 3], radius: f64) -> Option<Closest> {
+        let (triangle, b) = self.grid.nearest_within(p, radius)?;
         let f = self.faces[triangle].map(|i| self.vertices[i as usize]);
         let point = std::array::from_fn(|k| b[0] * f[0][k] + b[1] * f[1][k] + b[2] * f[2][k]);
         let edges = self.border_edges[triangle];
         let on_border = (0..3).any(|k| b[k] <= ON_EDGE && edges[k]);
-        Closest {
+        Some(Closest {
             triangle,
             barycentric: b,
             point,
             normal: self.normals[triangle],
             on_border,
-        }
+        })
     }
 }
 
@@ -121,7 +122,15 @@ pub fn match_points(
         .par_iter()
         .zip(normals.par_iter())
         .map(|(p, n)| {
-            let c = surface.closest(to_user.apply(*p));
+            let radius = rejection.max_distance * to_user.scale;
+            let Some(c) = surface.closest(to_user.apply(*p), radius) else {
+                let pair = Pair {
+                    target: *p,
+                    distance: f64::INFINITY,
+                    kept: false,
+                };
+                return (pair, 0.0);
+            };
             let target = to_user.invert(c.point);
             let distance = norm(sub(target, *p));
             let cos = dot(to_user.invert_direction(c.normal), *n);

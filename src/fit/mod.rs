@@ -21,6 +21,7 @@ pub use carry::{Correspondence, Falloff, Link};
 pub use input::{InputLimits, Landmarks, MeshFormat, UserMesh, parse_landmarks, read_user_mesh};
 pub use similarity::Similarity;
 
+use crate::core::{Frame, OutputKind};
 use crate::face_model::FaceModel;
 use crate::mesh::Mesh;
 use closest::{Pair, Rejection, Surface, match_points, vertex_normals};
@@ -196,6 +197,39 @@ pub struct Fit {
 }
 
 impl Fit {
+    /// A frame generated on the fitted neutral (positions, or displacements from it) in the
+    /// user's topology, frame and units: `user` is the user mesh's neutral vertices.
+    pub fn carry_frame(&self, user: &[[f32; 3]], frame: &Frame, output: OutputKind) -> Frame {
+        let values = match output {
+            OutputKind::Displacements => self.correspondence.carry(&frame.values),
+            OutputKind::Positions => {
+                let d: Vec<[f32; 3]> = frame
+                    .values
+                    .iter()
+                    .zip(&self.neutral)
+                    .map(|(p, n)| std::array::from_fn(|k| p[k] - n[k]))
+                    .collect();
+                self.correspondence
+                    .carry(&d)
+                    .iter()
+                    .zip(user)
+                    .map(|(d, u)| std::array::from_fn(|k| u[k] + d[k]))
+                    .collect()
+            }
+        };
+        let landmarks = frame.landmarks.as_ref().map(|l| {
+            l.iter()
+                .map(|p| self.to_user.apply(p.map(f64::from)).map(|x| x as f32))
+                .collect()
+        });
+        Frame {
+            index: frame.index,
+            time: frame.time,
+            values,
+            landmarks,
+        }
+    }
+
     /// The fitted neutral in the user's frame and units.
     pub fn neutral_in_user_frame(&self) -> Vec<[f32; 3]> {
         self.neutral
@@ -331,7 +365,9 @@ struct Stats {
 }
 
 /// Template vertices sampled for the candidate search of the automatic start.
-const START_SAMPLES: usize = 600;
+const START_SAMPLES: usize = 400;
+/// Pair reach (mm) of the candidate steps of the automatic start.
+const START_REACH_MM: [f64; 4] = [40.0, 25.0, 15.0, 10.0];
 /// Yaw candidates of the automatic start, degrees.
 const START_YAWS: [f64; 5] = [-40.0, -20.0, 0.0, 20.0, 40.0];
 /// Scale candidates (of the bounding-box ratio) of the automatic start: the user's mesh may hold
@@ -408,8 +444,13 @@ impl Fitter<'_> {
             }
             None => self.automatic_start(mesh, &template),
         };
+        // Every third vertex is plenty for seven parameters.
+        let sample: Vec<usize> = (0..template.len()).step_by(3).collect();
+        let normals = vertex_normals(&template, &self.model.template.faces);
+        let points: Vec<[f64; 3]> = sample.iter().map(|&i| template[i]).collect();
+        let normals: Vec<[f64; 3]> = sample.iter().map(|&i| normals[i]).collect();
         for reach in SIMILARITY_REACH_MM {
-            to_user = self.similarity_step(&template, &to_user, reach, None);
+            to_user = self.sampled_step(&points, &normals, &to_user, reach).0;
         }
         Ok(to_user)
     }
@@ -429,6 +470,9 @@ impl Fitter<'_> {
         let (cu, ct) = (centre(user_lo, user_hi), centre(tpl_lo, tpl_hi));
         let step = (template.len() / START_SAMPLES).max(1);
         let sample: Vec<usize> = (0..template.len()).step_by(step).collect();
+        let normals = vertex_normals(template, &self.model.template.faces);
+        let points: Vec<[f64; 3]> = sample.iter().map(|&i| template[i]).collect();
+        let normals: Vec<[f64; 3]> = sample.iter().map(|&i| normals[i]).collect();
         let mut best: Option<(f64, Similarity)> = None;
         for &s in &START_SCALES {
             for &yaw in &START_YAWS {
@@ -441,8 +485,8 @@ impl Fitter<'_> {
                 let front_t = sim.apply([ct[0], ct[1], tpl_hi[2]]);
                 sim.translation = [cu[0] - moved[0], cu[1] - moved[1], user_hi[2] - front_t[2]];
                 let mut score = f64::INFINITY;
-                for reach in [40.0, 25.0, 15.0, 10.0] {
-                    let (next, sc) = self.sampled_step(template, &sample, &sim, reach);
+                for reach in START_REACH_MM {
+                    let (next, sc) = self.sampled_step(&points, &normals, &sim, reach);
                     sim = next;
                     score = sc;
                 }
@@ -458,21 +502,13 @@ impl Fitter<'_> {
     /// with every rejected sample counted at the reach.
     fn sampled_step(
         &self,
-        template: &[[f64; 3]],
-        sample: &[usize],
+        points: &[[f64; 3]],
+        normals: &[[f64; 3]],
         to_user: &Similarity,
         reach_mm: f64,
     ) -> (Similarity, f64) {
-        let normals = vertex_normals(template, &self.model.template.faces);
-        let points: Vec<[f64; 3]> = sample.iter().map(|&i| template[i]).collect();
-        let ns: Vec<[f64; 3]> = sample.iter().map(|&i| normals[i]).collect();
-        let pairs = match_points(
-            self.surface,
-            to_user,
-            &points,
-            &ns,
-            self.rejection(reach_mm),
-        );
+        let rejection = self.rejection(reach_mm);
+        let pairs = match_points(self.surface, to_user, points, normals, rejection);
         let reach = reach_mm * self.unit;
         let score = pairs
             .iter()
@@ -481,7 +517,7 @@ impl Fitter<'_> {
             / pairs.len().max(1) as f64;
         let targets: Vec<[f64; 3]> = pairs.iter().map(|p| p.target).collect();
         let weights: Vec<f64> = pairs.iter().map(|p| f64::from(u8::from(p.kept))).collect();
-        let next = match similarity::umeyama(&points, &targets, &weights) {
+        let next = match similarity::umeyama(points, &targets, &weights) {
             Some(a) => to_user.compose(&a),
             None => *to_user,
         };

@@ -213,9 +213,29 @@ impl TriangleGrid {
     /// The nearest triangle to `p` and the barycentric weights of the closest point
     /// (ties: the smaller triangle id).
     pub fn nearest(&self, p: [f64; 3]) -> (usize, [f64; 3]) {
+        let max_r = *self.dims.iter().max().unwrap_or(&1);
+        match self.search(p, max_r) {
+            Some((_, t, b)) => (t, b),
+            None => self.brute_force(p),
+        }
+    }
+
+    /// The nearest triangle within `radius` of `p` and its barycentric weights, or `None` when
+    /// no triangle is that close (a search that stops early: far points cost little).
+    pub fn nearest_within(&self, p: [f64; 3], radius: f64) -> Option<(usize, [f64; 3])> {
+        let max_r = *self.dims.iter().max().unwrap_or(&1);
+        let reach = ((radius / self.cell).ceil() as usize)
+            .saturating_add(1)
+            .min(max_r);
+        let (d2, t, b) = self.search(p, reach)?;
+        (d2 <= radius * radius).then_some((t, b))
+    }
+
+    /// Shells of cells around `p` up to Chebyshev radius `max_r`, stopping once the best
+    /// triangle is closer than the shells not yet visited.
+    fn search(&self, p: [f64; 3], max_r: usize) -> Option<(f64, usize, [f64; 3])> {
         let c = self.cell_of(p);
         let mut best: Option<(f64, usize, [f64; 3])> = None;
-        let max_r = *self.dims.iter().max().unwrap_or(&1);
         for r in 0..=max_r {
             self.visit_shell(c, r, |ti| {
                 let (d2, bary) = closest_point_on_triangle(p, self.tris[ti]);
@@ -234,10 +254,7 @@ impl TriangleGrid {
                 }
             }
         }
-        match best {
-            Some((_, t, b)) => (t, b),
-            None => self.brute_force(p),
-        }
+        best
     }
 
     fn brute_force(&self, p: [f64; 3]) -> (usize, [f64; 3]) {

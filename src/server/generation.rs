@@ -424,6 +424,8 @@ impl Encoder for CurveEncoder {
 /// Everything a worker needs to produce one response.
 pub struct GenerationJob {
     pub generator: Arc<dyn Generator>,
+    /// A neutral of another topology: its fit and mesh; each frame is carried back to it.
+    pub retarget: Option<(Arc<crate::fit::Fit>, Arc<crate::mesh::Mesh>)>,
     pub params: GenerateParams,
     pub encoder: Box<dyn Encoder>,
     pub sender: mpsc::Sender<Chunk>,
@@ -515,6 +517,9 @@ impl GenerationJob {
         self.metrics.record_frames(1);
         if Instant::now() >= self.deadline {
             return Err(Stop::Failed(self.timeout_error()));
+        }
+        if let Some((fit, mesh)) = &self.retarget {
+            frame = fit.carry_frame(&mesh.vertices, &frame, self.params.output);
         }
         scale_frame(&mut frame, self.output_scale);
         match self.encoder.frame(frame) {

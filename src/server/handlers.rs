@@ -262,9 +262,10 @@ pub async fn generate(
             None => prepare_json_body(&body, generator.as_ref(), limits, fallback),
         }
     };
-    let prepared = tokio::task::spawn_blocking(parse)
+    let mut prepared = tokio::task::spawn_blocking(parse)
         .await
         .map_err(parse_panicked)??;
+    state.fit_neutral(generator.as_ref(), &mut prepared).await?;
     let receiver = state
         .start_job(generator, &prepared, false, deadline)
         .await?;
@@ -504,7 +505,9 @@ pub async fn batch(State(state): State<AppState>, request: Request) -> Result<Re
         .map_err(parse_panicked)??;
     // The first valid item is queued now, so a full queue answers 429 before anything is sent.
     let mut first = None;
-    if let Some((index, Ok(p))) = prepared.iter().enumerate().find(|(_, p)| p.is_ok()) {
+    // (An item with a `neutral.mesh` is fitted first, when its turn comes.)
+    let ready = |p: &Result<Prepared, ApiError>| p.as_ref().is_ok_and(|p| p.retarget.is_none());
+    if let Some((index, Ok(p))) = prepared.iter().enumerate().find(|(_, p)| ready(p)) {
         let receiver = state
             .start_job(generator.clone(), p, false, deadline)
             .await?;
@@ -571,7 +574,7 @@ async fn run_batch_item(
     parallel: &tokio::sync::Semaphore,
     deadline: Instant,
 ) -> Result<Bytes, ApiError> {
-    let prepared = item?;
+    let mut prepared = item?;
     let _turn = parallel
         .acquire()
         .await
@@ -579,6 +582,7 @@ async fn run_batch_item(
     let mut receiver = match receiver {
         Some(receiver) => receiver,
         None => {
+            state.fit_neutral(generator.as_ref(), &mut prepared).await?;
             state
                 .start_job(generator, &prepared, true, deadline)
                 .await?

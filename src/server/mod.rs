@@ -10,6 +10,7 @@
 
 pub mod connection;
 pub mod error;
+pub mod fitting;
 pub mod generation;
 pub mod handlers;
 pub mod metrics;
@@ -143,6 +144,15 @@ pub async fn run_with_loader<F>(config: ServerConfig, load: F) -> anyhow::Result
 where
     F: FnOnce() -> anyhow::Result<Arc<dyn Generator>> + Send + 'static,
 {
+    run_with_fitting_loader(config, move || Ok((load()?, None))).await
+}
+
+/// Like [`run_with_loader`], and the loader may also give the fitting of `neutral.mesh`
+/// requests (installed before the generator, so it is there once the server is ready).
+pub async fn run_with_fitting_loader<F>(config: ServerConfig, load: F) -> anyhow::Result<()>
+where
+    F: FnOnce() -> anyhow::Result<(Arc<dyn Generator>, Option<fitting::Fitting>)> + Send + 'static,
+{
     let state = AppState::new(config.clone()).context("cannot start the inference workers")?;
     state.metrics().install_global();
     let listener = TcpListener::bind(config.addr)
@@ -158,7 +168,10 @@ where
         let (state, failure, failed) = (state.clone(), failure.clone(), failed.clone());
         tokio::spawn(async move {
             let outcome = match tokio::task::spawn_blocking(load).await {
-                Ok(Ok(generator)) => state.install_generator(generator).await,
+                Ok(Ok((generator, fitting))) => match fitting.map(|f| state.install_fitting(f)) {
+                    Some(Err(e)) => Err(e),
+                    _ => state.install_generator(generator).await,
+                },
                 Ok(Err(error)) => Err(error),
                 Err(join) => Err(anyhow::anyhow!("the model loader panicked: {join}")),
             };

@@ -3,8 +3,10 @@
 //! core's one validation ([`crate::core::resolve`]) into [`GenerateParams`].
 
 use super::error::ApiError;
+use super::fitting::{FitRequest, MeshInput, parse_mesh_input, read_fit_request};
 use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec, Rig, RigProvider};
 use crate::export::{SequenceHeader, output_kind_name};
+use crate::fit::{InputLimits, Landmarks};
 use axum::http::{HeaderMap, header};
 use base64::Engine as _;
 use serde::de::DeserializeOwned;
@@ -199,6 +201,32 @@ pub enum NeutralInput {
     Obj { obj: String },
     /// Base64 of little-endian f32, V*3 values.
     VerticesB64 { vertices_b64: String },
+    /// A face mesh of any topology, units and frame, fitted first (`docs/fitting.md`); the
+    /// answer is in its vertices, frame and units.
+    Mesh { mesh: MeshForm },
+}
+
+/// `neutral.mesh`: exactly one of three forms.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum MeshForm {
+    /// OBJ text (`v` and `f` lines; polygons are triangulated).
+    Obj { obj: String },
+    /// Base64 of a PLY file (ASCII or binary).
+    PlyB64 { ply_b64: String },
+    /// Base64 of a GLB file: its first mesh's first primitive (triangles, embedded buffer).
+    GlbB64 { glb_b64: String },
+}
+
+/// `landmarks` of a `neutral.mesh`: 68 points in iBUG-68 order, in the mesh's frame, or 68
+/// vertex ids into the mesh.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum LandmarkInput {
+    /// `[[x, y, z], ...]`.
+    Points(Vec<Vec<f32>>),
+    /// `[i, ...]`.
+    VertexIds(Vec<u32>),
 }
 
 /// A request for one sequence.
@@ -216,6 +244,8 @@ pub struct GenerateRequest {
     /// Frames per second, 1..=240 within the model's range; 30 by default.
     pub fps: Option<f32>,
     pub neutral: Option<NeutralInput>,
+    /// Landmarks of a `neutral.mesh` (optional; they make the fit robust to pose).
+    pub landmarks: Option<LandmarkInput>,
     /// Units of the neutral and of the response; the model's units by default.
     pub units: Option<Units>,
     /// Expression intensity, 0..=2; 1 by default.
@@ -269,6 +299,12 @@ pub struct BatchRequest {
 #[derive(Debug, Clone, Default)]
 pub struct RequestFields {
     pub spec: RequestSpec,
+    /// `neutral.mesh`: a neutral of any topology, fitted before generation.
+    pub mesh: Option<MeshInput>,
+    /// `landmarks` of that mesh.
+    pub landmarks: Option<Landmarks>,
+    /// The first, scalars-only pass of a streamed body skipped a `neutral` that was there.
+    pub neutral_skipped: bool,
     pub units: Option<Units>,
     pub format: Option<Format>,
     pub precision: Option<Precision>,
@@ -290,6 +326,7 @@ const SCALAR_FIELDS: &[&str] = &[
     "precision",
     "interpolation",
     "rig",
+    "landmarks",
 ];
 
 /// Parse a JSON request body's value.
@@ -307,10 +344,15 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
         ));
     }
     let mut fields = parse_scalars(object)?;
-    fields.spec.neutral = match object.get("neutral") {
-        None | Some(Value::Null) => None,
-        Some(neutral) => Some(parse_neutral(neutral)?),
-    };
+    match object.get("neutral") {
+        None | Some(Value::Null) => {}
+        Some(neutral) => match neutral.as_object().and_then(|o| o.get("mesh")) {
+            Some(mesh) if neutral.as_object().is_some_and(|o| o.len() == 1) => {
+                fields.mesh = Some(parse_mesh_input(mesh)?);
+            }
+            _ => fields.spec.neutral = Some(parse_neutral(neutral)?),
+        },
+    }
     Ok(fields)
 }
 
@@ -395,8 +437,18 @@ fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError>
         }),
         include_landmarks: field(object, "include_landmarks")?.unwrap_or(false),
     };
+    let landmarks = match object.get("landmarks") {
+        None | Some(Value::Null) => None,
+        Some(value) => Some(
+            crate::fit::parse_landmarks(value)
+                .map_err(|e| ApiError::validation("landmarks", e.to_string()))?,
+        ),
+    };
     Ok(RequestFields {
         spec,
+        mesh: None,
+        landmarks,
+        neutral_skipped: false,
         units: field(object, "units")?,
         format: field(object, "format")?,
         precision: field(object, "precision")?,
@@ -523,6 +575,10 @@ pub fn parse_obj_vertices_capped(
 #[derive(Debug, Clone, Copy)]
 pub struct RequestLimits {
     pub max_frames: usize,
+    /// The largest `neutral.mesh`; `None` when the server fits no meshes (no face model).
+    pub fit_input: Option<InputLimits>,
+    /// Landmarks a mesh's `landmarks` must have.
+    pub landmark_count: usize,
 }
 
 /// A request ready for the worker pool.
@@ -540,6 +596,10 @@ pub struct Prepared {
     pub neutral_out: Vec<[f32; 3]>,
     /// The rig the frames are delivered as; `Some` for `rig: arkit`.
     pub rig: Option<RigHandle>,
+    /// A neutral of another topology, to fit before generating (`params.neutral` is then set
+    /// to the fit's neutral, and `fit` to the fit).
+    pub retarget: Option<FitRequest>,
+    pub fit: Option<std::sync::Arc<crate::fit::Fit>>,
 }
 
 /// A request's rig provider (the generator's), resolved at preparation.
@@ -604,6 +664,10 @@ pub fn prepare(
     let template = generator.template();
     let format = fields.format.unwrap_or(fallback_format);
     let rig = rig_of(fields.rig, format, generator)?;
+    let retarget = retarget_of(&fields, limits, rig.is_some(), format)?;
+    if let Some(r) = &retarget {
+        return Ok(prepare_retarget(fields, r, generator, limits, format, rig)?);
+    }
     let mut spec = fields.spec;
     if rig.is_some() {
         // the solve fits displacements; curves carry no vertices to give positions of
@@ -642,6 +706,99 @@ pub fn prepare(
         header,
         neutral_out,
         rig,
+        retarget: None,
+        fit: None,
+    })
+}
+
+/// The fit request of a `neutral.mesh`, read within the limits; landmarks need a mesh.
+fn retarget_of(
+    fields: &RequestFields,
+    limits: RequestLimits,
+    rig: bool,
+    format: Format,
+) -> Result<Option<FitRequest>, ApiError> {
+    let Some(input) = &fields.mesh else {
+        if fields.landmarks.is_some() && !fields.neutral_skipped {
+            return Err(ApiError::validation(
+                "landmarks",
+                "`landmarks` belong to a `neutral.mesh`",
+            ));
+        }
+        return Ok(None);
+    };
+    let Some(fit_input) = limits.fit_input else {
+        return Err(ApiError::validation(
+            "neutral.mesh",
+            "this server fits no meshes of other topologies: it runs without the ICT face model (`serve --face-model`)",
+        ));
+    };
+    if rig && format == Format::Glb {
+        return Err(ApiError::validation(
+            "rig",
+            "a GLB of ARKit morph targets is not made for a `neutral.mesh` yet: ask for `arkit` curves, or rig `vertex`",
+        ));
+    }
+    read_fit_request(
+        input,
+        fields.landmarks.as_ref(),
+        fit_input,
+        limits.landmark_count,
+    )
+    .map(Some)
+}
+
+/// [`prepare`] for a neutral of another topology: the model's checks on everything but the
+/// neutral (fitted later, on the worker pool); the answer is in the mesh's own vertices, frame
+/// and units (`units` only names them).
+fn prepare_retarget(
+    fields: RequestFields,
+    retarget: &FitRequest,
+    generator: &dyn Generator,
+    limits: RequestLimits,
+    format: Format,
+    rig: Option<RigHandle>,
+) -> Result<Prepared, ApiError> {
+    let info = generator.info();
+    let mut spec = fields.spec;
+    spec.neutral = None;
+    if rig.is_some() {
+        spec.output = Some(OutputKind::Displacements);
+    }
+    let params = crate::core::resolve(spec, info, generator.template(), limits.max_frames)?;
+    generator.validate(&params)?;
+    let header = SequenceHeader {
+        model: info.name.clone(),
+        label: params.label.clone(),
+        profile: params.profile.as_str().to_string(),
+        frames: params.frames,
+        fps: params.fps,
+        vertex_count: retarget.mesh.vertices.len(),
+        landmark_count: if params.include_landmarks {
+            info.landmark_count
+        } else {
+            0
+        },
+        output: output_kind_name(params.output).to_string(),
+        units: fields
+            .units
+            .map_or_else(|| "mesh".to_string(), |u| u.as_str().to_string()),
+    };
+    Ok(Prepared {
+        params,
+        format,
+        precision: fields.precision.unwrap_or_default(),
+        interpolation: fields.interpolation.unwrap_or_default(),
+        output_scale: 1.0,
+        header,
+        neutral_out: if format == Format::Glb {
+            retarget.mesh.vertices.clone()
+        } else {
+            Vec::new()
+        },
+        rig,
+        retarget: Some(retarget.clone()),
+        fit: None,
     })
 }
 

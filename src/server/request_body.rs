@@ -6,6 +6,7 @@
 //! Field errors are the same 422s, naming the same fields, as [`super::request::parse_json_request`].
 
 use super::error::ApiError;
+use super::fitting::{MeshInput, parse_mesh_input};
 use super::request::{RequestFields, parse_fields_object, parse_obj_vertices_capped};
 use base64::Engine as _;
 use serde::de::{self, DeserializeSeed, Deserializer, IgnoredAny, MapAccess, SeqAccess, Visitor};
@@ -110,7 +111,8 @@ impl<'de> Visitor<'de> for RequestSeed {
 
     fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
         let mut scalars = Map::new();
-        let mut neutral: Option<Result<Vec<[f32; 3]>, ApiError>> = None;
+        let mut neutral: Option<Result<NeutralValue, ApiError>> = None;
+        let mut skipped = false;
         while let Some(key) = map.next_key::<String>()? {
             if key != "neutral" {
                 scalars.insert(key, map.next_value::<Value>()?);
@@ -118,6 +120,7 @@ impl<'de> Visitor<'de> for RequestSeed {
             }
             neutral = match self.mode {
                 NeutralMode::Skip => {
+                    skipped = true;
                     map.next_value::<IgnoredAny>()?;
                     None
                 }
@@ -130,17 +133,26 @@ impl<'de> Visitor<'de> for RequestSeed {
             Ok(fields) => fields,
             Err(e) => return Ok(Err(e)),
         };
-        fields.spec.neutral = match neutral.transpose() {
-            Ok(vertices) => vertices,
+        fields.neutral_skipped = skipped;
+        match neutral.transpose() {
+            Ok(Some(NeutralValue::Vertices(vertices))) => fields.spec.neutral = Some(vertices),
+            Ok(Some(NeutralValue::Mesh(mesh))) => fields.mesh = Some(mesh),
+            Ok(None) => {}
             Err(e) => return Ok(Err(e)),
-        };
+        }
         Ok(Ok(fields))
     }
 }
 
-/// `neutral`: `null`, or an object with exactly one of `vertices`, `obj`, `vertices_b64`.
+/// `neutral`: `null`, or an object with exactly one of `vertices`, `obj`, `vertices_b64`, `mesh`.
 struct NeutralSeed {
     max_vertices: usize,
+}
+
+/// A read neutral: template-order vertices, or a mesh of any topology to fit.
+enum NeutralValue {
+    Vertices(Vec<[f32; 3]>),
+    Mesh(MeshInput),
 }
 
 fn neutral_shape_error() -> ApiError {
@@ -160,7 +172,7 @@ fn too_many_vertices(field: &str, max_vertices: usize) -> ApiError {
 }
 
 impl<'de> DeserializeSeed<'de> for NeutralSeed {
-    type Value = Option<Result<Vec<[f32; 3]>, ApiError>>;
+    type Value = Option<Result<NeutralValue, ApiError>>;
 
     fn deserialize<D: Deserializer<'de>>(self, deserializer: D) -> Result<Self::Value, D::Error> {
         deserializer.deserialize_any(self)
@@ -168,7 +180,7 @@ impl<'de> DeserializeSeed<'de> for NeutralSeed {
 }
 
 impl<'de> Visitor<'de> for NeutralSeed {
-    type Value = Option<Result<Vec<[f32; 3]>, ApiError>>;
+    type Value = Option<Result<NeutralValue, ApiError>>;
 
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
         f.write_str("a neutral object")
@@ -207,23 +219,29 @@ impl<'de> Visitor<'de> for NeutralSeed {
                     map.next_value::<IgnoredAny>()?;
                     Err(neutral_shape_error())
                 }
-                "vertices" => map.next_value_seed(VerticesSeed {
-                    max_vertices: self.max_vertices,
-                })?,
+                "vertices" => map
+                    .next_value_seed(VerticesSeed {
+                        max_vertices: self.max_vertices,
+                    })?
+                    .map(NeutralValue::Vertices),
                 "obj" => match map.next_value::<Value>()? {
-                    Value::String(text) => parse_obj_vertices_capped(&text, self.max_vertices),
+                    Value::String(text) => parse_obj_vertices_capped(&text, self.max_vertices)
+                        .map(NeutralValue::Vertices),
                     _ => Err(ApiError::validation(
                         "neutral.obj",
                         "`neutral.obj` must be OBJ text",
                     )),
                 },
                 "vertices_b64" => match map.next_value::<Value>()? {
-                    Value::String(text) => vertices_b64(&text, self.max_vertices),
+                    Value::String(text) => {
+                        vertices_b64(&text, self.max_vertices).map(NeutralValue::Vertices)
+                    }
                     _ => Err(ApiError::validation(
                         "neutral.vertices_b64",
                         "`neutral.vertices_b64` must be a base64 string",
                     )),
                 },
+                "mesh" => parse_mesh_input(&map.next_value::<Value>()?).map(NeutralValue::Mesh),
                 _ => {
                     map.next_value::<IgnoredAny>()?;
                     Err(neutral_shape_error())

@@ -2,6 +2,7 @@
 //! flags, the inference pool, admission limits and metrics.
 
 use super::error::ApiError;
+use super::fitting::Fitting;
 use super::generation::{CHANNEL_FRAMES, Chunk, GenerationJob, ResponseBudget, encoder_for};
 use super::metrics::Metrics;
 use super::request::{Format, Prepared, RequestFields, RequestLimits};
@@ -70,6 +71,7 @@ struct Inner {
     config: ServerConfig,
     api_key_digest: Option<[u8; 32]>,
     generator: OnceLock<Arc<dyn Generator>>,
+    fitting: OnceLock<Arc<Fitting>>,
     ready: AtomicBool,
     draining: AtomicBool,
     pool: WorkerPool,
@@ -112,6 +114,7 @@ impl AppState {
                 config,
                 api_key_digest,
                 generator: OnceLock::new(),
+                fitting: OnceLock::new(),
                 ready: AtomicBool::new(false),
                 draining: AtomicBool::new(false),
                 pool,
@@ -162,9 +165,7 @@ impl AppState {
             format: Some(Format::Json),
             ..Default::default()
         };
-        let limits = RequestLimits {
-            max_frames: self.config().max_frames,
-        };
+        let limits = self.request_limits();
         let prepared = super::request::prepare(fields, generator.as_ref(), limits, Format::Json)
             .map_err(|e| anyhow::anyhow!("warm-up request refused: {}", e.message))?;
         let mut receiver = self
@@ -221,9 +222,47 @@ impl AppState {
     }
 
     pub fn request_limits(&self) -> RequestLimits {
+        let fitting = self.inner.fitting.get();
         RequestLimits {
             max_frames: self.config().max_frames,
+            fit_input: fitting.map(|f| f.limits()),
+            landmark_count: fitting.map_or(0, |f| f.landmark_count()),
         }
+    }
+
+    /// Let requests bring neutrals of any topology (`neutral.mesh`): fitted with `fitting`.
+    /// Without it, such a request is a 422 that says the server fits no meshes.
+    pub fn install_fitting(&self, fitting: Fitting) -> anyhow::Result<()> {
+        self.inner
+            .fitting
+            .set(Arc::new(fitting))
+            .map_err(|_| anyhow::anyhow!("the fitting is already installed"))
+    }
+
+    /// Fits held in the cache now (0 without fitting).
+    pub fn cached_fits(&self) -> usize {
+        self.inner.fitting.get().map_or(0, |f| f.cached())
+    }
+
+    /// The fit of a prepared request's `neutral.mesh` (cached, or run on the worker pool), with
+    /// its neutral put into the request's parameters and checked by the generator.
+    pub async fn fit_neutral(
+        &self,
+        generator: &dyn Generator,
+        prepared: &mut Prepared,
+    ) -> Result<(), ApiError> {
+        let Some(request) = &prepared.retarget else {
+            return Ok(());
+        };
+        let fitting =
+            self.inner.fitting.get().ok_or_else(|| {
+                ApiError::validation("neutral.mesh", "this server fits no meshes")
+            })?;
+        let fit = fitting.fit(&self.inner.pool, request).await?;
+        prepared.params.neutral = Some(fit.neutral.clone());
+        generator.validate(&prepared.params)?;
+        prepared.fit = Some(fit);
+        Ok(())
     }
 
     /// Admit one generation request (generate or batch), or 429 when `max_concurrent` are being served.
@@ -258,8 +297,22 @@ impl AppState {
         deadline: Instant,
     ) -> Result<mpsc::Receiver<Chunk>, ApiError> {
         let (sender, receiver) = mpsc::channel(CHANNEL_FRAMES);
+        let retarget = prepared
+            .retarget
+            .as_ref()
+            .zip(prepared.fit.clone())
+            .map(|(r, fit)| (fit, r.mesh.clone()));
+        let faces = match &retarget {
+            Some((_, mesh)) => mesh.faces.clone(),
+            None => generator.template().faces.clone(),
+        };
         let job = GenerationJob {
-            encoder: encoder_for(prepared, &generator.template().faces),
+            encoder: encoder_for(prepared, &faces),
+            retarget: if prepared.rig.is_some() {
+                None
+            } else {
+                retarget
+            },
             generator,
             params: prepared.params.clone(),
             sender,
