@@ -187,3 +187,91 @@ fn trimmed_narrow_face_split_in_two_fits_without_landmarks() {
 fn trimmed_narrow_face_split_in_two_fits_with_landmarks() {
     check_consistency(3, 2, 2, true);
 }
+
+fn refused(mesh: &Mesh) -> FitError {
+    let m = models().expect("checked by the caller");
+    fit(&m.fit, mesh, None, &FitOptions::default()).unwrap_err()
+}
+
+fn assert_poor_fit(error: FitError, what: &str) {
+    eprintln!("{what}: {error}");
+    match &error {
+        FitError::PoorFit { hint, .. } => assert!(hint.contains("landmarks"), "{what}: {hint}"),
+        other => panic!("{what}: expected a poor-fit refusal, got {other:?}"),
+    }
+    let text = error.to_string();
+    assert!(
+        text.contains("residual") && text.contains("coverage"),
+        "{text}"
+    );
+}
+
+/// A UV sphere of `radius` around `centre`.
+pub fn sphere(radius: f32, centre: [f32; 3], rings: usize) -> Mesh {
+    let mut vertices = Vec::new();
+    let seg = 2 * rings;
+    for i in 0..=rings {
+        let theta = std::f32::consts::PI * i as f32 / rings as f32;
+        for j in 0..seg {
+            let phi = 2.0 * std::f32::consts::PI * j as f32 / seg as f32;
+            vertices.push([
+                centre[0] + radius * theta.sin() * phi.cos(),
+                centre[1] + radius * theta.cos(),
+                centre[2] + radius * theta.sin() * phi.sin(),
+            ]);
+        }
+    }
+    let mut faces = Vec::new();
+    let id = |i: usize, j: usize| (i * seg + j % seg) as u32;
+    for i in 0..rings {
+        for j in 0..seg {
+            faces.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+            faces.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+        }
+    }
+    Mesh::new(vertices, faces)
+}
+
+/// A cube of side `side`, each face a `n x n` grid.
+fn cube(side: f32, n: usize) -> Mesh {
+    let mut vertices = Vec::new();
+    let mut faces = Vec::new();
+    for axis in 0..3 {
+        for sign in [-1.0f32, 1.0] {
+            let base = vertices.len() as u32;
+            for a in 0..=n {
+                for b in 0..=n {
+                    let (u, v) = (a as f32 / n as f32 - 0.5, b as f32 / n as f32 - 0.5);
+                    let mut p = [0.0; 3];
+                    p[axis] = 0.5 * sign * side;
+                    p[(axis + 1) % 3] = u * side;
+                    p[(axis + 2) % 3] = v * side * sign;
+                    vertices.push(p);
+                }
+            }
+            let id = |a: usize, b: usize| base + (a * (n + 1) + b) as u32;
+            for a in 0..n {
+                for b in 0..n {
+                    faces.push([id(a, b), id(a + 1, b), id(a + 1, b + 1)]);
+                    faces.push([id(a, b), id(a + 1, b + 1), id(a, b + 1)]);
+                }
+            }
+        }
+    }
+    Mesh::new(vertices, faces)
+}
+
+#[test]
+fn a_sphere_a_cube_and_an_upside_down_face_are_refused_without_landmarks() {
+    let Some(m) = models() else { return };
+    let centre = m.narrow.neutral.vertices[m.fit.landmarks[30] as usize];
+    assert_poor_fit(refused(&sphere(9.0, centre, 40)), "sphere");
+    assert_poor_fit(refused(&cube(16.0, 20)), "cube");
+    let narrow = identity_face(&m.narrow, 5);
+    let mut flipped = make(&narrow, &recipe(3, 1, 5)).mesh;
+    for v in &mut flipped.vertices {
+        // Upside down: half a turn about the viewing axis.
+        *v = [-v[0], -v[1], v[2]];
+    }
+    assert_poor_fit(refused(&flipped), "upside-down face");
+}

@@ -125,6 +125,8 @@ pub struct Fitting {
     options: FitOptions,
     limits: InputLimits,
     cache: FitCache,
+    /// Fits run (cache misses that reached a worker).
+    runs: std::sync::atomic::AtomicUsize,
 }
 
 impl Fitting {
@@ -134,7 +136,13 @@ impl Fitting {
             options: FitOptions::default(),
             limits,
             cache: FitCache::new(cache_capacity),
+            runs: Default::default(),
         }
+    }
+
+    /// Fits run so far (a cached request runs none).
+    pub fn runs(&self) -> usize {
+        self.runs.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The largest mesh accepted.
@@ -157,6 +165,7 @@ impl Fitting {
             tracing::debug!("fit cache hit");
             return Ok(fit);
         }
+        self.runs.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let (sender, receiver) = tokio::sync::oneshot::channel();
         let (model, options, req) = (self.model.clone(), self.options, request.clone());
         pool.submit(Box::new(move || {

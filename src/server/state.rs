@@ -239,9 +239,12 @@ impl AppState {
             .map_err(|_| anyhow::anyhow!("the fitting is already installed"))
     }
 
-    /// Fits held in the cache now (0 without fitting).
-    pub fn cached_fits(&self) -> usize {
-        self.inner.fitting.get().map_or(0, |f| f.cached())
+    /// Fits held in the cache now, and fits run so far (0 without fitting).
+    pub fn fit_counts(&self) -> (usize, usize) {
+        self.inner
+            .fitting
+            .get()
+            .map_or((0, 0), |f| (f.cached(), f.runs()))
     }
 
     /// The fit of a prepared request's `neutral.mesh` (cached, or run on the worker pool), with
