@@ -5,6 +5,7 @@
 
 pub mod arkit;
 pub mod bench;
+pub mod bench_fit;
 pub mod bundle;
 pub mod core;
 pub mod data;

@@ -28,9 +28,22 @@ pub struct BenchArgs {
     /// 400 s, its peak RSS added to the report as `hostile_load`. Needs python3; takes ~7 minutes.
     #[arg(long)]
     pub hostile: bool,
+    /// Also time the any-topology fit (a ~6k and a ~50k vertex mesh made from the ICT model, by
+    /// stage; and a second identical `neutral.mesh` request to the server), added as `fit`.
+    /// Needs the face model (`--face-model`).
+    #[arg(long)]
+    pub fit: bool,
+    /// Only the fit's figures (implies `--fit`): the model, pipeline and HTTP benchmarks are skipped.
+    #[arg(long)]
+    pub fit_only: bool,
+    #[arg(long, env = "FC4DFS_FACE_MODEL", default_value = fc4dfs::DEFAULT_FACE_MODEL)]
+    pub face_model: PathBuf,
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    if args.fit_only {
+        return run_fit_only(&args);
+    }
     let config = BenchConfig::new(&args.bundle, args.quick);
     let report = bench::run(&config)?;
     let hostile = if args.hostile {
@@ -38,14 +51,26 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let json = match &hostile {
+    let fit = if args.fit {
+        let generator = super::serve::load_generator(&args.bundle)?;
+        let runs = if args.quick { 1 } else { 3 };
+        Some(fc4dfs::bench_fit::run(&args.face_model, generator, runs)?)
+    } else {
+        None
+    };
+    let json = match (&hostile, &fit) {
+        (None, None) => serde_json::to_string_pretty(&report),
         // Through a `Value` only then: it sorts the keys, and the plain report keeps its order.
-        Some(figures) => {
+        _ => {
             let mut value = serde_json::to_value(&report).context("cannot serialise the report")?;
-            value["hostile_load"] = figures.clone();
+            if let Some(figures) = &hostile {
+                value["hostile_load"] = figures.clone();
+            }
+            if let Some(fit) = &fit {
+                value["fit"] = serde_json::to_value(fit).context("cannot serialise the fit")?;
+            }
             serde_json::to_string_pretty(&value)
         }
-        None => serde_json::to_string_pretty(&report),
     }
     .context("cannot serialise the report")?;
     if let Some(out) = &args.out {
@@ -58,6 +83,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         print!("{}", bench::render_table(&report));
         if let Some(figures) = hostile {
             println!("hostile load (16 slow readers of 600-frame json): {figures}");
+        }
+        if let Some(fit) = &fit {
+            print!("{}", fit_table(fit));
         }
     }
     Ok(())
@@ -93,4 +121,53 @@ fn hostile_load(bundle: &std::path::Path) -> anyhow::Result<serde_json::Value> {
         );
     }
     serde_json::from_slice(&output.stdout).context("scripts/hostile_load.py printed no JSON")
+}
+
+/// The fit section as table lines.
+fn fit_table(fit: &fc4dfs::bench_fit::FitBench) -> String {
+    let mut out = String::from("fit (any-topology neutral, median run):\n");
+    for case in &fit.cases {
+        let stages: Vec<String> = case
+            .stages
+            .iter()
+            .map(|s| format!("{} {:.3}", s.stage, s.seconds))
+            .collect();
+        out += &format!(
+            "  {} ({} vertices): {:.3} s [{}], residual {:.3} mm mean, {:.3} p95, coverage {:.2}\n",
+            case.name,
+            case.vertices,
+            case.total_seconds,
+            stages.join(", "),
+            case.residual_mm_mean,
+            case.residual_mm_p95,
+            case.coverage
+        );
+    }
+    out += &format!(
+        "  server, same mesh twice ({} vertices): {:.3} s then {:.3} s, {} fit(s) run\n",
+        fit.cache.vertices,
+        fit.cache.first_request_seconds,
+        fit.cache.second_request_seconds,
+        fit.cache.fits_run
+    );
+    out
+}
+
+/// `--fit-only`: the fit section alone, as JSON or a table.
+fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
+    let generator = super::serve::load_generator(&args.bundle)?;
+    let runs = if args.quick { 1 } else { 3 };
+    let fit = fc4dfs::bench_fit::run(&args.face_model, generator, runs)?;
+    let json = serde_json::to_string_pretty(&serde_json::json!({ "fit": fit }))
+        .context("cannot serialise the fit")?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{json}\n"))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    if args.json {
+        println!("{json}");
+    } else {
+        print!("{}", fit_table(&fit));
+    }
+    Ok(())
 }
