@@ -51,11 +51,13 @@ fn err(e: impl std::fmt::Display) -> FitBenchError {
     FitBenchError(e.to_string())
 }
 
-/// Run it: `runs` fits per case; the server check uses `generator` (the bundle's).
+/// Run it: `runs` fits per case; the server check uses `generator` (the bundle's). With
+/// `meshes_out`, the two meshes are also written there (`fit_6k.ply`, `fit_50k.ply`).
 pub fn run(
     face_model: &std::path::Path,
     generator: Arc<dyn Generator>,
     runs: usize,
+    meshes_out: Option<&std::path::Path>,
 ) -> Result<FitBench, FitBenchError> {
     let narrow = FaceModel::load(face_model, Region::Narrow).map_err(err)?;
     let model = Arc::new(FitModel::from_face_model(&narrow).map_err(err)?);
@@ -74,6 +76,11 @@ pub fn run(
     };
     let small = make(&face, &recipe(3, 1)).mesh;
     let large = make(&face, &recipe(3, 3)).mesh;
+    if let Some(dir) = meshes_out {
+        std::fs::create_dir_all(dir).map_err(err)?;
+        crate::mesh::write_mesh(&dir.join("fit_6k.ply"), &small).map_err(err)?;
+        crate::mesh::write_mesh(&dir.join("fit_50k.ply"), &large).map_err(err)?;
+    }
     let mut cases = Vec::new();
     for (name, mesh) in [("6k", &small), ("50k", &large)] {
         cases.push(time_case(name, &model, mesh, runs.max(1))?);

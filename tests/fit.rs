@@ -3,7 +3,7 @@
 //! against the original, the carried-back animation against the template-topology animation of
 //! the same identity, with landmarks and without, and the refusals (sphere, cube, upside down).
 
-use fc4dfs::core::{GenerateParams, Generator, OutputKind, Profile};
+use fc4dfs::core::{GenerateParams, OutputKind, Profile};
 use fc4dfs::face_model::{FaceModel, Region};
 use fc4dfs::fit::synthetic::{Recipe, SyntheticFace, make};
 use fc4dfs::fit::{Fit, FitError, FitModel, FitOptions, Similarity, fit};
@@ -134,6 +134,10 @@ fn carry_error(fit: &Fit, face: &SyntheticFace, truth_neutral: &[[f32; 3]], mm: 
     for (w, g) in want.iter().zip(&got).skip(1) {
         let carried = fit.correspondence.carry(g);
         for (u, (ids, weights)) in face.origin.iter().enumerate() {
+            // Vertices off the template's region (a full-face cut) have no template animation.
+            if ids.iter().any(|&i| i as usize >= w.len()) {
+                continue;
+            }
             let truth: [f64; 3] = std::array::from_fn(|k| {
                 (0..3)
                     .map(|c| f64::from(weights[c]) * f64::from(w[ids[c] as usize][k]))
@@ -148,11 +152,15 @@ fn carry_error(fit: &Fit, face: &SyntheticFace, truth_neutral: &[[f32; 3]], mm: 
     total / count.max(1) as f64 * mm
 }
 
-fn check_consistency(trim: usize, split: usize, seed: u64, with_landmarks: bool) {
+fn check_consistency(region: Region, trim: usize, split: usize, seed: u64, with_landmarks: bool) {
     let Some(m) = models() else { return };
     let narrow = identity_face(&m.narrow, seed);
-    let face = make(&narrow, &recipe(trim, split, seed));
-    let landmarks = with_landmarks.then(|| landmarks_of(&face, &narrow, &m.fit.landmarks));
+    let original = match region {
+        Region::Narrow => narrow.clone(),
+        Region::Full => identity_face(&m.full, seed),
+    };
+    let face = make(&original, &recipe(trim, split, seed));
+    let landmarks = with_landmarks.then(|| landmarks_of(&face, &original, &m.fit.landmarks));
     let started = std::time::Instant::now();
     let fit = fit(
         &m.fit,
@@ -161,10 +169,10 @@ fn check_consistency(trim: usize, split: usize, seed: u64, with_landmarks: bool)
         &FitOptions::default(),
     )
     .unwrap();
-    let surface = surface_errors(&fit, &face.truth, &narrow, m.fit.mm_per_unit);
+    let surface = surface_errors(&fit, &face.truth, &original, m.fit.mm_per_unit);
     let carry = carry_error(&fit, &face, &narrow.vertices, m.fit.mm_per_unit);
     eprintln!(
-        "trim {trim} split {split} seed {seed} landmarks {with_landmarks}: {} vertices, scale {:.3}, surface {:.3} mm mean {:.3} p95, carry {carry:.3} mm, report {:?}, {:.1}s",
+        "{region:?} trim {trim} split {split} seed {seed} landmarks {with_landmarks}: {} vertices, scale {:.3}, surface {:.3} mm mean {:.3} p95, carry {carry:.3} mm, report {:?}, {:.1}s",
         face.mesh.vertices.len(),
         face.truth.scale,
         mean(&surface),
@@ -180,12 +188,17 @@ fn check_consistency(trim: usize, split: usize, seed: u64, with_landmarks: bool)
 
 #[test]
 fn trimmed_narrow_face_split_in_two_fits_without_landmarks() {
-    check_consistency(3, 2, 1, false);
+    check_consistency(Region::Narrow, 3, 2, 1, false);
+}
+
+#[test]
+fn full_face_with_ears_and_neck_split_in_two_fits_without_landmarks() {
+    check_consistency(Region::Full, 0, 2, 4, false);
 }
 
 #[test]
 fn trimmed_narrow_face_split_in_two_fits_with_landmarks() {
-    check_consistency(3, 2, 2, true);
+    check_consistency(Region::Narrow, 3, 2, 2, true);
 }
 
 fn refused(mesh: &Mesh) -> FitError {
@@ -274,4 +287,70 @@ fn a_sphere_a_cube_and_an_upside_down_face_are_refused_without_landmarks() {
         *v = [-v[0], -v[1], v[2]];
     }
     assert_poor_fit(refused(&flipped), "upside-down face");
+}
+
+#[test]
+fn the_fit_and_generate_commands_answer_in_the_mesh_topology() {
+    let Some(m) = models() else { return };
+    let narrow = identity_face(&m.narrow, 8);
+    let face = make(&narrow, &recipe(3, 1, 8));
+    let dir = tempfile::tempdir().unwrap();
+    let mesh_path = dir.path().join("user.ply");
+    fc4dfs::mesh::write_mesh(&mesh_path, &face.mesh).unwrap();
+    let out = dir.path().join("fit");
+    let bin = env!("CARGO_BIN_EXE_fc4dfs");
+    let status = std::process::Command::new(bin)
+        .args(["fit", "--mesh"])
+        .arg(&mesh_path)
+        .arg("--out")
+        .arg(&out)
+        .arg("--face-model")
+        .arg(fc4dfs::face_model_path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for name in [
+        "fitted.obj",
+        "fitted_template.obj",
+        "correspondence.json",
+        "report.json",
+        "distance.png",
+    ] {
+        assert!(out.join(name).is_file(), "{name}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert!(
+        report["report"]["residual_mm_mean"].as_f64().unwrap() < 0.5,
+        "{report}"
+    );
+    let correspondence: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("correspondence.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        correspondence["vertices"].as_array().unwrap().len(),
+        face.mesh.vertices.len()
+    );
+    let fitted = fc4dfs::mesh::read_mesh(&out.join("fitted.obj")).unwrap();
+    assert_eq!(fitted.faces, m.fit.template.faces);
+    let seq = dir.path().join("seq.ndjson");
+    let status = std::process::Command::new(bin)
+        .args(["generate", "--label", "happy", "--frames", "3", "--neutral"])
+        .arg(&mesh_path)
+        .arg("--out")
+        .arg(&seq)
+        .arg("--face-model")
+        .arg(fc4dfs::face_model_path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let text = std::fs::read_to_string(&seq).unwrap();
+    let header: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!(header["vertex_count"], face.mesh.vertices.len());
+    let frame: serde_json::Value = serde_json::from_str(text.lines().nth(1).unwrap()).unwrap();
+    let first = &frame["values"][0];
+    for k in 0..3 {
+        let want = f64::from(face.mesh.vertices[0][k]);
+        assert!((first[k].as_f64().unwrap() - want).abs() < 1e-4 * (1.0 + want.abs()));
+    }
 }

@@ -4,7 +4,7 @@
 //! landmarks, for streamed formats too; landmarks without a mesh are refused.
 
 use base64::Engine as _;
-use fc4dfs::core::{GenerateParams, Generator, OutputKind, Profile};
+use fc4dfs::core::{GenerateParams, OutputKind, Profile};
 use fc4dfs::face_model::{FaceModel, Region};
 use fc4dfs::fit::synthetic::{Recipe, make};
 use fc4dfs::fit::{FitModel, FitOptions, InputLimits, fit};

@@ -36,6 +36,9 @@ pub struct BenchArgs {
     /// Only the fit's figures (implies `--fit`): the model, pipeline and HTTP benchmarks are skipped.
     #[arg(long)]
     pub fit_only: bool,
+    /// Also write the fit benchmark's two meshes (`fit_6k.ply`, `fit_50k.ply`) into this folder.
+    #[arg(long)]
+    pub fit_meshes: Option<PathBuf>,
     #[arg(long, env = "FC4DFS_FACE_MODEL", default_value = fc4dfs::DEFAULT_FACE_MODEL)]
     pub face_model: PathBuf,
 }
@@ -54,7 +57,12 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let fit = if args.fit {
         let generator = super::serve::load_generator(&args.bundle)?;
         let runs = if args.quick { 1 } else { 3 };
-        Some(fc4dfs::bench_fit::run(&args.face_model, generator, runs)?)
+        Some(fc4dfs::bench_fit::run(
+            &args.face_model,
+            generator,
+            runs,
+            args.fit_meshes.as_deref(),
+        )?)
     } else {
         None
     };
@@ -157,7 +165,12 @@ fn fit_table(fit: &fc4dfs::bench_fit::FitBench) -> String {
 fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
     let generator = super::serve::load_generator(&args.bundle)?;
     let runs = if args.quick { 1 } else { 3 };
-    let fit = fc4dfs::bench_fit::run(&args.face_model, generator, runs)?;
+    let fit = fc4dfs::bench_fit::run(
+        &args.face_model,
+        generator,
+        runs,
+        args.fit_meshes.as_deref(),
+    )?;
     let json = serde_json::to_string_pretty(&serde_json::json!({ "fit": fit }))
         .context("cannot serialise the fit")?;
     if let Some(out) = &args.out {

@@ -109,9 +109,9 @@ pub fn read_landmarks(path: &Path, mesh: &Mesh, count: usize) -> anyhow::Result<
         serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
     let landmarks: Landmarks =
         fc4dfs::fit::parse_landmarks(&value).with_context(|| format!("{}", path.display()))?;
-    Ok(landmarks
+    landmarks
         .resolve(mesh, count)
-        .with_context(|| format!("{}", path.display()))?)
+        .with_context(|| format!("{}", path.display()))
 }
 
 /// Runs `fc4dfs fit`.

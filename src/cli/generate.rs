@@ -98,11 +98,11 @@ struct Retarget {
     fit: Fit,
 }
 
+/// Template-order neutral vertices to generate with, and the fit when the mesh was another topology.
+type NeutralOf = (Option<Vec<[f32; 3]>>, Option<Retarget>);
+
 /// The neutral of `--neutral`: template-order vertices as they are, anything else fitted.
-fn neutral_of(
-    args: &GenerateArgs,
-    generator: &BundleGenerator,
-) -> anyhow::Result<(Option<Vec<[f32; 3]>>, Option<Retarget>)> {
+fn neutral_of(args: &GenerateArgs, generator: &BundleGenerator) -> anyhow::Result<NeutralOf> {
     let Some(path) = &args.neutral else {
         return Ok((None, None));
     };

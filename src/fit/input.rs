@@ -267,6 +267,46 @@ mod tests {
     }
 
     #[test]
+    fn glb_first_primitive_is_read_and_limited() {
+        let mesh = read_user_mesh(
+            QUAD.as_bytes(),
+            MeshFormat::Obj,
+            "q",
+            InputLimits::default(),
+        )
+        .unwrap();
+        let frames = [crate::core::Frame {
+            index: 0,
+            time: 0.0,
+            values: mesh.vertices.clone(),
+            landmarks: None,
+        }];
+        let glb = crate::export::glb::write_glb(&crate::export::glb::GlbInput {
+            name: "quad",
+            neutral: &mesh.vertices,
+            faces: &mesh.faces,
+            frames: &frames,
+            output: crate::core::OutputKind::Positions,
+            fps: 30.0,
+            interpolation: crate::export::glb::Interpolation::Linear,
+        })
+        .unwrap();
+        let back = read_user_mesh(&glb, MeshFormat::Glb, "q.glb", InputLimits::default()).unwrap();
+        assert_eq!(back, mesh);
+        let tight = InputLimits {
+            max_vertices: 3,
+            max_faces: 10,
+        };
+        let err = read_user_mesh(&glb, MeshFormat::Glb, "q.glb", tight).unwrap_err();
+        assert!(
+            err.to_string().contains("4 vertices, more than the 3"),
+            "{err}"
+        );
+        let err = read_user_mesh(b"glTF junk", MeshFormat::Glb, "q.glb", tight).unwrap_err();
+        assert!(err.to_string().contains("not a GLB"), "{err}");
+    }
+
+    #[test]
     fn landmarks_parse_as_points_or_vertex_ids() {
         let mesh = read_user_mesh(
             QUAD.as_bytes(),

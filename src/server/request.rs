@@ -666,7 +666,7 @@ pub fn prepare(
     let rig = rig_of(fields.rig, format, generator)?;
     let retarget = retarget_of(&fields, limits, rig.is_some(), format)?;
     if let Some(r) = &retarget {
-        return Ok(prepare_retarget(fields, r, generator, limits, format, rig)?);
+        return prepare_retarget(fields, r, generator, limits, format, rig);
     }
     let mut spec = fields.spec;
     if rig.is_some() {
