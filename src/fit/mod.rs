@@ -375,9 +375,9 @@ const START_YAWS: [f64; 5] = [-40.0, -20.0, 0.0, 20.0, 40.0];
 const START_SCALES: [f64; 3] = [1.0, 0.8, 0.6];
 /// Distance schedules (mm) of the stages.
 const SIMILARITY_REACH_MM: [f64; 6] = [40.0, 30.0, 20.0, 15.0, 10.0, 10.0];
-const IDENTITY_REACH_MM: [f64; 5] = [10.0, 8.0, 6.0, 5.0, 5.0];
+const IDENTITY_REACH_MM: [f64; 8] = [10.0, 8.0, 6.0, 5.0, 4.0, 3.0, 3.0, 3.0];
 /// Identity prior weight per kept vertex, and where the prior is heavier (first rounds).
-const IDENTITY_PRIOR: [f64; 5] = [0.05, 0.02, 0.005, 0.002, 0.002];
+const IDENTITY_PRIOR: [f64; 8] = [0.05, 0.02, 0.005, 0.002, 0.001, 0.001, 0.001, 0.001];
 /// NICP stiffness schedule and its pair reach (mm).
 const NICP_STIFFNESS: [f64; 4] = [20.0, 8.0, 3.0, 1.5];
 const NICP_ITERATIONS: usize = 2;
