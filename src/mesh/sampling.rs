@@ -274,13 +274,22 @@ impl TriangleGrid {
         let ((x0, x1), (y0, y1), (z0, z1)) = (range(0), range(1), range(2));
         for z in z0..=z1 {
             for y in y0..=y1 {
-                for x in x0..=x1 {
-                    let cheb = x.abs_diff(c[0]).max(y.abs_diff(c[1])).max(z.abs_diff(c[2]));
-                    if cheb != r {
-                        continue;
-                    }
+                // Inside the shell's y-z rim only the two x ends lie on the shell: visiting just
+                // those keeps a search of radius R at O(R^3) cells, not O(R^4).
+                let rim = z.abs_diff(c[2]) == r || y.abs_diff(c[1]) == r;
+                let mut visit = |x: usize| {
                     for &ti in &self.cells[self.index([x, y, z])] {
                         f(ti as usize);
+                    }
+                };
+                if rim {
+                    (x0..=x1).for_each(&mut visit);
+                } else {
+                    if c[0] >= r {
+                        visit(c[0] - r);
+                    }
+                    if r > 0 && c[0] + r < self.dims[0] {
+                        visit(c[0] + r);
                     }
                 }
             }
