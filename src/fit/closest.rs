@@ -35,7 +35,8 @@ pub struct Closest {
 
 impl Surface {
     pub fn new(mesh: &Mesh) -> Result<Self, SamplingError> {
-        let grid = TriangleGrid::new(mesh)?;
+        // Cells of at least 1/64 of the mesh's size: the fit's queries reach several mm.
+        let grid = TriangleGrid::with_min_cell(mesh, f64::from(mesh.bbox_diagonal()) / 64.0)?;
         let vertices: Vec<[f64; 3]> = mesh.vertices.iter().map(|v| v.map(f64::from)).collect();
         let normals = mesh
             .faces

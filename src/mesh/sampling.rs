@@ -142,6 +142,12 @@ const MAX_CELLS_PER_TRIANGLE: usize = 32;
 
 impl TriangleGrid {
     pub fn new(mesh: &Mesh) -> Result<Self, SamplingError> {
+        Self::with_min_cell(mesh, 0.0)
+    }
+
+    /// A grid whose cells are at least `min_cell` wide (a coarser grid answers queries far from
+    /// the surface in fewer cells, at the price of more triangles per cell).
+    pub fn with_min_cell(mesh: &Mesh, min_cell: f64) -> Result<Self, SamplingError> {
         if mesh.faces.is_empty() {
             return Err(SamplingError::NoTriangles);
         }
@@ -160,7 +166,7 @@ impl TriangleGrid {
             .sum::<f64>()
             / tris.len() as f64;
         let span = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
-        let mut cell = mean_extent.max(span * 1e-6).max(1e-9);
+        let mut cell = mean_extent.max(span * 1e-6).max(min_cell).max(1e-9);
         let dims_for = |cell: f64| -> [usize; 3] {
             std::array::from_fn(|k| (((hi[k] - lo[k]) / cell) as usize + 1).max(1))
         };
