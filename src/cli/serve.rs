@@ -110,11 +110,12 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .thread_name("fc4dfs-http")
         .build()
         .map_err(|e| anyhow::anyhow!("cannot start the async runtime: {e}"))?;
-    runtime.block_on(server::run_with_fitting_loader(config, move || {
-        let generator = load_generator(&args.model)?;
-        let fitting = load_fitting(&args, generator.as_ref())?;
-        Ok((generator, fitting))
-    }))
+    let model = args.model.clone();
+    runtime.block_on(server::run_with_fitting_loader(
+        config,
+        move || load_generator(&model),
+        move |generator| load_fitting(&args, generator),
+    ))
 }
 
 /// The fitting of `neutral.mesh` requests, when the face model is there.

@@ -137,6 +137,26 @@ pub async fn run(config: ServerConfig, generator: Arc<dyn Generator>) -> anyhow:
     run_with_loader(config, move || Ok(generator)).await
 }
 
+/// Load the fitting on a blocking thread and install it; a failure is logged, and the server
+/// goes on refusing `neutral.mesh`.
+fn spawn_fitting_loader<G>(state: &AppState, generator: Arc<dyn Generator>, load: G)
+where
+    G: FnOnce(&dyn Generator) -> anyhow::Result<Option<fitting::Fitting>> + Send + 'static,
+{
+    let state = state.clone();
+    tokio::task::spawn_blocking(move || {
+        match load(generator.as_ref()) {
+            Ok(Some(f)) => match state.install_fitting(f) {
+                Ok(()) => tracing::info!("fitting of neutral.mesh requests ready"),
+                Err(e) => tracing::warn!(error = %e, "fitting not installed"),
+            },
+            Ok(None) => {}
+            Err(e) => tracing::warn!(error = %e, "no fitting: neutral.mesh requests are refused"),
+        }
+        state.set_fitting_pending(false);
+    });
+}
+
 /// Like [`run`], but the generator is loaded (on a blocking thread) after the listener is bound,
 /// so `/health` answers and `/ready` says 503 while the bundle loads and warms up. A load or
 /// warm-up failure stops the server and is returned.
@@ -144,14 +164,20 @@ pub async fn run_with_loader<F>(config: ServerConfig, load: F) -> anyhow::Result
 where
     F: FnOnce() -> anyhow::Result<Arc<dyn Generator>> + Send + 'static,
 {
-    run_with_fitting_loader(config, move || Ok((load()?, None))).await
+    run_with_fitting_loader(config, load, |_| Ok(None)).await
 }
 
-/// Like [`run_with_loader`], and the loader may also give the fitting of `neutral.mesh`
-/// requests (installed before the generator, so it is there once the server is ready).
-pub async fn run_with_fitting_loader<F>(config: ServerConfig, load: F) -> anyhow::Result<()>
+/// Like [`run_with_loader`], and once the server is ready, `load_fitting` (on a blocking
+/// thread) gives the fitting of `neutral.mesh` requests; until it is installed they answer 503,
+/// and if it fails (or gives none) they answer 422.
+pub async fn run_with_fitting_loader<F, G>(
+    config: ServerConfig,
+    load: F,
+    load_fitting: G,
+) -> anyhow::Result<()>
 where
-    F: FnOnce() -> anyhow::Result<(Arc<dyn Generator>, Option<fitting::Fitting>)> + Send + 'static,
+    F: FnOnce() -> anyhow::Result<Arc<dyn Generator>> + Send + 'static,
+    G: FnOnce(&dyn Generator) -> anyhow::Result<Option<fitting::Fitting>> + Send + 'static,
 {
     let state = AppState::new(config.clone()).context("cannot start the inference workers")?;
     state.metrics().install_global();
@@ -168,10 +194,14 @@ where
         let (state, failure, failed) = (state.clone(), failure.clone(), failed.clone());
         tokio::spawn(async move {
             let outcome = match tokio::task::spawn_blocking(load).await {
-                Ok(Ok((generator, fitting))) => match fitting.map(|f| state.install_fitting(f)) {
-                    Some(Err(e)) => Err(e),
-                    _ => state.install_generator(generator).await,
-                },
+                Ok(Ok(generator)) => {
+                    state.set_fitting_pending(true);
+                    let installed = state.install_generator(generator.clone()).await;
+                    if installed.is_ok() {
+                        spawn_fitting_loader(&state, generator, load_fitting);
+                    }
+                    installed
+                }
                 Ok(Err(error)) => Err(error),
                 Err(join) => Err(anyhow::anyhow!("the model loader panicked: {join}")),
             };

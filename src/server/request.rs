@@ -577,6 +577,8 @@ pub struct RequestLimits {
     pub max_frames: usize,
     /// The largest `neutral.mesh`; `None` when the server fits no meshes (no face model).
     pub fit_input: Option<InputLimits>,
+    /// The fitting is still loading (a `neutral.mesh` then answers 503).
+    pub fit_loading: bool,
     /// Landmarks a mesh's `landmarks` must have.
     pub landmark_count: usize,
 }
@@ -727,6 +729,11 @@ fn retarget_of(
         }
         return Ok(None);
     };
+    if limits.fit_input.is_none() && limits.fit_loading {
+        return Err(ApiError::unavailable(
+            "the fit model is still loading; retry a `neutral.mesh` request shortly",
+        ));
+    }
     let Some(fit_input) = limits.fit_input else {
         return Err(ApiError::validation(
             "neutral.mesh",

@@ -72,6 +72,7 @@ struct Inner {
     api_key_digest: Option<[u8; 32]>,
     generator: OnceLock<Arc<dyn Generator>>,
     fitting: OnceLock<Arc<Fitting>>,
+    fitting_pending: AtomicBool,
     ready: AtomicBool,
     draining: AtomicBool,
     pool: WorkerPool,
@@ -115,6 +116,7 @@ impl AppState {
                 api_key_digest,
                 generator: OnceLock::new(),
                 fitting: OnceLock::new(),
+                fitting_pending: AtomicBool::new(false),
                 ready: AtomicBool::new(false),
                 draining: AtomicBool::new(false),
                 pool,
@@ -226,6 +228,7 @@ impl AppState {
         RequestLimits {
             max_frames: self.config().max_frames,
             fit_input: fitting.map(|f| f.limits()),
+            fit_loading: self.inner.fitting_pending.load(Ordering::Acquire),
             landmark_count: fitting.map_or(0, |f| f.landmark_count()),
         }
     }
@@ -237,6 +240,11 @@ impl AppState {
             .fitting
             .set(Arc::new(fitting))
             .map_err(|_| anyhow::anyhow!("the fitting is already installed"))
+    }
+
+    /// Whether the fitting is being loaded (`neutral.mesh` requests answer 503 meanwhile).
+    pub fn set_fitting_pending(&self, pending: bool) {
+        self.inner.fitting_pending.store(pending, Ordering::Release);
     }
 
     /// Fits held in the cache now, and fits run so far (0 without fitting).
