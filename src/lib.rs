@@ -5,6 +5,7 @@
 
 pub mod arkit;
 pub mod bench;
+pub mod bench_fit;
 pub mod bundle;
 pub mod core;
 pub mod data;
@@ -12,6 +13,7 @@ pub mod eval;
 pub mod export;
 pub mod face_model;
 pub mod files;
+pub mod fit;
 pub mod mesh;
 pub mod nn;
 pub mod pipeline;

@@ -36,9 +36,22 @@ pub struct BenchArgs {
     /// with the reason otherwise.
     #[arg(long)]
     pub ort: bool,
+    /// Also time the any-topology fit (a ~6k and a ~50k vertex mesh made from the ICT model, by
+    /// stage; and a second identical `neutral.mesh` request to the server), added as `fit`.
+    /// Needs the face model (`--face-model`).
+    #[arg(long)]
+    pub fit: bool,
+    /// Only the fit's figures (implies `--fit`): the model, pipeline and HTTP benchmarks are skipped.
+    #[arg(long)]
+    pub fit_only: bool,
+    /// Also write the fit benchmark's two meshes (`fit_6k.ply`, `fit_50k.ply`) into this folder.
+    #[arg(long)]
+    pub fit_meshes: Option<PathBuf>,
+    #[arg(long, env = "FC4DFS_FACE_MODEL", default_value = fc4dfs::DEFAULT_FACE_MODEL)]
+    pub face_model: PathBuf,
 }
 
-/// The report with the peer's keys and the hostile-load figures after its own, in order.
+/// The report with the peer's keys, the hostile-load and the fit figures after its own, in order.
 #[derive(Serialize)]
 struct FullReport<'a> {
     #[serde(flatten)]
@@ -47,9 +60,14 @@ struct FullReport<'a> {
     ort: &'a OrtKeys,
     #[serde(skip_serializing_if = "Option::is_none")]
     hostile_load: Option<&'a serde_json::Value>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    fit: Option<&'a serde_json::Value>,
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    if args.fit_only {
+        return run_fit_only(&args);
+    }
     let config = BenchConfig::new(&args.bundle, args.quick);
     let report = bench::run(&config)?;
     let ort = OrtKeys::from(ort_peer(
@@ -71,10 +89,28 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     } else {
         None
     };
+    let fit = if args.fit {
+        let generator = super::serve::load_generator(&args.bundle)?;
+        let runs = if args.quick { 1 } else { 3 };
+        Some(fc4dfs::bench_fit::run(
+            &args.face_model,
+            generator,
+            runs,
+            args.fit_meshes.as_deref(),
+        )?)
+    } else {
+        None
+    };
+    let fit_value = fit
+        .as_ref()
+        .map(serde_json::to_value)
+        .transpose()
+        .context("cannot serialise the fit")?;
     let full = FullReport {
         report: &report,
         ort: &ort,
         hostile_load: hostile.as_ref(),
+        fit: fit_value.as_ref(),
     };
     let json = serde_json::to_string_pretty(&full).context("cannot serialise the report")?;
     if let Some(out) = &args.out {
@@ -88,6 +124,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         println!("{}", ort_line(&ort));
         if let Some(figures) = hostile {
             println!("hostile load (16 slow readers of 600-frame json): {figures}");
+        }
+        if let Some(fit) = &fit {
+            print!("{}", fit_table(fit));
         }
     }
     Ok(())
@@ -149,4 +188,58 @@ fn hostile_load(bundle: &std::path::Path) -> anyhow::Result<serde_json::Value> {
         );
     }
     serde_json::from_slice(&output.stdout).context("scripts/hostile_load.py printed no JSON")
+}
+
+/// The fit section as table lines.
+fn fit_table(fit: &fc4dfs::bench_fit::FitBench) -> String {
+    let mut out = String::from("fit (any-topology neutral, median run):\n");
+    for case in &fit.cases {
+        let stages: Vec<String> = case
+            .stages
+            .iter()
+            .map(|s| format!("{} {:.3}", s.stage, s.seconds))
+            .collect();
+        out += &format!(
+            "  {} ({} vertices): {:.3} s [{}], residual {:.3} mm mean, {:.3} p95, coverage {:.2}\n",
+            case.name,
+            case.vertices,
+            case.total_seconds,
+            stages.join(", "),
+            case.residual_mm_mean,
+            case.residual_mm_p95,
+            case.coverage
+        );
+    }
+    out += &format!(
+        "  server, same mesh twice ({} vertices): {:.3} s then {:.3} s, {} fit(s) run\n",
+        fit.cache.vertices,
+        fit.cache.first_request_seconds,
+        fit.cache.second_request_seconds,
+        fit.cache.fits_run
+    );
+    out
+}
+
+/// `--fit-only`: the fit section alone, as JSON or a table.
+fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
+    let generator = super::serve::load_generator(&args.bundle)?;
+    let runs = if args.quick { 1 } else { 3 };
+    let fit = fc4dfs::bench_fit::run(
+        &args.face_model,
+        generator,
+        runs,
+        args.fit_meshes.as_deref(),
+    )?;
+    let json = serde_json::to_string_pretty(&serde_json::json!({ "fit": fit }))
+        .context("cannot serialise the fit")?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{json}\n"))
+            .with_context(|| format!("cannot write {}", out.display()))?;
+    }
+    if args.json {
+        println!("{json}");
+    } else {
+        print!("{}", fit_table(&fit));
+    }
+    Ok(())
 }

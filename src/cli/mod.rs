@@ -5,6 +5,7 @@ pub mod bundle;
 pub mod data;
 pub mod eval;
 pub mod export;
+pub mod fit;
 pub mod generate;
 pub mod render;
 pub mod serve;

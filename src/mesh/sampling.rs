@@ -142,6 +142,12 @@ const MAX_CELLS_PER_TRIANGLE: usize = 32;
 
 impl TriangleGrid {
     pub fn new(mesh: &Mesh) -> Result<Self, SamplingError> {
+        Self::with_min_cell(mesh, 0.0)
+    }
+
+    /// A grid whose cells are at least `min_cell` wide (a coarser grid answers queries far from
+    /// the surface in fewer cells, at the price of more triangles per cell).
+    pub fn with_min_cell(mesh: &Mesh, min_cell: f64) -> Result<Self, SamplingError> {
         if mesh.faces.is_empty() {
             return Err(SamplingError::NoTriangles);
         }
@@ -160,7 +166,7 @@ impl TriangleGrid {
             .sum::<f64>()
             / tris.len() as f64;
         let span = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
-        let mut cell = mean_extent.max(span * 1e-6).max(1e-9);
+        let mut cell = mean_extent.max(span * 1e-6).max(min_cell).max(1e-9);
         let dims_for = |cell: f64| -> [usize; 3] {
             std::array::from_fn(|k| (((hi[k] - lo[k]) / cell) as usize + 1).max(1))
         };
@@ -213,9 +219,29 @@ impl TriangleGrid {
     /// The nearest triangle to `p` and the barycentric weights of the closest point
     /// (ties: the smaller triangle id).
     pub fn nearest(&self, p: [f64; 3]) -> (usize, [f64; 3]) {
+        let max_r = *self.dims.iter().max().unwrap_or(&1);
+        match self.search(p, max_r) {
+            Some((_, t, b)) => (t, b),
+            None => self.brute_force(p),
+        }
+    }
+
+    /// The nearest triangle within `radius` of `p` and its barycentric weights, or `None` when
+    /// no triangle is that close (a search that stops early: far points cost little).
+    pub fn nearest_within(&self, p: [f64; 3], radius: f64) -> Option<(usize, [f64; 3])> {
+        let max_r = *self.dims.iter().max().unwrap_or(&1);
+        let reach = ((radius / self.cell).ceil() as usize)
+            .saturating_add(1)
+            .min(max_r);
+        let (d2, t, b) = self.search(p, reach)?;
+        (d2 <= radius * radius).then_some((t, b))
+    }
+
+    /// Shells of cells around `p` up to Chebyshev radius `max_r`, stopping once the best
+    /// triangle is closer than the shells not yet visited.
+    fn search(&self, p: [f64; 3], max_r: usize) -> Option<(f64, usize, [f64; 3])> {
         let c = self.cell_of(p);
         let mut best: Option<(f64, usize, [f64; 3])> = None;
-        let max_r = *self.dims.iter().max().unwrap_or(&1);
         for r in 0..=max_r {
             self.visit_shell(c, r, |ti| {
                 let (d2, bary) = closest_point_on_triangle(p, self.tris[ti]);
@@ -234,10 +260,7 @@ impl TriangleGrid {
                 }
             }
         }
-        match best {
-            Some((_, t, b)) => (t, b),
-            None => self.brute_force(p),
-        }
+        best
     }
 
     fn brute_force(&self, p: [f64; 3]) -> (usize, [f64; 3]) {
@@ -257,13 +280,22 @@ impl TriangleGrid {
         let ((x0, x1), (y0, y1), (z0, z1)) = (range(0), range(1), range(2));
         for z in z0..=z1 {
             for y in y0..=y1 {
-                for x in x0..=x1 {
-                    let cheb = x.abs_diff(c[0]).max(y.abs_diff(c[1])).max(z.abs_diff(c[2]));
-                    if cheb != r {
-                        continue;
-                    }
+                // Inside the shell's y-z rim only the two x ends lie on the shell: visiting just
+                // those keeps a search of radius R at O(R^3) cells, not O(R^4).
+                let rim = z.abs_diff(c[2]) == r || y.abs_diff(c[1]) == r;
+                let mut visit = |x: usize| {
                     for &ti in &self.cells[self.index([x, y, z])] {
                         f(ti as usize);
+                    }
+                };
+                if rim {
+                    (x0..=x1).for_each(&mut visit);
+                } else {
+                    if c[0] >= r {
+                        visit(c[0] - r);
+                    }
+                    if r > 0 && c[0] + r < self.dims[0] {
+                        visit(c[0] + r);
                     }
                 }
             }
