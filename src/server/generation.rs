@@ -511,7 +511,8 @@ impl GenerationJob {
     }
 
     fn accept_frame(&mut self, mut frame: Frame, sent: usize) -> Result<(), Stop> {
-        if sent == 0 {
+        // time to first frame is to frame 1, the first the networks make (frame 0 is the neutral)
+        if sent == 1 {
             self.metrics.record_first_frame(self.admitted_at.elapsed());
         }
         self.metrics.record_frames(1);
