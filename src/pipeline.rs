@@ -230,7 +230,9 @@ pub fn decode_chunked(
         crate::core::report_decode_batch(len);
         let lm_chunk = landmarks.narrow(0, start, len)?;
         let delta = lm_chunk.broadcast_sub(lm0)?;
-        let displacements = decoder.decode(features, &delta, lm0)?;
+        // On rayon's pool, the decode's parallel kernels fork from a worker instead of each
+        // injecting its job from this thread and waiting (about 8% of a single-frame call).
+        let displacements = rayon::scope(|_| decoder.decode(features, &delta, lm0))?;
         if on_chunk(start, &lm_chunk, displacements)?.is_break() {
             break;
         }

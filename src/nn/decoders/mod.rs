@@ -62,8 +62,9 @@ impl IdentityFeatures {
     }
 }
 
-/// A per-frame mesh decoder: `encode` once per neutral, `decode` any number of frames.
-pub trait MeshDecoder {
+/// A per-frame mesh decoder: `encode` once per neutral, `decode` any number of frames. Shared
+/// between threads: the pipeline runs each decode call on rayon's pool.
+pub trait MeshDecoder: Send + Sync {
     /// Vertex count of level 0.
     fn vertex_count(&self) -> usize;
     /// `neutral` `[V, 3]` or `[1, V, 3]` -> the features reused by every frame of the sequence.
