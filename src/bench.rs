@@ -649,6 +649,7 @@ fn params(label: &str) -> GenerateParams {
         intensity: 1.0,
         output: OutputKind::Positions,
         include_landmarks: false,
+        controls: Default::default(),
     }
 }
 

@@ -3,10 +3,15 @@
 //! validation live in [`crate::core`].
 
 use crate::arkit::{ArkitBasis, DEFAULT_CACHE_CAPACITY};
-use crate::core::validate::check_label;
-use crate::core::{Frame, GenerateError, Generator, ModelInfo, NeutralCache, Profile, RigProvider};
+use crate::core::validate::label_weights;
+use crate::core::{
+    Controls, ControlsInfo, Frame, GenerateError, Generator, ModelInfo, NeutralCache, Profile,
+    ProfileControls, RigProvider,
+};
+use crate::data::controls::ControlStats;
 use crate::mesh::Mesh;
 use crate::nn::decoders::{DecoderError, IdentityFeatures, MeshDecoder};
+use crate::nn::landmarks::Condition;
 use candle_core::Tensor;
 use std::ops::ControlFlow;
 use std::sync::Arc;
@@ -80,6 +85,12 @@ impl BundleGenerator {
             fps_min: bundle.limits.fps_min,
             fps_max: bundle.limits.fps_max,
             max_frames: bundle.limits.max_frames,
+            controls: bundle
+                .landmarks
+                .config()
+                .controls
+                .as_ref()
+                .map(controls_info),
         };
         let arkit = arkit_basis_of(&bundle)?.map(Arc::new);
         let template_features = encode_neutral(&bundle, &template.vertices).map_err(|e| {
@@ -253,6 +264,41 @@ fn normalized_tensor(
     .map_err(internal)
 }
 
+impl BundleGenerator {
+    /// The landmark generator's conditioning for a request: its label weights, profile and the
+    /// controls it resolves to (none when it sets none and has no seed: the mean).
+    pub fn condition_of(&self, params: &GenerateParams) -> Result<Condition, GenerateError> {
+        let label = label_weights(params, &self.info)?;
+        let c = &params.controls;
+        let controls = match &self.bundle.landmarks.config().controls {
+            Some(stats) if c.any_motion_control() => {
+                Some(stats.resolve(params.profile, c.timing, c.asymmetry, c.seed))
+            }
+            _ => None,
+        };
+        Ok(Condition {
+            label,
+            profile: params.profile,
+            controls,
+        })
+    }
+}
+
+/// `/v1/model`'s view of a generator's control statistics.
+fn controls_info(stats: &ControlStats) -> ControlsInfo {
+    ControlsInfo {
+        profiles: Profile::ALL
+            .iter()
+            .map(|&p| ProfileControls {
+                profile: p.as_str().to_string(),
+                mean: stats.mean_controls(p),
+                min: Controls::from_array(stats.min[p.index()]),
+                max: Controls::from_array(stats.max[p.index()]),
+            })
+            .collect(),
+    }
+}
+
 impl Generator for BundleGenerator {
     fn info(&self) -> &ModelInfo {
         &self.info
@@ -275,7 +321,7 @@ impl Generator for BundleGenerator {
         sink: &mut dyn FnMut(Frame) -> ControlFlow<()>,
     ) -> Result<usize, GenerateError> {
         self.validate(params)?;
-        let label = check_label(&params.label, &self.info)? as u32;
+        let condition = self.condition_of(params)?;
         let norm = &self.bundle.normalizer;
         let neutral: &[[f32; 3]] = params
             .neutral
@@ -286,13 +332,7 @@ impl Generator for BundleGenerator {
         let rolled = self
             .bundle
             .landmarks
-            .rollout(
-                &lm0_n,
-                &[label],
-                &[params.profile.index() as u32],
-                params.frames,
-                params.fps,
-            )
+            .rollout_with(&lm0_n, &[condition], params.frames, params.fps)
             .map_err(internal)?
             .squeeze(0)
             .map_err(internal)?;

@@ -115,6 +115,7 @@ fn displacements(neutral: &[[f32; 3]]) -> Vec<Vec<[f32; 3]>> {
         intensity: 1.0,
         output: OutputKind::Displacements,
         include_landmarks: false,
+        controls: Default::default(),
     };
     generator()
         .generate_all(&params)

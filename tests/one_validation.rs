@@ -34,6 +34,7 @@ fn params(frames: usize) -> GenerateParams {
         intensity: 1.0,
         output: OutputKind::Positions,
         include_landmarks: false,
+        controls: Default::default(),
     }
 }
 

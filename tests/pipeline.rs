@@ -42,6 +42,7 @@ fn params(frames: usize) -> GenerateParams {
         intensity: 1.0,
         output: OutputKind::Positions,
         include_landmarks: true,
+        controls: Default::default(),
     }
 }
 

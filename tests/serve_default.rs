@@ -85,6 +85,7 @@ async fn serve_default_bundle_streams_the_pipelines_frames() {
             intensity: 1.0,
             output: OutputKind::Positions,
             include_landmarks: false,
+            controls: Default::default(),
         })
         .unwrap();
     for (i, f) in want.iter().enumerate() {

@@ -127,6 +127,7 @@ async fn a_mesh_of_another_topology_is_fitted_once_and_answered_in_its_topology(
         intensity: 1.0,
         output: OutputKind::Displacements,
         include_landmarks: false,
+        controls: Default::default(),
     };
     let local = server.generator.generate_all(&params).unwrap();
     let want = fitted.carry_frame(&mesh.vertices, &local[2], OutputKind::Displacements);

@@ -6,8 +6,8 @@ use fc4dfs::data::Dataset;
 use fc4dfs::data::coma::{ComaImport, import_coma, read_landmark_ids};
 use fc4dfs::data::store::{LabelDisplacement, Manifest, TransferChange};
 use fc4dfs::data::synth::{
-    DEFAULT_IDENTITIES, DEFAULT_SEED, DEFAULT_SEQUENCES_PER_LABEL, SynthOptions, apex_statistics,
-    synthesize,
+    DEFAULT_IDENTITIES, DEFAULT_SEED, DEFAULT_SEQUENCES_PER_LABEL, DEFAULT_VARIATIONS,
+    SynthOptions, apex_statistics, synthesize,
 };
 use fc4dfs::face_model::Region;
 use fc4dfs::mesh::io::read_mesh;
@@ -49,6 +49,11 @@ pub struct SynthArgs {
     /// Sequences per identity, label and profile.
     #[arg(long, env = "FC4DFS_DATA_SEQUENCES_PER_LABEL", default_value_t = DEFAULT_SEQUENCES_PER_LABEL)]
     pub sequences_per_label: usize,
+    /// Per training identity and profile: varied sequences (one label, wider timing,
+    /// asymmetry and intensity) and as many two-label mixes, for the landmark generators'
+    /// controls (0: the pure grid only).
+    #[arg(long, env = "FC4DFS_DATA_VARIATIONS", default_value_t = DEFAULT_VARIATIONS)]
+    pub variations: usize,
     /// Label recipe file (TOML); default: the embedded assets/labels.toml.
     #[arg(long, env = "FC4DFS_LABELS")]
     pub labels: Option<PathBuf>,
@@ -120,6 +125,7 @@ fn run_synth(a: SynthArgs) -> anyhow::Result<()> {
     opts.identities = a.identities;
     opts.seed = a.seed;
     opts.sequences_per_label = a.sequences_per_label;
+    opts.variations = a.variations;
     opts.labels = a.labels;
     opts.region = a.region;
     opts.stats = !a.no_stats;

@@ -848,6 +848,7 @@ fn write_sheet(ds: &Dataset, generator: &BundleGenerator, path: &Path) -> anyhow
             intensity: 1.0,
             output: OutputKind::Positions,
             include_landmarks: false,
+            controls: Default::default(),
         };
         let generated = generator
             .generate_all(&params)

@@ -47,9 +47,20 @@ pub enum ProfileArg {
 /// `fc4dfs generate`.
 #[derive(Debug, Args)]
 pub struct GenerateArgs {
-    /// Expression label (see `GET /v1/model` or the bundle's manifest).
+    /// Expression label (see `GET /v1/model` or the bundle's manifest), or a mix of labels with
+    /// weights summing to 1: `happy=0.6,surprise=0.4`.
     #[arg(long, env = "FC4DFS_LABEL")]
     pub label: String,
+    /// When the apex comes: `onset,apex,offset` fractions summing to 1 (offset 0 for `hold`);
+    /// default: the training mean, or a seeded draw with --seed.
+    #[arg(long, env = "FC4DFS_TIMING", value_parser = parse_timing)]
+    pub timing: Option<fc4dfs::core::Timing>,
+    /// -1..1: > 0 weakens the left side by this fraction, < 0 the right side.
+    #[arg(long, env = "FC4DFS_ASYMMETRY", allow_hyphen_values = true)]
+    pub asymmetry: Option<f32>,
+    /// Draw the controls not given from the training distribution with this seed.
+    #[arg(long, env = "FC4DFS_SEED")]
+    pub seed: Option<u64>,
     #[arg(long, value_enum, default_value = "return", env = "FC4DFS_PROFILE")]
     pub profile: ProfileArg,
     /// Number of frames (frame 0 is the neutral).
@@ -157,8 +168,15 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     } else {
         OutputKind::Positions
     };
+    let (label, mix) = parse_label_arg(&args.label)?;
     let spec = RequestSpec {
-        label: args.label.clone(),
+        label,
+        controls: fc4dfs::core::ControlParams {
+            mix,
+            timing: args.timing,
+            asymmetry: args.asymmetry,
+            seed: args.seed,
+        },
         profile: Some(match args.profile {
             ProfileArg::Return => Profile::Return,
             ProfileArg::Hold => Profile::Hold,
@@ -379,4 +397,47 @@ fn write_output(
         }
     }
     Ok(())
+}
+
+/// `onset,apex,offset`.
+fn parse_timing(text: &str) -> Result<fc4dfs::core::Timing, String> {
+    let parts: Vec<f32> = text
+        .split(',')
+        .map(|p| p.trim().parse::<f32>().map_err(|e| format!("`{p}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    match parts.as_slice() {
+        [onset, apex, offset] => Ok(fc4dfs::core::Timing {
+            onset: *onset,
+            apex: *apex,
+            offset: *offset,
+        }),
+        _ => Err(format!("expected onset,apex,offset, got `{text}`")),
+    }
+}
+
+/// `--label NAME` or `--label a=0.6,b=0.4`: the label to report (the heaviest) and the mix.
+fn parse_label_arg(text: &str) -> anyhow::Result<(String, Option<fc4dfs::core::LabelMix>)> {
+    if !text.contains('=') {
+        return Ok((text.to_string(), None));
+    }
+    let mut mix = Vec::new();
+    for part in text.split(',') {
+        let (name, w) = part
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--label: `{part}` is not name=weight"))?;
+        let w: f32 = w
+            .trim()
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--label: the weight of `{name}`: {e}"))?;
+        mix.push((name.trim().to_string(), w));
+    }
+    let heaviest = mix
+        .iter()
+        .fold(None::<&(String, f32)>, |best, e| match best {
+            Some(b) if b.1 >= e.1 => Some(b),
+            _ => Some(e),
+        })
+        .map(|e| e.0.clone())
+        .unwrap_or_default();
+    Ok((heaviest, Some(mix)))
 }

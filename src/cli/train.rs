@@ -13,10 +13,16 @@ use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 
 use fc4dfs::data::Dataset;
+use fc4dfs::data::controls::ControlStats;
+use fc4dfs::data::motion::MotionConfig;
+use fc4dfs::data::store::read_manifest;
 use fc4dfs::nn::landmarks::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer};
 use fc4dfs::nn::landmarks::{ModelSpec, Variant};
 use fc4dfs::train::lstm::{LandmarkBatchSource, LstmJob, LstmTrainConfig, run_job};
-use fc4dfs::train::sources::{fit_normalizer, landmark_source, sequences_of, split_for_validation};
+use fc4dfs::train::sources::{
+    control_stats, fit_normalizer, landmark_source, sequences_of, sequences_with_variations_of,
+    split_for_validation,
+};
 
 /// `fc4dfs train <model>`.
 #[derive(Debug, Args)]
@@ -102,6 +108,10 @@ pub struct TrainLstmArgs {
     /// Ignore an existing checkpoint and start from scratch.
     #[arg(long, env = "FC4DFS_LSTM_FRESH")]
     pub fresh: bool,
+    /// Train a generator of label and profile only, on the pure sequences (no controls, no
+    /// varied or mixed sequences): the model of the bundles before DESIGN section 10.
+    #[arg(long, env = "FC4DFS_LSTM_NO_CONTROLS")]
+    pub no_controls: bool,
 }
 
 /// The training and validation sources for `train lstm`, already normalised.
@@ -111,6 +121,8 @@ pub struct LstmSources {
     pub normalizer: LandmarkNormalizer,
     /// Label names in index order.
     pub labels: Vec<String>,
+    /// The training sequences' control statistics, when the generator takes controls.
+    pub controls: Option<ControlStats>,
 }
 
 /// Runs `fc4dfs train ...`.
@@ -138,7 +150,32 @@ fn open_sources(args: &TrainLstmArgs) -> anyhow::Result<LstmSources> {
     );
     let (train_ids, val_ids) = split_for_validation(&ds);
     let normalizer = fit_normalizer(&ds, &train_ids)?;
-    let train = landmark_source(&ds, sequences_of(&ds, &train_ids), normalizer);
+    let train_seqs = if args.no_controls {
+        sequences_of(&ds, &train_ids)
+    } else {
+        sequences_with_variations_of(&ds, &train_ids)
+    };
+    let controls = if args.no_controls {
+        None
+    } else {
+        let draw = read_manifest(&args.data)
+            .ok()
+            .and_then(|m| m.motion)
+            .unwrap_or_else(|| {
+                tracing::warn!(
+                    "the dataset's manifest records no motion ranges; seeds draw from the defaults"
+                );
+                MotionConfig::default()
+            });
+        control_stats(&ds, &train_seqs, draw)
+    };
+    if !args.no_controls && controls.is_none() {
+        tracing::warn!(
+            "the dataset records no controls: training a generator of label and profile only"
+        );
+    }
+    let train = landmark_source(&ds, train_seqs, normalizer);
+    // validation on the pure grid, as before the controls, so that its curve stays comparable
     let val = (!val_ids.is_empty())
         .then(|| landmark_source(&ds, sequences_of(&ds, &val_ids), normalizer));
     Ok(LstmSources {
@@ -146,6 +183,7 @@ fn open_sources(args: &TrainLstmArgs) -> anyhow::Result<LstmSources> {
         val,
         normalizer,
         labels: ds.labels().to_vec(),
+        controls,
     })
 }
 
@@ -156,6 +194,7 @@ pub fn run_lstm_with(args: &TrainLstmArgs, mut sources: LstmSources) -> anyhow::
         n_labels: sources.labels.len().max(1),
         hidden: args.hidden,
         layers: args.layers,
+        controls: sources.controls.clone(),
         ..LandmarkGeneratorConfig::default()
     };
     let train = LstmTrainConfig {
@@ -168,7 +207,10 @@ pub fn run_lstm_with(args: &TrainLstmArgs, mut sources: LstmSources) -> anyhow::
         max_frames: args.max_frames,
         ..LstmTrainConfig::default()
     };
-    let tag = run_tag(variant, args.temporal_weight);
+    let mut tag = run_tag(variant, args.temporal_weight);
+    if config.controls.is_some() {
+        tag.push_str("_ctl");
+    }
     let job = LstmJob {
         spec: ModelSpec {
             variant,

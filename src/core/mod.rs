@@ -87,6 +87,47 @@ pub struct GenerateParams {
     pub intensity: f32,
     pub output: OutputKind,
     pub include_landmarks: bool,
+    /// Timing, asymmetry, seed and a label mix (DESIGN section 10); all absent by default.
+    pub controls: ControlParams,
+}
+
+/// A mix of labels: `(name, weight)`, weights summing to 1.
+pub type LabelMix = Vec<(String, f32)>;
+
+/// The controls of a request (DESIGN section 10). Absent parts take the training mean, or,
+/// with `seed`, a draw from the training distribution with that seed.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ControlParams {
+    /// A mix of labels `(name, weight)`, weights summing to 1; `None`: `label` alone.
+    pub mix: Option<LabelMix>,
+    pub timing: Option<Timing>,
+    /// -1..1: > 0 weakens the left side by this fraction, < 0 the right side.
+    pub asymmetry: Option<f32>,
+    pub seed: Option<u64>,
+}
+
+impl ControlParams {
+    /// Whether any control beside the label is set.
+    pub fn any_motion_control(&self) -> bool {
+        self.timing.is_some() || self.asymmetry.is_some() || self.seed.is_some()
+    }
+}
+
+pub use crate::data::controls::{Controls, Timing};
+
+/// One profile's controls in `/v1/model`: the training mean and the range seen in training.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ProfileControls {
+    pub profile: String,
+    pub mean: Controls,
+    pub min: Controls,
+    pub max: Controls,
+}
+
+/// What a model's landmark generator knows of the controls.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ControlsInfo {
+    pub profiles: Vec<ProfileControls>,
 }
 
 /// One generated frame. Frame `index` is at time `index / fps`; frame 0 is the neutral.
@@ -112,6 +153,9 @@ pub struct ModelInfo {
     pub fps_min: f32,
     pub fps_max: f32,
     pub max_frames: usize,
+    /// The controls the landmark generator is conditioned on; `None`: label and profile only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controls: Option<ControlsInfo>,
 }
 
 /// Why a request was refused or failed.

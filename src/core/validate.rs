@@ -2,7 +2,7 @@
 //! request parsing, the `generate` command and every [`Generator`](super::Generator) call these
 //! functions, so they refuse the same request with the same message and field.
 
-use super::{GenerateError, GenerateParams, ModelInfo, OutputKind, Profile};
+use super::{ControlParams, GenerateError, GenerateParams, ModelInfo, OutputKind, Profile};
 use crate::mesh::Mesh;
 
 /// Fewest frames of a sequence (frame 0 is the neutral itself).
@@ -36,6 +36,7 @@ pub struct RequestSpec {
     pub intensity: Option<f32>,
     pub output: Option<OutputKind>,
     pub include_landmarks: bool,
+    pub controls: ControlParams,
 }
 
 /// Apply defaults, check every field against the model (and a face's own `max_frames`, which
@@ -60,18 +61,21 @@ pub fn resolve(
     )?;
     let intensity = spec.intensity.unwrap_or(DEFAULT_INTENSITY);
     check_intensity(intensity)?;
+    let profile = spec.profile.unwrap_or_default();
+    check_controls(&spec.controls, profile, info)?;
     if let Some(neutral) = &spec.neutral {
         check_neutral(neutral, info, template)?;
     }
     Ok(GenerateParams {
         label: spec.label,
-        profile: spec.profile.unwrap_or_default(),
+        profile,
         frames,
         fps,
         neutral: spec.neutral,
         intensity,
         output: spec.output.unwrap_or_default(),
         include_landmarks: spec.include_landmarks,
+        controls: spec.controls,
     })
 }
 
@@ -86,10 +90,109 @@ pub fn validate(
     check_fps(params.fps, info)?;
     check_frames(params.frames, info.max_frames, "frames")?;
     check_intensity(params.intensity)?;
+    check_controls(&params.controls, params.profile, info)?;
     if let Some(neutral) = &params.neutral {
         check_neutral(neutral, info, template)?;
     }
     Ok(())
+}
+
+/// Accepted `asymmetry` range.
+pub const ASYMMETRY_RANGE: (f32, f32) = (-1.0, 1.0);
+/// Tolerance on a label mix's weight sum.
+pub const MIX_SUM_TOLERANCE: f32 = 1e-3;
+
+/// The controls of DESIGN section 10: a mix of known labels with non-negative weights summing
+/// to 1 (field `label`), timing fractions summing to 1 (`timing`), asymmetry in -1..1
+/// (`asymmetry`); timing, asymmetry and seed only for a model that takes controls.
+pub fn check_controls(
+    c: &ControlParams,
+    profile: Profile,
+    info: &ModelInfo,
+) -> Result<(), GenerateError> {
+    if let Some(mix) = &c.mix {
+        check_mix(mix, info)?;
+    }
+    if info.controls.is_none() && c.any_motion_control() {
+        let field = if c.timing.is_some() {
+            "timing"
+        } else if c.asymmetry.is_some() {
+            "asymmetry"
+        } else {
+            "seed"
+        };
+        return Err(GenerateError::validation(
+            field,
+            format!(
+                "this model's landmark generator takes no controls, so `{field}` cannot be honoured"
+            ),
+        ));
+    }
+    if let Some(t) = &c.timing {
+        t.validate(profile)
+            .map_err(|m| GenerateError::validation("timing", m))?;
+    }
+    if let Some(a) = c.asymmetry
+        && !(a.is_finite() && (ASYMMETRY_RANGE.0..=ASYMMETRY_RANGE.1).contains(&a))
+    {
+        return Err(GenerateError::validation(
+            "asymmetry",
+            format!(
+                "asymmetry must be in [{}, {}], got {a}",
+                ASYMMETRY_RANGE.0, ASYMMETRY_RANGE.1
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// A label mix: non-empty, known labels each named once, weights finite and non-negative,
+/// summing to 1.
+fn check_mix(mix: &[(String, f32)], info: &ModelInfo) -> Result<(), GenerateError> {
+    if mix.is_empty() {
+        return Err(GenerateError::validation(
+            "label",
+            "a label mix needs at least one label",
+        ));
+    }
+    let mut seen = std::collections::HashSet::new();
+    for (name, w) in mix {
+        check_label(name, info)?;
+        if !seen.insert(name.as_str()) {
+            return Err(GenerateError::validation(
+                "label",
+                format!("label `{name}` appears twice in the mix"),
+            ));
+        }
+        if !(w.is_finite() && *w >= 0.0) {
+            return Err(GenerateError::validation(
+                "label",
+                format!("the weight of `{name}` must be a non-negative number, got {w}"),
+            ));
+        }
+    }
+    let sum: f32 = mix.iter().map(|(_, w)| w).sum();
+    if (sum - 1.0).abs() > MIX_SUM_TOLERANCE {
+        return Err(GenerateError::validation(
+            "label",
+            format!("the label mix's weights must sum to 1, got {sum}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Per label, its weight in the request: the mix's, or 1 for `label`.
+pub fn label_weights(params: &GenerateParams, info: &ModelInfo) -> Result<Vec<f32>, GenerateError> {
+    let mut w = vec![0.0; info.labels.len()];
+    match &params.controls.mix {
+        Some(mix) => {
+            for (name, x) in mix {
+                w[check_label(name, info)?] += x;
+            }
+        }
+        None => w[check_label(&params.label, info)?] = 1.0,
+    }
+    Ok(w)
 }
 
 /// The label's index among the model's labels.
@@ -264,6 +367,7 @@ mod tests {
             fps_min: 1.0,
             fps_max: 240.0,
             max_frames: 100,
+            controls: None,
         }
     }
 
@@ -358,6 +462,7 @@ mod tests {
             intensity: 3.0,
             output: OutputKind::Positions,
             include_landmarks: false,
+            controls: Default::default(),
         };
         assert_eq!(validate(&params, &info, &t).unwrap_err(), from_resolve);
         assert_eq!(

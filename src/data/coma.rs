@@ -280,6 +280,8 @@ where
             landmarks: opts.landmarks.len(),
             expression_shapes: None,
             identity_modes: None,
+            varied_sequences: 0,
+            mixed_sequences: 0,
         },
         labels,
         profiles: Profile::ALL
@@ -288,6 +290,7 @@ where
             .collect(),
         splits: splits_of(&dataset),
         motion: None,
+        motion_varied: None,
         files,
         apex_displacement_mm: apex,
         transfer: None,

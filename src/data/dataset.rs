@@ -9,10 +9,12 @@
 //! holds meshes and resamples them linearly in time.
 
 use super::Profile;
+use super::controls::Controls;
 use super::motion::MotionParams;
 use super::recipe::RecipeError;
 use super::store::{
-    self, FaceModelRef, MeshStore, StoredDataset, StoredSource, SynthSequence, SyntheticStore,
+    self, FaceModelRef, MeshStore, MixPart, SequenceKind, StoredDataset, StoredSource,
+    SynthSequence, SyntheticStore,
 };
 use crate::face_model::{DeformationTransfer, FaceModel, FaceModelError, TransferError};
 use crate::mesh::Mesh;
@@ -41,8 +43,10 @@ pub const FOLDS: usize = 4;
 pub struct SequenceInfo {
     pub index: usize,
     pub identity: usize,
+    /// The label (a mix's first label).
     pub label: usize,
     pub profile: Profile,
+    pub kind: SequenceKind,
 }
 
 /// A sequence materialised at `n` frames.
@@ -230,12 +234,14 @@ impl Dataset {
                     })
                 })
                 .collect::<Result<Vec<_>, _>>()?;
+            check_mix(index, seq, labels.len()).map_err(&bad)?;
             track_shapes.push(shapes);
             sequences.push(SequenceInfo {
                 index,
                 identity: seq.identity,
                 label: seq.label,
                 profile: seq.profile,
+                kind: seq.kind,
             });
         }
         let transfer = DeformationTransfer::from_model(&model)?;
@@ -336,6 +342,7 @@ impl Dataset {
                 identity: seq.identity,
                 label: seq.label,
                 profile: seq.profile,
+                kind: SequenceKind::Pure,
             });
         }
         Ok(Self {
@@ -371,8 +378,18 @@ impl Dataset {
         &self.sequences
     }
 
-    /// Sequence indices of a split (empty for a fold index >= 4).
+    /// Pure sequence indices of a split (empty for a fold index >= 4): the grid every table
+    /// and the decoder and classifier training read.
     pub fn split(&self, s: Split) -> Vec<usize> {
+        self.split_members(s, false)
+    }
+
+    /// Every sequence index of a split, the varied and mixed ones included.
+    pub fn split_with_variations(&self, s: Split) -> Vec<usize> {
+        self.split_members(s, true)
+    }
+
+    fn split_members(&self, s: Split, variations: bool) -> Vec<usize> {
         let ids = split_identities(self.identity_count, s);
         let mut member = vec![false; self.identity_count];
         for i in ids {
@@ -380,9 +397,37 @@ impl Dataset {
         }
         self.sequences
             .iter()
-            .filter(|q| member[q.identity])
+            .filter(|q| member[q.identity] && (variations || q.kind.is_pure()))
             .map(|q| q.index)
             .collect()
+    }
+
+    /// A sequence's label weights (one per label, summing to 1): one-hot, or a mix's two.
+    pub fn label_weights(&self, seq: usize) -> Result<Vec<f32>, DataError> {
+        self.check_sequence(seq)?;
+        let info = self.sequences[seq];
+        let mut w = vec![0.0; self.labels.len()];
+        match self.mix_of(seq) {
+            Some(m) => {
+                w[info.label] += 1.0 - m.weight;
+                w[m.label] += m.weight;
+            }
+            None => w[info.label] = 1.0,
+        }
+        Ok(w)
+    }
+
+    /// A mixed sequence's second label.
+    pub fn mix_of(&self, seq: usize) -> Option<MixPart> {
+        match &self.source {
+            Source::Synthetic(s) => s.sequences.get(seq).and_then(|q| q.mix),
+            Source::Meshes(_) => None,
+        }
+    }
+
+    /// The controls of a synthetic sequence (timing, asymmetry, intensity of its motion).
+    pub fn controls(&self, seq: usize) -> Option<Controls> {
+        self.motion(seq).map(Controls::of_motion)
     }
 
     pub fn identity_count(&self) -> usize {
@@ -703,6 +748,26 @@ fn resample(base: &[[f32; 3]], disp: &[Vec<[f32; 3]>], t: f32) -> Vec<[f32; 3]> 
         .zip(disp[i0].iter().zip(&disp[i1]))
         .map(|(b, (a, c))| std::array::from_fn(|k| b[k] + (a[k] + (c[k] - a[k]) * f)))
         .collect()
+}
+
+/// A mix names another label with a weight in (0, 1); other kinds have no mix.
+fn check_mix(index: usize, seq: &SynthSequence, n_labels: usize) -> Result<(), String> {
+    match (seq.kind, seq.mix) {
+        (SequenceKind::Mix, Some(m)) => {
+            if m.label >= n_labels || m.label == seq.label || !(m.weight > 0.0 && m.weight < 1.0) {
+                return Err(format!(
+                    "sequence {index}: mix of label {} with {} at weight {} is invalid",
+                    seq.label, m.label, m.weight
+                ));
+            }
+            Ok(())
+        }
+        (SequenceKind::Mix, None) => {
+            Err(format!("sequence {index}: a mix without its second label"))
+        }
+        (_, Some(_)) => Err(format!("sequence {index}: only a mix has a second label")),
+        _ => Ok(()),
+    }
 }
 
 fn check_sequence(

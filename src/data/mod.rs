@@ -1,6 +1,7 @@
 //! Data: label recipes, the synthetic ICT-4D dataset, CoMA import, resampling, splits.
 
 pub mod coma;
+pub mod controls;
 pub mod dataset;
 pub mod motion;
 pub mod recipe;

@@ -48,6 +48,27 @@ impl Default for MotionConfig {
     }
 }
 
+impl MotionConfig {
+    /// The wider ranges of ICT-4D's varied training sequences (`data synth --variations`):
+    /// stronger asymmetry, a wider intensity and timings from early to late apexes, so that the
+    /// landmark generators learn what each control does beyond the pure sequences' spread.
+    pub fn varied() -> Self {
+        Self {
+            intensity: [0.5, 1.1],
+            asymmetry: 0.8,
+            lag_jitter: 0.06,
+            return_phases: [
+                [0.04, 0.5],
+                [0.12, 0.5],
+                [0.05, 0.5],
+                [0.12, 0.5],
+                [0.04, 0.5],
+            ],
+            hold_phases: [[0.04, 0.5], [0.15, 0.7], [0.1, 0.7]],
+        }
+    }
+}
+
 /// One shape's track in a sequence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShapeTrack {
@@ -95,9 +116,7 @@ impl MotionParams {
         config: &MotionConfig,
         rng: &mut R,
     ) -> Self {
-        let intensity = uniform(rng, config.intensity);
-        let asymmetry = uniform(rng, [-config.asymmetry, config.asymmetry]);
-        let (onset, offset) = sample_timing(profile, config, rng);
+        let (intensity, asymmetry, onset, offset) = draw_controls(profile, config, rng);
         let mut tracks: Vec<ShapeTrack> = recipe
             .weights
             .iter()
@@ -199,6 +218,19 @@ impl MotionParams {
     }
 }
 
+/// The per-sequence draws of [`MotionParams::sample`], in its order: intensity, asymmetry,
+/// onset interval, offset interval.
+pub(crate) fn draw_controls<R: Rng + ?Sized>(
+    profile: Profile,
+    config: &MotionConfig,
+    rng: &mut R,
+) -> (f32, f32, [f32; 2], Option<[f32; 2]>) {
+    let intensity = uniform(rng, config.intensity);
+    let asymmetry = uniform(rng, [-config.asymmetry, config.asymmetry]);
+    let (onset, offset) = sample_timing(profile, config, rng);
+    (intensity, asymmetry, onset, offset)
+}
+
 /// Corrective shapes take their driver's shift (timing).
 fn tie_correctives(tracks: &mut [ShapeTrack]) {
     for &(corrective, driver) in CORRECTIVES {
@@ -233,6 +265,15 @@ pub fn smoothstep(x: f32) -> f32 {
     x * x * (3.0 - 2.0 * x)
 }
 
+/// Widens the rests and the hold of `return` phase lengths [rest, onset, hold, offset, rest]
+/// so that every lagged envelope is 0 at both ends and 1 at the apex (a no-op for the default
+/// ranges, which satisfy it by construction).
+fn keep_envelopes_whole(p: &mut [f32; 5]) {
+    p[0] = p[0].max(MAX_LAG * p[1]);
+    p[4] = p[4].max(MAX_LAG * p[3]);
+    p[2] = p[2].max(2.0 * MAX_LAG * p[1].max(p[3]));
+}
+
 fn uniform<R: Rng + ?Sized>(rng: &mut R, range: [f32; 2]) -> f32 {
     let u: f32 = rng.random();
     range[0] + (range[1] - range[0]) * u
@@ -246,7 +287,8 @@ fn sample_timing<R: Rng + ?Sized>(
 ) -> ([f32; 2], Option<[f32; 2]>) {
     match profile {
         Profile::Return => {
-            let p = config.return_phases.map(|r| uniform(rng, r));
+            let mut p = config.return_phases.map(|r| uniform(rng, r));
+            keep_envelopes_whole(&mut p);
             let total: f32 = p.iter().sum();
             let p = p.map(|x| x / total);
             let on0 = p[0];
@@ -256,7 +298,10 @@ fn sample_timing<R: Rng + ?Sized>(
             ([on0, on1], Some([off0, off1]))
         }
         Profile::Hold => {
-            let p = config.hold_phases.map(|r| uniform(rng, r));
+            let mut p = config.hold_phases.map(|r| uniform(rng, r));
+            // rest >= MAX_LAG onset keeps t = 0 neutral; hold >= MAX_LAG onset keeps t = 1 at apex
+            p[0] = p[0].max(MAX_LAG * p[1]);
+            p[2] = p[2].max(MAX_LAG * p[1]);
             let total: f32 = p.iter().sum();
             let p = p.map(|x| x / total);
             ([p[0], p[0] + p[1]], None)

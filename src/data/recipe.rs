@@ -68,6 +68,53 @@ impl LabelRecipe {
             .find(|w| w.shape == shape)
             .map_or(0.0, |w| w.weight)
     }
+
+    /// The blend `(1 - w) * self + w * other`: every shape of either recipe with the weighted
+    /// apex weight, and the lag of the recipe that gives it more weight (the mean of both lags,
+    /// weighted the same way, when both use it). Sorted by shape index.
+    pub fn blend(&self, other: &LabelRecipe, w: f32) -> LabelRecipe {
+        let mut shapes: Vec<usize> = self
+            .weights
+            .iter()
+            .chain(&other.weights)
+            .map(|s| s.shape)
+            .collect();
+        shapes.sort_unstable();
+        shapes.dedup();
+        let find =
+            |r: &LabelRecipe, shape: usize| r.weights.iter().find(|s| s.shape == shape).cloned();
+        let weights = shapes
+            .into_iter()
+            .filter_map(|shape| {
+                let (a, b) = (find(self, shape), find(other, shape));
+                let (wa, wb) = (
+                    a.as_ref().map_or(0.0, |s| s.weight) * (1.0 - w),
+                    b.as_ref().map_or(0.0, |s| s.weight) * w,
+                );
+                let name = a.as_ref().or(b.as_ref())?.name.clone();
+                let lag = match (&a, &b) {
+                    (Some(a), Some(b)) => {
+                        (wa * a.lag + wb * b.lag) / (wa + wb).max(f32::MIN_POSITIVE)
+                    }
+                    (Some(a), None) => a.lag,
+                    (None, Some(b)) => b.lag,
+                    (None, None) => 0.0,
+                };
+                Some(ShapeWeight {
+                    shape,
+                    name,
+                    weight: wa + wb,
+                    lag: lag.clamp(-MAX_LAG, MAX_LAG),
+                })
+            })
+            .filter(|s| s.weight > 0.0)
+            .collect();
+        LabelRecipe {
+            name: format!("{}+{}", self.name, other.name),
+            why: format!("{:.2} {} + {:.2} {}", 1.0 - w, self.name, w, other.name),
+            weights,
+        }
+    }
 }
 
 /// All labels of a recipe file, in file order (= label index order).

@@ -76,6 +76,42 @@ pub struct SynthSequence {
     /// The seed the motion was drawn with.
     pub seed: u64,
     pub motion: MotionParams,
+    /// Pure (the dataset's grid), varied (wider controls) or a two-label mix.
+    #[serde(default, skip_serializing_if = "SequenceKind::is_pure")]
+    pub kind: SequenceKind,
+    /// A mix's second label and its weight (the first, `label`, has `1 - weight`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mix: Option<MixPart>,
+}
+
+/// What a sequence of ICT-4D is for. Only `pure` sequences form the dataset's grid (one per
+/// identity, label and profile, seeded by those coordinates) that the tables and the decoder
+/// and classifier training read; `varied` and `mix` sequences (training identities only) teach
+/// the landmark generators the controls and label blends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SequenceKind {
+    #[default]
+    Pure,
+    /// One label with controls drawn from [`MotionConfig::varied`](super::motion::MotionConfig::varied).
+    Varied,
+    /// Two labels blended, controls drawn from the varied ranges.
+    Mix,
+}
+
+impl SequenceKind {
+    pub fn is_pure(&self) -> bool {
+        *self == SequenceKind::Pure
+    }
+}
+
+/// The second label of a mixed sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixPart {
+    pub label: usize,
+    /// In (0, 1).
+    pub weight: f32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -121,6 +157,9 @@ pub struct Manifest {
     pub profiles: Vec<String>,
     pub splits: Splits,
     pub motion: Option<MotionConfig>,
+    /// The ranges of the varied and mixed sequences' controls.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion_varied: Option<MotionConfig>,
     /// sha256 of each file of the dataset directory that `Dataset::open` reads.
     pub files: Vec<FileHash>,
     /// Per label: per-vertex displacement at apex from the neutral, in mm.
@@ -147,6 +186,11 @@ pub struct Counts {
     pub landmarks: usize,
     pub expression_shapes: Option<usize>,
     pub identity_modes: Option<usize>,
+    /// Varied and mixed training sequences, beside the `sequences_per_label` grid.
+    #[serde(default)]
+    pub varied_sequences: usize,
+    #[serde(default)]
+    pub mixed_sequences: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -212,6 +256,19 @@ pub fn read_dataset(dir: &Path) -> Result<StoredDataset, DataError> {
 }
 
 /// Write bytes to `path` atomically ([`crate::files::write_atomic`]).
+/// Reads a dataset directory's `manifest.json`.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {
+    let path = dir.join(MANIFEST_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|error| DataError::Io {
+        path: path.clone(),
+        error,
+    })?;
+    serde_json::from_str(&text).map_err(|e| DataError::Format {
+        path,
+        message: e.to_string(),
+    })
+}
+
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
     crate::files::write_atomic(path, bytes).map_err(|e| DataError::Write {
         path: e.path,

@@ -9,11 +9,11 @@ use super::motion::{MotionConfig, MotionParams};
 use super::recipe::RecipeBook;
 use super::store::{
     self, Counts, DATASET_FILE, DATASET_FORMAT, DATASET_VERSION, FaceModelRef, FileHash,
-    LabelDisplacement, MANIFEST_FILE, Manifest, RecipesRef, Splits, StoredDataset, StoredSource,
-    SynthIdentity, SynthSequence, SyntheticStore, TransferChange,
+    LabelDisplacement, MANIFEST_FILE, Manifest, MixPart, RecipesRef, SequenceKind, Splits,
+    StoredDataset, StoredSource, SynthIdentity, SynthSequence, SyntheticStore, TransferChange,
 };
 use crate::face_model::{FaceModel, Region};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -25,6 +25,16 @@ pub const DEFAULT_IDENTITIES: usize = 100;
 pub const DEFAULT_SEED: u64 = 2024;
 /// Default sequences per (identity, label, profile).
 pub const DEFAULT_SEQUENCES_PER_LABEL: usize = 1;
+
+/// Default varied (and as many mixed) sequences per training identity and profile.
+pub const DEFAULT_VARIATIONS: usize = 3;
+
+/// Mixes blend their second label at a weight drawn from this range.
+pub const MIX_WEIGHT_RANGE: [f32; 2] = [0.25, 0.75];
+
+/// The label coordinate of variation `j`'s seeds: far above any label index, so that no
+/// pure sequence's seed is reused.
+const VARIATION_LABEL_BASE: usize = 1 << 20;
 
 /// What `data synth` makes.
 #[derive(Debug, Clone)]
@@ -39,6 +49,10 @@ pub struct SynthOptions {
     /// Recipe file; `None` for the embedded `assets/labels.toml`.
     pub labels: Option<PathBuf>,
     pub motion: MotionConfig,
+    /// Per training identity and profile: this many varied sequences (one label, the wider
+    /// controls of `motion_varied`) and as many two-label mixes.
+    pub variations: usize,
+    pub motion_varied: MotionConfig,
     /// Materialise every apex for the manifest's figures.
     pub stats: bool,
 }
@@ -54,6 +68,8 @@ impl SynthOptions {
             sequences_per_label: DEFAULT_SEQUENCES_PER_LABEL,
             labels: None,
             motion: MotionConfig::default(),
+            variations: DEFAULT_VARIATIONS,
+            motion_varied: MotionConfig::varied(),
             stats: true,
         }
     }
@@ -94,7 +110,10 @@ pub fn synthesize(opts: &SynthOptions, progress: Progress<'_>) -> Result<Manifes
     store::write_atomic(&dataset_path, &json)?;
     tracing::info!(path = %dataset_path.display(), bytes = json.len(), sequences = synthetic.sequences.len(), "wrote dataset parameters");
 
+    let count_kind = |k: SequenceKind| synthetic.sequences.iter().filter(|q| q.kind == k).count();
     let counts = Counts {
+        varied_sequences: count_kind(SequenceKind::Varied),
+        mixed_sequences: count_kind(SequenceKind::Mix),
         identities: opts.identities,
         labels: book.labels.len(),
         profiles: Profile::ALL.len(),
@@ -134,6 +153,7 @@ pub fn synthesize(opts: &SynthOptions, progress: Progress<'_>) -> Result<Manifes
             .collect(),
         splits: splits_of(&dataset),
         motion: Some(opts.motion.clone()),
+        motion_varied: (opts.variations > 0).then(|| opts.motion_varied.clone()),
         files: vec![FileHash {
             file: DATASET_FILE.into(),
             sha256: sha,
@@ -207,8 +227,18 @@ fn draw(
                         profile,
                         seed,
                         motion,
+                        kind: SequenceKind::Pure,
+                        mix: None,
                     });
                 }
+            }
+        }
+    }
+    for identity in split_identities(opts.identities, Split::Train) {
+        for profile in Profile::ALL {
+            for j in 0..opts.variations {
+                sequences.push(draw_variation(book, opts, identity, profile, j, false));
+                sequences.push(draw_variation(book, opts, identity, profile, j, true));
             }
         }
     }
@@ -217,6 +247,51 @@ fn draw(
         seed: opts.seed,
         identities,
         sequences,
+    }
+}
+
+/// Variation `j` of a training identity and profile: a random label (and, for a mix, a second
+/// one and its weight) with controls from the varied ranges. Seeded by its coordinates.
+fn draw_variation(
+    book: &RecipeBook,
+    opts: &SynthOptions,
+    identity: usize,
+    profile: Profile,
+    j: usize,
+    mixed: bool,
+) -> SynthSequence {
+    let k = usize::from(mixed);
+    let seed = sequence_seed(opts.seed, identity, VARIATION_LABEL_BASE + j, profile, k);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = book.labels.len();
+    let label = rng.random_range(0..n);
+    let (recipe, mix) = if mixed && n > 1 {
+        let other = (label + rng.random_range(1..n)) % n;
+        let w =
+            MIX_WEIGHT_RANGE[0] + (MIX_WEIGHT_RANGE[1] - MIX_WEIGHT_RANGE[0]) * rng.random::<f32>();
+        (
+            book.labels[label].blend(&book.labels[other], w),
+            Some(MixPart {
+                label: other,
+                weight: w,
+            }),
+        )
+    } else {
+        (book.labels[label].clone(), None)
+    };
+    let motion = MotionParams::sample(&recipe, profile, &opts.motion_varied, &mut rng);
+    SynthSequence {
+        identity,
+        label,
+        profile,
+        seed,
+        motion,
+        kind: if mix.is_some() {
+            SequenceKind::Mix
+        } else {
+            SequenceKind::Varied
+        },
+        mix,
     }
 }
 
@@ -250,7 +325,7 @@ pub fn apex_statistics(
 ) -> Result<(Vec<LabelDisplacement>, Option<TransferChange>), DataError> {
     let n = dataset.identity_count();
     let mut by_identity: Vec<Vec<usize>> = vec![Vec::new(); n];
-    for s in dataset.sequences() {
+    for s in dataset.sequences().iter().filter(|s| s.kind.is_pure()) {
         by_identity[s.identity].push(s.index);
     }
     let done = std::sync::atomic::AtomicUsize::new(0);

@@ -4,7 +4,10 @@
 
 use super::error::ApiError;
 use super::fitting::{FitRequest, MeshInput, parse_mesh_input, read_fit_request};
-use crate::core::{GenerateParams, Generator, OutputKind, Profile, RequestSpec, Rig, RigProvider};
+use crate::core::{
+    ControlParams, GenerateParams, Generator, OutputKind, Profile, RequestSpec, Rig, RigProvider,
+    Timing,
+};
 use crate::export::{SequenceHeader, output_kind_name};
 use crate::fit::{InputLimits, Landmarks};
 use axum::http::{HeaderMap, header};
@@ -233,8 +236,17 @@ pub enum LandmarkInput {
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 #[schema(example = json!({"label": "high_smile", "profile": "return", "frames": 30, "fps": 30, "units": "cm", "intensity": 1.0, "output": "positions", "include_landmarks": false, "format": "ndjson"}))]
 pub struct GenerateRequest {
-    /// Expression label (see `/v1/model`).
-    pub label: String,
+    /// Expression label (see `/v1/model`), or a mix of labels with weights summing to 1, such
+    /// as `{"happy": 0.6, "surprise": 0.4}`.
+    pub label: LabelInput,
+    /// When the apex comes: fractions of the sequence summing to 1 (`offset` 0 for `hold`).
+    /// Absent: the training mean, or a seeded draw when `seed` is given.
+    pub timing: Option<TimingInput>,
+    /// -1..1: > 0 weakens the left side (`_L` shapes) by this fraction, < 0 the right side.
+    pub asymmetry: Option<f32>,
+    /// Seeded variety: the controls not given are drawn from the training distribution with
+    /// this seed; the same seed gives the same frames. Absent: the mean controls.
+    pub seed: Option<u64>,
     /// Motion profile; `return` by default.
     pub profile: Option<ProfileName>,
     /// Number of frames, 2..=max_frames. Give `frames` or `duration`.
@@ -266,12 +278,38 @@ pub struct GenerateRequest {
     pub rig: Option<RigName>,
 }
 
+/// A label by name, or a mix of labels by weight.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum LabelInput {
+    Name(String),
+    /// Label name -> weight; the weights sum to 1.
+    Mix(std::collections::BTreeMap<String, f32>),
+}
+
+/// `timing` of a request: fractions of the sequence, summing to 1.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TimingInput {
+    /// From frame 0 to the end of the rise.
+    pub onset: f32,
+    /// The hold at full expression.
+    pub apex: f32,
+    /// The fall and the rest after it (0 for `hold`).
+    pub offset: f32,
+}
+
 /// Query parameters of the raw binary form (`Content-Type: application/octet-stream`, body = the
 /// neutral as raw f32 LE, V*3 values, or empty for the template). Same meaning as the JSON fields.
 #[derive(Debug, Clone, Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct GenerateQuery {
+    /// One label by name (a mix needs the JSON body).
     pub label: Option<String>,
+    /// `onset,apex,offset`, e.g. `0.3,0.4,0.3`.
+    pub timing: Option<String>,
+    pub asymmetry: Option<f32>,
+    pub seed: Option<u64>,
     pub profile: Option<ProfileName>,
     pub frames: Option<usize>,
     pub duration: Option<f32>,
@@ -314,6 +352,9 @@ pub struct RequestFields {
 
 const SCALAR_FIELDS: &[&str] = &[
     "label",
+    "timing",
+    "asymmetry",
+    "seed",
     "profile",
     "frames",
     "duration",
@@ -399,8 +440,14 @@ fn query_value(key: &str, text: &str) -> Result<Value, ApiError> {
         )
     };
     Ok(match key {
-        "frames" => Value::from(text.parse::<u64>().map_err(|_| bad())?),
-        "fps" | "duration" | "intensity" => {
+        "frames" | "seed" => Value::from(text.parse::<u64>().map_err(|_| bad())?),
+        "timing" => timing_query(text).ok_or_else(|| {
+            ApiError::validation(
+                key,
+                format!("query parameter `timing` must be `onset,apex,offset`, got `{text}`"),
+            )
+        })?,
+        "fps" | "duration" | "intensity" | "asymmetry" => {
             // `NaN` and `inf` parse as f64, but a JSON value cannot hold them (serde_json turns
             // them into null, which would read as "not given" and take the default).
             let number = text.parse::<f64>().map_err(|_| bad())?;
@@ -417,11 +464,66 @@ fn query_value(key: &str, text: &str) -> Result<Value, ApiError> {
     })
 }
 
-fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
-    let label: String = field(object, "label")?
+/// `onset,apex,offset` as a `timing` object.
+fn timing_query(text: &str) -> Option<Value> {
+    let parts: Vec<f64> = text
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().ok().filter(|x| x.is_finite()))
+        .collect::<Option<_>>()?;
+    match parts.as_slice() {
+        [onset, apex, offset] => {
+            Some(serde_json::json!({"onset": onset, "apex": apex, "offset": offset}))
+        }
+        _ => None,
+    }
+}
+
+/// `label` as a name, or as a mix: the label to report (the heaviest of a mix) and the mix.
+fn parse_label(
+    object: &Map<String, Value>,
+) -> Result<(String, Option<crate::core::LabelMix>), ApiError> {
+    let input: LabelInput = field(object, "label")?
         .ok_or_else(|| ApiError::validation("label", "`label` is required"))?;
+    match input {
+        LabelInput::Name(name) => Ok((name, None)),
+        LabelInput::Mix(map) => {
+            let mix: Vec<(String, f32)> = map.into_iter().collect();
+            let heaviest = mix
+                .iter()
+                .fold(None::<&(String, f32)>, |best, e| match best {
+                    Some(b) if b.1 >= e.1 => Some(b),
+                    _ => Some(e),
+                })
+                .map(|e| e.0.clone())
+                .ok_or_else(|| {
+                    ApiError::validation("label", "a label mix needs at least one label")
+                })?;
+            Ok((heaviest, Some(mix)))
+        }
+    }
+}
+
+fn parse_controls(
+    object: &Map<String, Value>,
+    mix: Option<crate::core::LabelMix>,
+) -> Result<ControlParams, ApiError> {
+    Ok(ControlParams {
+        mix,
+        timing: field::<TimingInput>(object, "timing")?.map(|t| Timing {
+            onset: t.onset,
+            apex: t.apex,
+            offset: t.offset,
+        }),
+        asymmetry: field(object, "asymmetry")?,
+        seed: field(object, "seed")?,
+    })
+}
+
+fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
+    let (label, mix) = parse_label(object)?;
     let spec = RequestSpec {
         label,
+        controls: parse_controls(object, mix)?,
         profile: field::<ProfileName>(object, "profile")?.map(|p| match p {
             ProfileName::Return => Profile::Return,
             ProfileName::Hold => Profile::Hold,

@@ -31,9 +31,10 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, AdamError, AdamParams};
 use super::checkpoint::{CheckpointDir, CheckpointError};
 use super::progress::Progress;
+use crate::data::Profile;
 use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
-use crate::nn::landmarks::{LandmarkModel, ModelSpec, Variant, read_spec};
+use crate::nn::landmarks::{Condition, LandmarkModel, ModelSpec, Variant, read_spec};
 
 /// Errors of landmark-generator training.
 #[derive(Debug, thiserror::Error)]
@@ -69,10 +70,8 @@ pub enum TrainError {
 pub struct LmBatch {
     /// Normalised landmarks `[B, n, n_landmarks, 3]`; frame 0 is each sequence's `lm_0`.
     pub lm: Tensor,
-    /// Label index per sequence.
-    pub label: Vec<u32>,
-    /// Profile index per sequence (`Profile::index`).
-    pub profile: Vec<u32>,
+    /// Per sequence: label weights, profile and (when the data has them) the true controls.
+    pub cond: Vec<Condition>,
     /// Nominal frame rate of the batch (the relative encoding depends only on `n`).
     pub fps: f32,
 }
@@ -333,9 +332,7 @@ impl<'a> LstmTrainer<'a> {
     pub fn train_step(&mut self, batch: &LmBatch) -> Result<StepStats, TrainError> {
         let lm0 = first_frame(&batch.lm)?;
         let n = batch.lm.dim(1)?;
-        let pred = self
-            .model
-            .rollout(&lm0, &batch.label, &batch.profile, n, batch.fps)?;
+        let pred = self.model.rollout_with(&lm0, &batch.cond, n, batch.fps)?;
         let terms = lstm_loss(&pred, &batch.lm, self.cfg.temporal_weight)?;
         let loss = terms.total.to_scalar::<f32>()?;
         if !loss.is_finite() {
@@ -541,7 +538,7 @@ pub fn evaluate(
         for chunk in indices.chunks(batch_size.max(1)) {
             let batch = source.batch(chunk, n, &device)?;
             let lm0 = first_frame(&batch.lm)?;
-            let pred = model.rollout(&lm0, &batch.label, &batch.profile, n, batch.fps)?;
+            let pred = model.rollout_with(&lm0, &batch.cond, n, batch.fps)?;
             let terms = lstm_loss(&pred.detach(), &batch.lm, temporal_weight)?;
             let w = chunk.len() as f64;
             loss += terms.total.to_scalar::<f32>()? as f64 * w;
@@ -721,8 +718,7 @@ pub fn run_job(
 #[derive(Debug, Clone, PartialEq)]
 pub struct SampledLandmarks {
     pub frames: Vec<Vec<[f32; 3]>>,
-    pub label: u32,
-    pub profile: u32,
+    pub cond: Condition,
 }
 
 /// The error a sampling closure may return.
@@ -775,7 +771,7 @@ where
         device: &Device,
     ) -> Result<LmBatch, TrainError> {
         let mut data: Vec<f32> = Vec::with_capacity(indices.len() * n * self.n_landmarks * 3);
-        let (mut label, mut profile) = (Vec::new(), Vec::new());
+        let mut cond = Vec::with_capacity(indices.len());
         for &i in indices {
             let seq = *self
                 .sequences
@@ -797,14 +793,12 @@ where
                 }
                 data.extend(self.normalizer.normalize(*p));
             }
-            label.push(s.label);
-            profile.push(s.profile);
+            cond.push(s.cond);
         }
         let lm = Tensor::from_vec(data, (indices.len(), n, self.n_landmarks, 3), device)?;
         Ok(LmBatch {
             lm,
-            label,
-            profile,
+            cond,
             fps: self.fps,
         })
     }
@@ -926,14 +920,17 @@ impl LandmarkBatchSource for SyntheticLandmarks {
             return Err(TrainError::Source(format!("need n >= 2 frames, got {n}")));
         }
         let mut data: Vec<f32> = Vec::with_capacity(indices.len() * n * self.n_landmarks * 3);
-        let (mut label, mut profile) = (Vec::new(), Vec::new());
+        let mut cond = Vec::with_capacity(indices.len());
         for &i in indices {
             let seq = self
                 .sequences
                 .get(i)
                 .ok_or_else(|| TrainError::Source(format!("sequence {i} out of range")))?;
-            label.push(seq.label as u32);
-            profile.push(seq.profile as u32);
+            cond.push(Condition::pure(
+                seq.label,
+                self.directions.len(),
+                Profile::ALL[seq.profile % 2],
+            ));
             for f in 0..n {
                 let t = f as f32 / (n - 1) as f32;
                 let lm = self
@@ -945,8 +942,7 @@ impl LandmarkBatchSource for SyntheticLandmarks {
         let lm = Tensor::from_vec(data, (indices.len(), n, self.n_landmarks, 3), device)?;
         Ok(LmBatch {
             lm,
-            label,
-            profile,
+            cond,
             fps: self.fps,
         })
     }

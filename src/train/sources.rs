@@ -9,9 +9,11 @@ use rand::{Rng, RngCore};
 
 use super::decoder::{DecoderTrainError, FrameBatch, FrameBatchSource};
 use super::lstm::{FnSource, LandmarkBatchSource, SampleError, SampledLandmarks};
+use crate::data::controls::ControlStats;
+use crate::data::motion::MotionConfig;
 use crate::data::{DataError, Dataset, Split};
-use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
+use crate::nn::landmarks::{Condition, LandmarkError};
 
 /// Errors of reading what a trainer needs from a dataset or a bundle.
 #[derive(Debug, thiserror::Error)]
@@ -36,13 +38,51 @@ pub fn split_for_validation(ds: &Dataset) -> (Vec<usize>, Vec<usize>) {
     (ids, val)
 }
 
-/// Sequence indices of the given identities.
+/// Pure sequence indices of the given identities (the dataset's grid).
 pub fn sequences_of(ds: &Dataset, identities: &[usize]) -> Vec<usize> {
+    ds.sequences()
+        .iter()
+        .filter(|s| s.kind.is_pure() && identities.binary_search(&s.identity).is_ok())
+        .map(|s| s.index)
+        .collect()
+}
+
+/// Every sequence index of the given identities, the varied and mixed ones included.
+pub fn sequences_with_variations_of(ds: &Dataset, identities: &[usize]) -> Vec<usize> {
     ds.sequences()
         .iter()
         .filter(|s| identities.binary_search(&s.identity).is_ok())
         .map(|s| s.index)
         .collect()
+}
+
+/// What a sequence conditions a landmark generator on: its label weights, profile and true
+/// controls (none for an imported dataset).
+pub fn condition_of(ds: &Dataset, seq: usize) -> Result<Condition, DataError> {
+    let info = ds
+        .sequences()
+        .get(seq)
+        .copied()
+        .ok_or_else(|| DataError::Invalid(format!("sequence {seq} is out of range")))?;
+    Ok(Condition {
+        label: ds.label_weights(seq)?,
+        profile: info.profile,
+        controls: ds.controls(seq),
+    })
+}
+
+/// The controls' statistics over `sequences` (for a generator conditioned on them), with the
+/// pure sequences' distribution to draw from; `None` for a dataset without controls.
+pub fn control_stats(
+    ds: &Dataset,
+    sequences: &[usize],
+    draw: MotionConfig,
+) -> Option<ControlStats> {
+    let samples: Vec<_> = sequences
+        .iter()
+        .filter_map(|&s| Some((ds.sequences().get(s)?.profile, ds.controls(s)?)))
+        .collect();
+    ControlStats::from_samples(&samples, draw)
 }
 
 /// The landmark normaliser fitted on the neutral landmarks of `identities`.
@@ -72,11 +112,9 @@ pub fn landmark_source(
         n_landmarks,
         normalizer,
         move |seq: usize, n: usize| -> Result<SampledLandmarks, SampleError> {
-            let info = ds.sequences()[seq];
             Ok(SampledLandmarks {
                 frames: ds.sample_landmarks(seq, n)?,
-                label: info.label as u32,
-                profile: info.profile.index() as u32,
+                cond: condition_of(&ds, seq)?,
             })
         },
     ))

@@ -77,6 +77,7 @@ impl TestGenerator {
             fps_min: 1.0,
             fps_max: 240.0,
             max_frames: 500,
+            controls: None,
         };
         Self {
             info,
@@ -195,6 +196,7 @@ pub fn params(label: &str, frames: usize, fps: f32) -> GenerateParams {
         intensity: 1.0,
         output: OutputKind::Positions,
         include_landmarks: false,
+        controls: Default::default(),
     }
 }
 

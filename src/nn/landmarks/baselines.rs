@@ -6,6 +6,7 @@ use candle_core::Tensor;
 use candle_nn::{Linear, Module, VarBuilder};
 
 use super::LandmarkError;
+use super::condition::Condition;
 use super::fc_lstm::{
     Conditioning, FcLstmCell, LandmarkGeneratorConfig, check_rollout_input, linear_with_gain,
 };
@@ -50,23 +51,32 @@ impl MlpGenerator {
         })
     }
 
+    /// The config the model was built with.
+    pub fn config(&self) -> &LandmarkGeneratorConfig {
+        &self.cfg
+    }
+
     /// `n` frames `[B, n, n_landmarks, 3]`, frame 0 = `lm0` exactly, frames regressed independently.
     pub fn rollout(
         &self,
         lm0: &Tensor,
-        labels: &[u32],
-        profiles: &[u32],
+        conds: &[Condition],
         n: usize,
         fps: f32,
     ) -> Result<Tensor, LandmarkError> {
-        let input = check_rollout_input(&self.cfg, lm0, labels, profiles, n, fps)?;
+        let input = check_rollout_input(&self.cfg, lm0, conds, n, fps)?;
         let device = input.lm0.device().clone();
-        let joined = self
-            .cond
-            .joined(&input.lm0, &input.labels, &input.profiles)?;
+        let joined = self.cond.joined(&input.lm0, &input.cond)?;
         let cond_term = self.l1_cond.forward(&joined)?.unsqueeze(1)?; // [B, 1, H]
-        let pos = self.encoding.frame_table(n, fps, &device)?;
-        let pos_term = self.l1_pos.forward(&pos)?.unsqueeze(0)?; // [1, n-1, H]
+        let pos_term = if input.cond.warps.iter().all(Option::is_none) {
+            let pos = self.encoding.frame_table(n, fps, &device)?;
+            self.l1_pos.forward(&pos)?.unsqueeze(0)? // [1, n-1, H]
+        } else {
+            let pos = self
+                .encoding
+                .frame_table_warped(n, fps, &input.cond.warps, &device)?;
+            self.l1_pos.forward(&pos)? // [B, n-1, H]
+        };
         let a = cond_term.broadcast_add(&pos_term)?.silu()?;
         let a = self.l2.forward(&a)?.silu()?;
         let disp = self.head.forward(&a)?; // [B, n-1, K]

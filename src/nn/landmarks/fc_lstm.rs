@@ -36,7 +36,9 @@ use candle_nn::{Embedding, Init, Linear, Module, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::LandmarkError;
+use super::condition::{Condition, ConditionTensors, condition_tensors};
 use super::pos_enc::{FreqEmbedding, PositionalEncoding, check_length};
+use crate::data::controls::{ControlStats, N_CONTROLS};
 
 /// Default multiplier on `p~` inside the positional encoding: 2π.
 ///
@@ -86,6 +88,11 @@ pub struct LandmarkGeneratorConfig {
     pub pe_scale: f32,
     /// Hidden width of the `mlp` baseline.
     pub mlp_hidden: usize,
+    /// The controls' training distribution, when the model is conditioned on them (DESIGN
+    /// section 10): the conditioning gains the normalised controls ([`ControlStats::normalise`]).
+    /// `None`: a model of label and profile only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controls: Option<ControlStats>,
 }
 
 impl Default for LandmarkGeneratorConfig {
@@ -104,6 +111,7 @@ impl Default for LandmarkGeneratorConfig {
             freq_dim: 16,
             pe_scale: DEFAULT_PE_SCALE,
             mlp_hidden: 256,
+            controls: None,
         }
     }
 }
@@ -147,17 +155,15 @@ impl LandmarkGeneratorConfig {
 pub(crate) struct RolloutInput {
     /// `[B, 3 * n_landmarks]`.
     pub lm0: Tensor,
-    pub labels: Tensor,
-    pub profiles: Tensor,
+    pub cond: ConditionTensors,
     pub batch: usize,
 }
 
-/// Validates shapes and indices of a rollout request and flattens `lm0`.
+/// Validates shapes and conditions of a rollout request and flattens `lm0`.
 pub(crate) fn check_rollout_input(
     cfg: &LandmarkGeneratorConfig,
     lm0: &Tensor,
-    labels: &[u32],
-    profiles: &[u32],
+    conds: &[Condition],
     n: usize,
     fps: f32,
 ) -> Result<RolloutInput, LandmarkError> {
@@ -177,30 +183,12 @@ pub(crate) fn check_rollout_input(
             lm0.dtype()
         )));
     }
-    check_indices("label", labels, batch, cfg.n_labels)?;
-    check_indices("profile", profiles, batch, cfg.n_profiles)?;
-    let device = lm0.device();
+    let cond = condition_tensors(cfg, conds, batch, lm0.device())?;
     Ok(RolloutInput {
         lm0: lm0.reshape((batch, cfg.flat_dim()))?,
-        labels: Tensor::from_slice(labels, batch, device)?,
-        profiles: Tensor::from_slice(profiles, batch, device)?,
+        cond,
         batch,
     })
-}
-
-fn check_indices(what: &str, ids: &[u32], batch: usize, count: usize) -> Result<(), LandmarkError> {
-    if ids.len() != batch {
-        return Err(LandmarkError::Invalid(format!(
-            "{} {what} indices for a batch of {batch}",
-            ids.len()
-        )));
-    }
-    if let Some(bad) = ids.iter().find(|&&i| i as usize >= count) {
-        return Err(LandmarkError::Invalid(format!(
-            "{what} index {bad} out of range (model has {count})"
-        )));
-    }
-    Ok(())
 }
 
 /// Label and profile embeddings (`cond.*`).
@@ -223,22 +211,41 @@ impl Conditioning {
         })
     }
 
-    /// `[lm_0, E_label, E_profile]`: `[B, K + label_dim + profile_dim]`.
-    pub fn joined(
+    /// `[lm_0, E_label, E_profile, c]`: `[B, K + label_dim + profile_dim (+ N_CONTROLS)]`.
+    /// `E_label` is the label-weighted sum of the label embeddings (the embedding itself for a
+    /// one-hot label); `c` the normalised controls, when the model takes them.
+    pub(crate) fn joined(
         &self,
         lm0: &Tensor,
-        labels: &Tensor,
-        profiles: &Tensor,
+        cond: &ConditionTensors,
     ) -> Result<Tensor, LandmarkError> {
-        let l = self.label_emb.forward(labels)?;
-        let p = self.profile_emb.forward(profiles)?;
-        Ok(Tensor::cat(&[lm0, &l, &p], 1)?)
+        let l = cond.labels.matmul(self.label_emb.embeddings())?;
+        let p = self.profile_emb.forward(&cond.profiles)?;
+        let mut parts = vec![lm0.clone(), l, p];
+        parts.extend(cond.controls.iter().cloned());
+        Ok(Tensor::cat(&parts, 1)?)
     }
 
     /// Width of [`Conditioning::joined`].
     pub fn width(cfg: &LandmarkGeneratorConfig) -> usize {
-        cfg.flat_dim() + cfg.label_dim + cfg.profile_dim
+        cfg.flat_dim()
+            + cfg.label_dim
+            + cfg.profile_dim
+            + if cfg.controls.is_some() {
+                N_CONTROLS
+            } else {
+                0
+            }
     }
+}
+
+/// Step `t`'s row of a per-step table: `[1, W]` of a shared `[n - 1, W]` table, `[B, W]` of a
+/// per-sequence `[B, n - 1, W]` one.
+fn step_row(table: &Tensor, t: usize) -> Result<Tensor, LandmarkError> {
+    Ok(match table.rank() {
+        2 => table.narrow(0, t - 1, 1)?,
+        _ => table.narrow(1, t - 1, 1)?.squeeze(1)?,
+    })
 }
 
 /// A Linear with a chosen weight init (bias zero), for heads that should start small.
@@ -512,18 +519,17 @@ impl RecurrentGenerator {
     pub fn rollout(
         &self,
         lm0: &Tensor,
-        labels: &[u32],
-        profiles: &[u32],
+        conds: &[Condition],
         n: usize,
         fps: f32,
     ) -> Result<Tensor, LandmarkError> {
-        let input = check_rollout_input(&self.cfg, lm0, labels, profiles, n, fps)?;
+        let input = check_rollout_input(&self.cfg, lm0, conds, n, fps)?;
         let device = input.lm0.device().clone();
-        let joined = self
-            .cond
-            .joined(&input.lm0, &input.labels, &input.profiles)?;
+        let joined = self.cond.joined(&input.lm0, &input.cond)?;
         let cond_term = self.feat.l1_cond.forward(&joined)?;
-        let freq = self.freq_emb.steps(n, fps, &device)?;
+        let freq = self
+            .freq_emb
+            .steps_warped(n, fps, &input.cond.warps, &device)?;
         let freq_tables = self.freq_tables(&freq)?;
         let mut states = (0..self.cells.len())
             .map(|_| CellState::zeros(input.batch, self.cfg.hidden, &device))
@@ -534,14 +540,12 @@ impl RecurrentGenerator {
         for t in 1..n {
             let mut x = self.feat.forward(&prev_disp, &cond_term)?;
             if !self.freq_in_gates {
-                let f = freq
-                    .narrow(0, t - 1, 1)?
-                    .broadcast_as((input.batch, self.cfg.freq_dim))?;
+                let f = step_row(&freq, t)?.broadcast_as((input.batch, self.cfg.freq_dim))?;
                 x = Tensor::cat(&[&x, &f], 1)?;
             }
             for (k, cell) in self.cells.iter().enumerate() {
                 let fg = match &freq_tables[k] {
-                    Some(table) => Some(table.narrow(0, t - 1, 1)?),
+                    Some(table) => Some(step_row(table, t)?),
                     None => None,
                 };
                 let (next, _) = cell.step_pre(&states[k], &x, fg.as_ref())?;

@@ -7,10 +7,12 @@
 use std::path::PathBuf;
 
 pub mod baselines;
+pub mod condition;
 pub mod fc_lstm;
 pub mod model;
 pub mod pos_enc;
 
+pub use condition::{Condition, pure_conditions};
 pub use model::{LandmarkGenerator, LandmarkModel, ModelSpec, SeededVarMap, Variant, read_spec};
 
 /// Errors of the landmark generators.

@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use super::LandmarkError;
 use super::baselines::MlpGenerator;
+use super::condition::{Condition, pure_conditions};
 use super::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer, RecurrentGenerator};
 
 /// Which landmark generator.
@@ -107,7 +108,8 @@ impl LandmarkGenerator {
     }
 
     /// Generates `n >= 2` frames at `fps` from normalised `lm0` `[B, n_landmarks, 3]`, one label
-    /// and one profile index per sequence: `[B, n, n_landmarks, 3]`, frame 0 = `lm0` exactly.
+    /// and one profile index per sequence, mean controls: `[B, n, n_landmarks, 3]`, frame 0 =
+    /// `lm0` exactly.
     pub fn rollout(
         &self,
         lm0: &Tensor,
@@ -116,9 +118,29 @@ impl LandmarkGenerator {
         n: usize,
         fps: f32,
     ) -> Result<Tensor, LandmarkError> {
+        let conds = pure_conditions(labels, profiles, self.config().n_labels)?;
+        self.rollout_with(lm0, &conds, n, fps)
+    }
+
+    /// The same with one [`Condition`] per sequence: label weights, profile and controls.
+    pub fn rollout_with(
+        &self,
+        lm0: &Tensor,
+        conds: &[Condition],
+        n: usize,
+        fps: f32,
+    ) -> Result<Tensor, LandmarkError> {
         match self {
-            Self::Recurrent(r) => r.rollout(lm0, labels, profiles, n, fps),
-            Self::Mlp(m) => m.rollout(lm0, labels, profiles, n, fps),
+            Self::Recurrent(r) => r.rollout(lm0, conds, n, fps),
+            Self::Mlp(m) => m.rollout(lm0, conds, n, fps),
+        }
+    }
+
+    /// The config the generator was built with.
+    pub fn config(&self) -> &LandmarkGeneratorConfig {
+        match self {
+            Self::Recurrent(r) => r.config(),
+            Self::Mlp(m) => m.config(),
         }
     }
 }
@@ -308,6 +330,17 @@ impl LandmarkModel {
     ) -> Result<Tensor, LandmarkError> {
         self.generator.rollout(lm0, labels, profiles, n, fps)
     }
+
+    /// Shorthand for `generator().rollout_with(..)`.
+    pub fn rollout_with(
+        &self,
+        lm0: &Tensor,
+        conds: &[Condition],
+        n: usize,
+        fps: f32,
+    ) -> Result<Tensor, LandmarkError> {
+        self.generator.rollout_with(lm0, conds, n, fps)
+    }
 }
 
 /// Reads a [`ModelSpec`] JSON file.
@@ -463,6 +496,7 @@ mod tests {
             freq_dim: 3,
             pe_scale: 1.0,
             mlp_hidden: 8,
+            controls: None,
         }
     }
 

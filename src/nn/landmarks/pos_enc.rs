@@ -86,17 +86,47 @@ impl PositionalEncoding {
     /// The step table: row `t - 1` (for t = 1..n-1) is `[PE(p~_{t-1}), PE(p~_t), PE(p~_{t+1})]`,
     /// a `[n - 1, 3 * dim]` tensor.
     pub fn step_table(&self, n: usize, fps: f32, device: &Device) -> Result<Tensor, LandmarkError> {
+        let data = self.step_rows(n, fps, None)?;
+        Ok(Tensor::from_vec(data, (n - 1, 3 * self.dim), device)?)
+    }
+
+    /// Per sequence, [`Self::step_table`] with its relative positions through its time warp:
+    /// `[B, n - 1, 3 * dim]`.
+    pub fn step_table_warped(
+        &self,
+        n: usize,
+        fps: f32,
+        warps: &[Option<TimeWarp>],
+        device: &Device,
+    ) -> Result<Tensor, LandmarkError> {
+        let mut data = Vec::with_capacity(warps.len() * (n - 1) * 3 * self.dim);
+        for w in warps {
+            data.extend(self.step_rows(n, fps, w.as_ref())?);
+        }
+        Ok(Tensor::from_vec(
+            data,
+            (warps.len(), n - 1, 3 * self.dim),
+            device,
+        )?)
+    }
+
+    fn step_rows(
+        &self,
+        n: usize,
+        fps: f32,
+        warp: Option<&TimeWarp>,
+    ) -> Result<Vec<f32>, LandmarkError> {
         check_length(n, fps)?;
         let width = 3 * self.dim;
         let mut data = vec![0f32; (n - 1) * width];
         for t in 1..n {
             let row = &mut data[(t - 1) * width..t * width];
             for (k, frame) in [t - 1, t, t + 1].into_iter().enumerate() {
-                let p = relative_position(frame, n, fps)?;
+                let p = warp_position(relative_position(frame, n, fps)?, warp);
                 self.encode_into(p, &mut row[k * self.dim..(k + 1) * self.dim]);
             }
         }
-        Ok(Tensor::from_vec(data, (n - 1, width), device)?)
+        Ok(data)
     }
 
     /// Per-frame table for frames 1..n-1: row `t - 1` is `[p~_t, PE(p~_t)]`, `[n - 1, 1 + dim]`
@@ -107,21 +137,86 @@ impl PositionalEncoding {
         fps: f32,
         device: &Device,
     ) -> Result<Tensor, LandmarkError> {
+        let data = self.frame_rows(n, fps, None)?;
+        Ok(Tensor::from_vec(data, (n - 1, 1 + self.dim), device)?)
+    }
+
+    /// Per sequence, [`Self::frame_table`] through its time warp: `[B, n - 1, 1 + dim]`.
+    pub fn frame_table_warped(
+        &self,
+        n: usize,
+        fps: f32,
+        warps: &[Option<TimeWarp>],
+        device: &Device,
+    ) -> Result<Tensor, LandmarkError> {
+        let mut data = Vec::with_capacity(warps.len() * (n - 1) * (1 + self.dim));
+        for w in warps {
+            data.extend(self.frame_rows(n, fps, w.as_ref())?);
+        }
+        Ok(Tensor::from_vec(
+            data,
+            (warps.len(), n - 1, 1 + self.dim),
+            device,
+        )?)
+    }
+
+    fn frame_rows(
+        &self,
+        n: usize,
+        fps: f32,
+        warp: Option<&TimeWarp>,
+    ) -> Result<Vec<f32>, LandmarkError> {
         check_length(n, fps)?;
         let width = 1 + self.dim;
         let mut data = vec![0f32; (n - 1) * width];
         for t in 1..n {
             let row = &mut data[(t - 1) * width..t * width];
-            let p = relative_position(t, n, fps)?;
+            let p = warp_position(relative_position(t, n, fps)?, warp);
             row[0] = p;
             self.encode_into(p, &mut row[1..]);
         }
-        Ok(Tensor::from_vec(data, (n - 1, width), device)?)
+        Ok(data)
     }
 }
 
 /// `Emb`: the Linear that maps the three neighbouring encodings to `freq_t`.
 /// Tensor names under its prefix: `weight` `[out_dim, 3 * pe_dim]`, `bias` `[out_dim]`.
+/// A sequence's timing control as a warp of relative time (DESIGN section 10): the piecewise-
+/// linear map that takes the requested phase boundaries (end of the rise, end of the apex) to
+/// the training mean's, so that a generator reading warped time sees every sequence at the
+/// mean timing, and a requested timing moves the motion by construction. Beyond 1 (the step
+/// tables' look-ahead) the last phase's slope continues.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeWarp {
+    /// Requested knots: end of the rise, end of the apex (1 for `hold`).
+    from: [f32; 2],
+    /// The mean's knots.
+    to: [f32; 2],
+}
+
+impl TimeWarp {
+    /// The warp from requested knots to mean knots; `None` when they are not increasing
+    /// inside (0, 1] or already equal.
+    pub fn new(from: [f32; 2], to: [f32; 2]) -> Option<Self> {
+        let ok = |k: [f32; 2]| k[0] > 0.0 && k[1] > k[0] && k[1] <= 1.0 + 1e-6;
+        (ok(from) && ok(to) && from != to).then_some(Self { from, to })
+    }
+
+    /// Warped relative time of `p`.
+    pub fn apply(&self, p: f32) -> f32 {
+        let xs = [0.0, self.from[0], self.from[1], 1.0];
+        let ys = [0.0, self.to[0], self.to[1], 1.0];
+        let last = if xs[3] - xs[2] > 1e-6 { 2 } else { 1 };
+        let seg = (0..=last).find(|&i| p <= xs[i + 1]).unwrap_or(last);
+        let slope = (ys[seg + 1] - ys[seg]) / (xs[seg + 1] - xs[seg]);
+        ys[seg] + (p - xs[seg]) * slope
+    }
+}
+
+fn warp_position(p: f32, warp: Option<&TimeWarp>) -> f32 {
+    warp.map_or(p, |w| w.apply(p))
+}
+
 #[derive(Debug, Clone)]
 pub struct FreqEmbedding {
     encoding: PositionalEncoding,
@@ -150,6 +245,21 @@ impl FreqEmbedding {
         Ok(self.linear.forward(&table)?)
     }
 
+    /// `[n - 1, F]` when no sequence has a warp (shared by the batch), else `[B, n - 1, F]`.
+    pub fn steps_warped(
+        &self,
+        n: usize,
+        fps: f32,
+        warps: &[Option<TimeWarp>],
+        device: &Device,
+    ) -> Result<Tensor, LandmarkError> {
+        if warps.iter().all(Option::is_none) {
+            return self.steps(n, fps, device);
+        }
+        let table = self.encoding.step_table_warped(n, fps, warps, device)?;
+        Ok(self.linear.forward(&table)?)
+    }
+
     /// `freq` from an explicit `[*, 3 * pe_dim]` concatenation of encodings.
     pub fn forward(&self, triple: &Tensor) -> Result<Tensor, LandmarkError> {
         Ok(self.linear.forward(triple)?)
@@ -159,6 +269,63 @@ impl FreqEmbedding {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn time_warp_maps_the_knots_and_is_monotone() {
+        let w = TimeWarp::new([0.2, 0.3], [0.4, 0.6]).unwrap();
+        for (p, want) in [
+            (0.0, 0.0),
+            (0.1, 0.2),
+            (0.2, 0.4),
+            (0.25, 0.5),
+            (0.3, 0.6),
+            (1.0, 1.0),
+        ] {
+            assert!((w.apply(p) - want).abs() < 1e-6, "{p}: {}", w.apply(p));
+        }
+        // beyond 1 the last phase's slope (0.4 / 0.7) continues
+        assert!((w.apply(1.1) - (1.0 + 0.1 * 0.4 / 0.7)).abs() < 1e-6);
+        let hold = TimeWarp::new([0.5, 1.0], [0.6, 1.0]).unwrap();
+        assert!((hold.apply(0.25) - 0.3).abs() < 1e-6);
+        assert!((hold.apply(1.1) - (1.0 + 0.1 * 0.4 / 0.5)).abs() < 1e-6);
+        assert!(TimeWarp::new([0.5, 0.4], [0.4, 0.6]).is_none());
+        assert!(
+            TimeWarp::new([0.4, 0.6], [0.4, 0.6]).is_none(),
+            "identity is no warp"
+        );
+        let mut prev = -1.0;
+        for i in 0..=120 {
+            let y = w.apply(i as f32 / 100.0);
+            assert!(y > prev);
+            prev = y;
+        }
+    }
+
+    #[test]
+    fn warped_tables_equal_the_plain_ones_without_a_warp() {
+        let pe = PositionalEncoding::new(4, 1.0).unwrap();
+        let plain = pe.frame_table(7, 30.0, &Device::Cpu).unwrap();
+        let warped = pe
+            .frame_table_warped(
+                7,
+                30.0,
+                &[None, TimeWarp::new([0.2, 0.3], [0.4, 0.6])],
+                &Device::Cpu,
+            )
+            .unwrap();
+        assert_eq!(warped.dims(), &[2, 6, 5]);
+        let row0 = warped
+            .get(0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(row0, plain.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let row1 = warped.get(1).unwrap().to_vec2::<f32>().unwrap();
+        // frame 1 of 7 is at p = 1/6, warped by the first phase's slope 2
+        assert!((row1[0][0] - 2.0 / 6.0).abs() < 1e-6);
+    }
 
     #[test]
     fn relative_position_is_time_over_duration() {

@@ -102,8 +102,8 @@ fn synthetic_source_is_continuous_and_starts_at_the_neutral() {
     assert_eq!(src.len(), 12);
     let batch = src.batch(&[0, 1, 11], 7, &Device::Cpu).unwrap();
     assert_eq!(batch.lm.dims(), &[3, 7, 5, 3]);
-    assert_eq!(batch.label, vec![0, 0, 2]);
-    assert_eq!(batch.profile, vec![0, 1, 1]);
+    assert_eq!(labels_of(&batch), vec![0, 0, 2]);
+    assert_eq!(profiles_of(&batch), vec![0, 1, 1]);
     let seq0 = batch.lm.narrow(0, 0, 1).unwrap();
     let first = seq0.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
     let last = seq0.narrow(1, 6, 1).unwrap().flatten_all().unwrap();
@@ -138,15 +138,17 @@ fn fn_source_normalises_and_checks_shapes() {
             .ok_or("no such sequence")?;
         Ok(SampledLandmarks {
             frames,
-            label: seq as u32 / 2,
-            profile: seq as u32 % 2,
+            cond: Condition::pure(seq / 2, 2, Profile::ALL[seq % 2]),
         })
     };
     let mut src = FnSource::new(vec![3, 1], 5, norm, sample);
     assert_eq!(src.len(), 2);
     let batch = src.batch(&[0, 1], 4, &Device::Cpu).unwrap();
     assert_eq!(batch.lm.dims(), &[2, 4, 5, 3]);
-    assert_eq!((batch.label, batch.profile), (vec![1, 0], vec![1, 1]));
+    assert_eq!(
+        (labels_of(&batch), profiles_of(&batch)),
+        (vec![1, 0], vec![1, 1])
+    );
     let raw = synth.landmarks_at(3, 1.0 / 3.0).unwrap()[2];
     let got = batch.lm.get(0).unwrap().get(1).unwrap().get(2).unwrap();
     let got = got.to_vec1::<f32>().unwrap();
@@ -256,4 +258,26 @@ fn resumed_training_continues_exactly() {
         .err()
         .unwrap();
     assert!(err.to_string().contains("different model"), "{err}");
+}
+
+/// The index of each sequence's heaviest label.
+fn labels_of(batch: &LmBatch) -> Vec<usize> {
+    batch
+        .cond
+        .iter()
+        .map(|c| {
+            c.label
+                .iter()
+                .enumerate()
+                .fold(
+                    (0, f32::MIN),
+                    |best, (i, &w)| if w > best.1 { (i, w) } else { best },
+                )
+                .0
+        })
+        .collect()
+}
+
+fn profiles_of(batch: &LmBatch) -> Vec<usize> {
+    batch.cond.iter().map(|c| c.profile.index()).collect()
 }
