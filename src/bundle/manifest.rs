@@ -46,9 +46,45 @@ pub struct Manifest {
     /// File name (relative to the bundle) -> lowercase hex sha256.
     #[serde(default)]
     pub files: BTreeMap<String, String>,
+    /// The dtype `bundle pack` stored the networks' float weights in (absent in the manifest:
+    /// `f32`, so manifests written before this field load as they are).
+    #[serde(default, skip_serializing_if = "WeightsDtype::is_f32")]
+    pub weights_dtype: WeightsDtype,
     /// Every other top-level section (fps, networks, training, ...), kept as is.
     #[serde(flatten)]
     pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+/// The on-disk dtype of a bundle's network weights; every loader computes in f32 either way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightsDtype {
+    /// 4 bytes a value, as training writes them.
+    #[default]
+    F32,
+    /// IEEE half precision, 2 bytes a value: about half the size, upcast to f32 on load.
+    F16,
+}
+
+impl WeightsDtype {
+    /// `f32` or `f16`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WeightsDtype::F32 => "f32",
+            WeightsDtype::F16 => "f16",
+        }
+    }
+
+    /// Whether this is the default, [`WeightsDtype::F32`].
+    pub fn is_f32(&self) -> bool {
+        *self == WeightsDtype::F32
+    }
+}
+
+impl std::fmt::Display for WeightsDtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 /// The topology file's summary.
@@ -111,14 +147,15 @@ impl Manifest {
         Ok(s)
     }
 
+    /// Write `path` atomically (a temporary sibling renamed over it).
     pub fn save(&self, path: &Path) -> Result<(), ManifestError> {
         let text = self.to_json().map_err(|e| ManifestError::Json {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-        std::fs::write(path, text).map_err(|source| ManifestError::Io {
-            path: path.to_path_buf(),
-            source,
+        crate::files::write_atomic(path, text.as_bytes()).map_err(|e| ManifestError::Io {
+            path: e.path,
+            source: e.source,
         })
     }
 
@@ -183,8 +220,31 @@ mod tests {
                 source: None,
             },
             files: BTreeMap::new(),
+            weights_dtype: WeightsDtype::F32,
             extra: BTreeMap::new(),
         }
+    }
+
+    #[test]
+    fn weights_dtype_defaults_to_f32_and_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("manifest.json");
+        let mut m = sample();
+        m.save(&path).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        // an f32 manifest is written as before the field existed, and such a manifest loads
+        assert!(!text.contains("weights_dtype"), "{text}");
+        assert_eq!(
+            Manifest::load(&path).unwrap().weights_dtype,
+            WeightsDtype::F32
+        );
+        m.weights_dtype = WeightsDtype::F16;
+        m.save(&path).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("\"weights_dtype\": \"f16\""), "{text}");
+        let back = Manifest::load(&path).unwrap();
+        assert_eq!(back, m);
+        assert!(!back.extra.contains_key("weights_dtype"));
     }
 
     #[test]

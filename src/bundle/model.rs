@@ -1,8 +1,9 @@
 //! A loaded model bundle: manifest, checksums, topology and the networks, all checked at load.
 
 use super::arkit_basis::{ARKIT_BASIS_FILE, ArkitBasisFile};
-use super::manifest::{Manifest, ManifestError};
+use super::manifest::{Manifest, ManifestError, WeightsDtype};
 use super::topology::{Topology, TopologyError};
+use super::weights::{WeightsError, check_float_dtypes, convert_weights_file};
 use crate::nn::classifier::{ClassifierConfig, ExpressionClassifier};
 use crate::nn::decoders::MeshDecoder;
 use crate::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant as DecoderVariant};
@@ -36,6 +37,10 @@ pub enum BundleError {
     Manifest(#[from] ManifestError),
     #[error(transparent)]
     Topology(#[from] TopologyError),
+    /// A weights file that is not safetensors, holds a dtype other than F32/F16, or cannot be
+    /// stored in the dtype `pack` was asked for.
+    #[error(transparent)]
+    Weights(#[from] WeightsError),
     #[error("bundle {dir}: {file} is missing")]
     Missing { dir: PathBuf, file: String },
     #[error("bundle {file}: {message}")]
@@ -228,9 +233,12 @@ fn check_manifest_against_topology(
     Ok(())
 }
 
-/// Every tensor of a weights file must be finite.
+/// Every tensor of a weights file must be F32 or F16 ([`BundleError::Weights`] otherwise) and
+/// finite.
 pub fn check_weights_finite(path: &Path) -> Result<(), BundleError> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+    let bytes = std::fs::read(path).map_err(|e| invalid(path, format!("cannot be read: {e}")))?;
+    check_float_dtypes(path, &bytes)?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .map_err(|e| invalid(path, format!("cannot be read as safetensors: {e}")))?;
     let mut names: Vec<_> = tensors.keys().cloned().collect();
     names.sort();
@@ -350,8 +358,28 @@ fn load_classifier(
 }
 
 /// Gather the spec files that the `train` commands leave in a bundle directory into its
-/// manifest (labels, normaliser, network sections, limits) and record every file's sha256.
+/// manifest (labels, normaliser, network sections, limits) and record every file's sha256;
+/// the network weights are stored f32 ([`pack_with_dtype`]).
 pub fn pack(dir: &Path, labels: Vec<String>, limits: Limits) -> Result<Manifest, BundleError> {
+    pack_with_dtype(dir, labels, limits, WeightsDtype::F32)
+}
+
+/// The network weight files `pack` rewrites in the asked dtype. The topology and the ARKit
+/// basis are geometry, not weights, and stay f32.
+pub const NETWORK_FILES: [&str; 3] = [FC_LSTM_FILE, MIADNET_FILE, CLASSIFIER_FILE];
+
+/// [`pack`], with the network weights ([`NETWORK_FILES`], each that exists) first rewritten
+/// atomically in `dtype` and the dtype recorded in the manifest. Every float tensor of them
+/// goes f16, the decoder's frozen linear prior (`prior.*`, 8 of its 9 MB) included: on the
+/// shipped bundle that moves E_mesh by +0.00003 mm, keeping it f32 would cost 4.1 MB
+/// (`docs/formats.md#f16-weights`). Packing again is safe: files already in `dtype` are left
+/// as they are.
+pub fn pack_with_dtype(
+    dir: &Path,
+    labels: Vec<String>,
+    limits: Limits,
+    dtype: WeightsDtype,
+) -> Result<Manifest, BundleError> {
     let manifest_path = dir.join(MANIFEST_FILE);
     let mut manifest = Manifest::load(&manifest_path)?;
     let read_json = |name: &str| -> Result<serde_json::Value, BundleError> {
@@ -386,6 +414,23 @@ pub fn pack(dir: &Path, labels: Vec<String>, limits: Limits) -> Result<Manifest,
         extra.insert(KEY_CLASSIFIER.into(), cfg);
         files.push(CLASSIFIER_FILE);
     }
+    for name in NETWORK_FILES {
+        let path = dir.join(name);
+        if path.exists() {
+            let c = convert_weights_file(&path, dtype, &|_| false)?;
+            if c.tensors > 0 {
+                tracing::info!(
+                    file = name,
+                    %dtype,
+                    tensors = c.tensors,
+                    bytes_before = c.bytes_before,
+                    bytes_after = c.bytes_after,
+                    "weights rewritten"
+                );
+            }
+        }
+    }
+    manifest.weights_dtype = dtype;
     manifest.labels = Some(labels);
     manifest.files.clear();
     for f in files {
@@ -450,6 +495,7 @@ pub fn write_random_bundle(
         labels: None,
         topology: super::manifest::TopologySection::describe(&topology, TOPOLOGY_FILE, "unknown"),
         files: Default::default(),
+        weights_dtype: WeightsDtype::F32,
         extra: Default::default(),
     };
     manifest.save(&dir.join(MANIFEST_FILE))?;

@@ -130,6 +130,7 @@ fn new_manifest(model: &FaceModel, topo: &Topology, opts: &TemplateOptions) -> M
         labels: None,
         topology: TopologySection::describe(topo, TOPOLOGY_FILE, model.region.as_str()),
         files: BTreeMap::new(),
+        weights_dtype: Default::default(),
         extra: BTreeMap::new(),
     }
 }

@@ -513,14 +513,29 @@ impl MiadNet {
         Ok((model, varmap))
     }
 
-    /// A model with weights read from a safetensors file written by [`Self::save`].
+    /// A model with weights read from a safetensors file written by [`Self::save`], or that
+    /// file with its tensors stored f16 (`bundle pack --weights-dtype f16`): every tensor is
+    /// upcast to the variable's f32. Each variable must be in the file with its shape.
     pub fn load(
         config: MiadConfig,
         hierarchy: Arc<MeshHierarchy>,
         path: &Path,
     ) -> Result<(Self, VarMap)> {
-        let (model, mut varmap) = Self::fresh(config, hierarchy)?;
-        varmap.load(path)?;
+        let (model, varmap) = Self::fresh(config, hierarchy)?;
+        let file = candle_core::safetensors::load(path, &Device::Cpu)?;
+        let vars = varmap
+            .data()
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        for (name, var) in vars.iter() {
+            let t = file.get(name).ok_or_else(|| {
+                candle_core::Error::Msg(format!("{}: missing tensor {name:?}", path.display()))
+            })?;
+            var.set(&t.to_dtype(var.dtype())?).map_err(|e| {
+                candle_core::Error::Msg(format!("error setting {name} from {path:?}: {e}"))
+            })?;
+        }
+        drop(vars);
         Ok((model, varmap))
     }
 
