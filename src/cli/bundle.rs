@@ -2,9 +2,10 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 
-use fc4dfs::bundle::model::{Limits, ModelBundle, pack};
+use fc4dfs::bundle::WeightsDtype;
+use fc4dfs::bundle::model::{Limits, ModelBundle, pack_with_dtype};
 use fc4dfs::data::Dataset;
 
 #[derive(Debug, Args)]
@@ -15,8 +16,9 @@ pub struct BundleArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum BundleCommand {
-    /// Record labels, normaliser, network sections and every file's sha256 in manifest.json,
-    /// then load the bundle back to check it.
+    /// Record labels, normaliser, network sections and every file's sha256 in manifest.json
+    /// (the network weights first rewritten in --weights-dtype), then load the bundle back to
+    /// check it.
     Pack(PackArgs),
 }
 
@@ -29,6 +31,26 @@ pub struct PackArgs {
     pub data: PathBuf,
     #[arg(long, default_value_t = 2000, env = "FC4DFS_MAX_FRAMES")]
     pub max_frames: usize,
+    /// The dtype the network weights (fc_lstm, miadnet, classifier) are stored in: f16 halves
+    /// them on disk (computation stays f32); the topology and the ARKit basis stay f32.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32, env = "FC4DFS_WEIGHTS_DTYPE")]
+    pub weights_dtype: DtypeArg,
+}
+
+/// `--weights-dtype`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    F16,
+}
+
+impl From<DtypeArg> for WeightsDtype {
+    fn from(d: DtypeArg) -> Self {
+        match d {
+            DtypeArg::F32 => WeightsDtype::F32,
+            DtypeArg::F16 => WeightsDtype::F16,
+        }
+    }
 }
 
 pub fn run(args: BundleArgs) -> anyhow::Result<()> {
@@ -39,9 +61,14 @@ pub fn run(args: BundleArgs) -> anyhow::Result<()> {
                 max_frames: a.max_frames,
                 ..Limits::default()
             };
-            let manifest = pack(&a.bundle, ds.labels().to_vec(), limits)?;
+            let dtype = WeightsDtype::from(a.weights_dtype);
+            let manifest = pack_with_dtype(&a.bundle, ds.labels().to_vec(), limits, dtype)?;
             ModelBundle::load(&a.bundle)?;
-            tracing::info!(files = manifest.files.len(), "bundle packed and verified");
+            tracing::info!(
+                files = manifest.files.len(),
+                weights_dtype = %manifest.weights_dtype,
+                "bundle packed and verified"
+            );
             Ok(())
         }
     }
