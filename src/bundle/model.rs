@@ -371,8 +371,8 @@ pub const NETWORK_FILES: [&str; 3] = [FC_LSTM_FILE, MIADNET_FILE, CLASSIFIER_FIL
 /// [`pack`], with the network weights ([`NETWORK_FILES`], each that exists) first rewritten
 /// atomically in `dtype` and the dtype recorded in the manifest. Every float tensor of them
 /// goes f16, the decoder's frozen linear prior (`prior.*`, 8 of its 9 MB) included: on the
-/// shipped bundle that moves E_mesh by +0.00003 mm, keeping it f32 would cost 4.1 MB
-/// (`docs/formats.md#f16-weights`). Packing again is safe: files already in `dtype` are left
+/// shipped bundle the f16 pack moves E_mesh by +0.00002 mm, and keeping the prior f32 would
+/// cost 4.1 MB (`docs/formats.md#f16-weights`). Packing again is safe: files already in `dtype` are left
 /// as they are.
 pub fn pack_with_dtype(
     dir: &Path,
