@@ -55,6 +55,7 @@ fn requests() -> Vec<GenerateParams> {
             intensity: 1.0,
             output: OutputKind::Positions,
             include_landmarks: true,
+            controls: Default::default(),
         })
         .collect()
 }
