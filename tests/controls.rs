@@ -131,16 +131,17 @@ fn the_same_seed_gives_the_same_frames_and_seeds_vary_the_timing() {
 #[test]
 fn a_requested_apex_moves_the_peak_to_it() {
     for frames in [30, 90] {
+        // a short apex (0.1 of the sequence), so that the peak is one frame and not a plateau
         for timing in [
             Timing {
-                onset: 0.25,
+                onset: 0.3,
                 apex: 0.1,
-                offset: 0.65,
+                offset: 0.6,
             },
             Timing {
-                onset: 0.45,
+                onset: 0.4,
                 apex: 0.1,
-                offset: 0.45,
+                offset: 0.5,
             },
             Timing {
                 onset: 0.6,
@@ -198,21 +199,43 @@ fn asymmetry_weakens_the_requested_side() {
         }
         s / track.len() as f32
     };
-    for label in ["high_smile", "mouth_side", "happy"] {
-        for (a, weaker_left) in [(0.5, true), (-0.5, false)] {
-            let c = ControlParams {
-                asymmetry: Some(a),
-                ..ControlParams::default()
-            };
-            let t = landmark_tracks(&params(label, 30, c));
-            let (l, r) = (side_mean(&t, &left), side_mean(&t, &right));
-            if weaker_left {
-                assert!(l < r, "{label} asymmetry {a}: left {l} not below right {r}");
-            } else {
-                assert!(r < l, "{label} asymmetry {a}: right {r} not below left {l}");
-            }
-        }
+    let sided = |label: &str, a: Option<f32>| {
+        let c = ControlParams {
+            asymmetry: a,
+            ..ControlParams::default()
+        };
+        let t = landmark_tracks(&params(label, 30, c));
+        (side_mean(&t, &left), side_mean(&t, &right))
+    };
+    // symmetric labels: the requested side moves less than the other
+    for label in ["high_smile", "happy", "surprise"] {
+        let (l, r) = sided(label, Some(0.5));
+        assert!(
+            l < r,
+            "{label} asymmetry +0.5: left {l} not below right {r}"
+        );
+        let (l, r) = sided(label, Some(-0.5));
+        assert!(
+            r < l,
+            "{label} asymmetry -0.5: right {r} not below left {l}"
+        );
     }
+    // a one-sided label: asymmetry still takes motion from the requested side
+    let (l0, r0) = sided("mouth_side", None);
+    let (l, r) = sided("mouth_side", Some(0.5));
+    assert!(
+        l / r < l0 / r0,
+        "mouth_side +0.5: left/right {} not below {}",
+        l / r,
+        l0 / r0
+    );
+    let (l, r) = sided("mouth_side", Some(-0.5));
+    assert!(
+        l / r > l0 / r0,
+        "mouth_side -0.5: left/right {} not above {}",
+        l / r,
+        l0 / r0
+    );
 }
 
 #[test]

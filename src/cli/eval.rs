@@ -202,6 +202,29 @@ fn load_generator(path: &Path) -> anyhow::Result<fc4dfs::nn::lstm_baselines::Lan
     Ok(model.frozen()?)
 }
 
+/// Table 3 both ways: without controls, then (when the data records them) with each test
+/// sequence's true controls given, against the control-aware label-mean.
+fn controls_markdown(rows: &[fc4dfs::eval::lstm_ablation::LstmRow]) -> String {
+    let part = |mode: &str| -> Vec<_> {
+        rows.iter()
+            .filter(|r| r.controls == mode)
+            .cloned()
+            .collect()
+    };
+    let (none, given) = (part("none"), part("given"));
+    let mut s = format!(
+        "## Without controls\n\nEvery generator at the mean controls (no seed), as a request that sets no control; `label-mean` is the plain mean trajectory.\n\n{}",
+        lstm_markdown(&none)
+    );
+    if !given.is_empty() {
+        s.push_str(&format!(
+            "## With the true controls given\n\nEvery generator conditioned on each test sequence's true timing, asymmetry and intensity (its real job with controls). `label-mean` here is the control-aware label-mean: per label and profile, the mean of the training trajectories after each is warped in time to the mean timing and divided by its intensity, then warped to the test sequence's timing and scaled by its intensity. Generators trained without controls have no row.\n\n{}",
+            lstm_markdown(&given)
+        ));
+    }
+    s
+}
+
 fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut generators = Vec::new();
@@ -261,7 +284,7 @@ fn lstm_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Re
         } else {
             format!(" Missing (not trained): {missing:?}.")
         },
-        models_markdown(&models) + &lstm_markdown(&rows)
+        models_markdown(&models) + &controls_markdown(&rows)
     );
     std::fs::write(args.out.join("lstm_ablation.md"), md)?;
     write_training_curves(&curves, &args.out.join("lstm_training.png"))?;

@@ -596,8 +596,17 @@ impl Dataset {
     /// The n x 68 landmark positions only (cheap: no full mesh is built).
     /// Equal to `sample(seq, n).landmarks`.
     pub fn sample_landmarks(&self, seq: usize, n: usize) -> Result<Vec<Vec<[f32; 3]>>, DataError> {
+        self.landmarks_at_times(seq, &frame_times(n)?)
+    }
+
+    /// A sequence's landmarks at normalised times `times` (each in [0, 1]).
+    pub fn landmarks_at_times(
+        &self,
+        seq: usize,
+        times: &[f32],
+    ) -> Result<Vec<Vec<[f32; 3]>>, DataError> {
         self.check_sequence(seq)?;
-        let times = frame_times(n)?;
+        let times = times.to_vec();
         let info = self.sequences[seq];
         let neutral = self.neutral_arc(info.identity)?;
         let base = self.pick_landmarks(&neutral);

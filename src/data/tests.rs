@@ -62,7 +62,9 @@ fn synth_writes_counts_labels_and_manifest() {
     assert_eq!(ds.labels().len(), 18);
     assert_eq!(ds.labels()[0], "bareteeth");
     assert_eq!(ds.labels()[17], "fear");
-    assert_eq!(ds.sequences().len(), IDENTITIES * 18 * 2);
+    // the pure grid, then per training identity (6) and profile 3 varied and 3 mixed sequences
+    let extra = 6 * 2 * 2 * super::synth::DEFAULT_VARIATIONS;
+    assert_eq!(ds.sequences().len(), IDENTITIES * 18 * 2 + extra);
     assert_eq!(ds.template().vertices.len(), 6706);
     assert_eq!(ds.landmark_ids().len(), 68);
     for (i, s) in ds.sequences().iter().enumerate() {
@@ -71,7 +73,10 @@ fn synth_writes_counts_labels_and_manifest() {
     let text = std::fs::read_to_string(f.path.join(MANIFEST_FILE)).unwrap();
     let m: store::Manifest = serde_json::from_str(&text).unwrap();
     assert_eq!(m.seed, Some(5));
-    assert_eq!(m.counts.sequences, IDENTITIES * 36);
+    assert_eq!(m.counts.sequences, IDENTITIES * 36 + extra);
+    assert_eq!(m.counts.varied_sequences, extra / 2);
+    assert_eq!(m.counts.mixed_sequences, extra / 2);
+    assert!(m.motion_varied.is_some());
     assert_eq!(m.splits.train_identities, (0..6).collect::<Vec<_>>());
     assert_eq!(m.splits.test_identities, vec![6, 7]);
     assert_eq!(m.apex_displacement_mm.len(), 18);
@@ -137,8 +142,9 @@ fn apex_weights_are_recipe_times_intensity() {
     let ds = &f.dataset;
     let model = ds.face_model().unwrap();
     let book = RecipeBook::embedded(&model.expression_names).unwrap();
-    for seq in (0..ds.sequences().len()).step_by(5) {
+    for seq in (0..ds.split(Split::Train).len() + ds.split(Split::Test).len()).step_by(5) {
         let info = ds.sequences()[seq];
+        assert!(info.kind.is_pure(), "the pure grid comes first");
         let motion = ds.motion(seq).unwrap();
         let recipe = &book.labels[info.label];
         assert_eq!(motion.tracks.len(), recipe.weights.len());
@@ -243,7 +249,8 @@ fn splits_are_disjoint_by_identity() {
         v
     };
     let (train, test) = (ds.split(Split::Train), ds.split(Split::Test));
-    assert_eq!(train.len() + test.len(), ds.sequences().len());
+    let pure = ds.sequences().iter().filter(|s| s.kind.is_pure()).count();
+    assert_eq!(train.len() + test.len(), pure);
     assert!(
         ids(Split::Train)
             .iter()
@@ -339,7 +346,9 @@ fn synth_reports_a_bad_recipe_file() {
     opts.stats = false;
     let m = synthesize(&opts, &|_, _| {}).unwrap();
     assert_eq!(m.labels, vec!["wink"]);
-    assert_eq!(m.counts.sequences, 4);
+    // one label: no mixes, only varied sequences beside the grid of 2 identities x 2 profiles
+    assert_eq!(m.counts.mixed_sequences, 0);
+    assert_eq!(m.counts.sequences - m.counts.varied_sequences, 4);
     let ds = Dataset::open(&dir.path().join("out")).unwrap();
     assert_eq!(ds.sample(1, 3).unwrap().frames.len(), 3);
     let missing = SynthOptions::new(dir.path().join("nope.safetensors"), dir.path().join("o2"));
@@ -587,4 +596,71 @@ fn coma_importer_errors_name_the_file() {
             .contains("outside")
     );
     assert_eq!(read_landmark_ids(&lm, 81).unwrap()[0], 10);
+}
+
+#[test]
+fn variations_are_training_only_and_leave_the_pure_grid_unchanged() {
+    let Some(f) = fixture() else { return };
+    let ds = &f.dataset;
+    let Some(model) = model_path() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = SynthOptions::new(model, dir.path().join("pure"));
+    opts.identities = IDENTITIES;
+    opts.seed = 5;
+    opts.variations = 0;
+    opts.stats = false;
+    synthesize(&opts, &|_, _| {}).unwrap();
+    let pure = Dataset::open(&dir.path().join("pure")).unwrap();
+    assert_eq!(pure.sequences().len(), IDENTITIES * 36);
+    for s in 0..pure.sequences().len() {
+        assert_eq!(pure.sequences()[s], ds.sequences()[s], "sequence {s}");
+        assert_eq!(pure.motion(s), ds.motion(s), "sequence {s}'s motion");
+    }
+    let train: Vec<usize> = dataset::split_identities(IDENTITIES, Split::Train);
+    let (mut mixes, mut varied) = (0, 0);
+    for s in pure.sequences().len()..ds.sequences().len() {
+        let info = ds.sequences()[s];
+        assert!(
+            train.contains(&info.identity),
+            "sequence {s} is not a training identity's"
+        );
+        let w = ds.label_weights(s).unwrap();
+        assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        let c = ds.controls(s).unwrap();
+        c.timing.validate(info.profile).unwrap();
+        match info.kind {
+            store::SequenceKind::Mix => {
+                mixes += 1;
+                let m = ds.mix_of(s).unwrap();
+                assert!((0.25..=0.75).contains(&m.weight) && m.label != info.label);
+                assert_eq!(w.iter().filter(|&&x| x > 0.0).count(), 2);
+            }
+            store::SequenceKind::Varied => {
+                varied += 1;
+                assert_eq!(w[info.label], 1.0);
+            }
+            store::SequenceKind::Pure => panic!("sequence {s}: a pure sequence after the grid"),
+        }
+    }
+    assert_eq!((mixes, varied), (36, 36));
+    // the splits the tables read are the pure grid; the generators' split has the extras too
+    assert!(
+        ds.split(Split::Train)
+            .iter()
+            .all(|&s| s < pure.sequences().len())
+    );
+    assert_eq!(
+        ds.split_with_variations(Split::Train).len(),
+        ds.split(Split::Train).len() + 72
+    );
+    assert_eq!(ds.split_with_variations(Split::Test), ds.split(Split::Test));
+    // the varied sequences reach controls the pure ones never have
+    let widest = |range: std::ops::Range<usize>| {
+        range
+            .filter_map(|s| ds.controls(s))
+            .map(|c| c.asymmetry.abs())
+            .fold(0.0f32, f32::max)
+    };
+    assert!(widest(0..pure.sequences().len()) <= 0.15);
+    assert!(widest(pure.sequences().len()..ds.sequences().len()) > 0.3);
 }

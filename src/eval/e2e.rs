@@ -11,8 +11,10 @@ use super::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
 use super::quality::{QualityAcc, QualityContext, QualitySummary};
 use crate::arkit::ArkitBasis;
 use crate::bundle::model::ModelBundle;
+use crate::data::controls::Controls;
 use crate::data::{DataError, Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
+use crate::nn::landmarks::Condition;
 use crate::nn::lstm_baselines::LandmarkGenerator;
 use crate::nn::miadnet::MeshDecoder;
 use candle_core::{Device, Tensor};
@@ -252,13 +254,15 @@ fn rollout(
     lm0: &[[f32; 3]],
     label: usize,
     profile: Profile,
+    controls: Option<Controls>,
     n: usize,
     fps: f32,
 ) -> Result<Vec<Vec<[f32; 3]>>, EvalError> {
     let t = Tensor::from_vec(norm.normalize_flat(lm0), (1, lm0.len(), 3), &Device::Cpu)
         .map_err(model_err)?;
+    let cond = Condition::pure(label, generator.config().n_labels, profile).with_controls(controls);
     let out = generator
-        .rollout(&t, &[label as u32], &[profile.index() as u32], n, fps)
+        .rollout_with(&t, &[cond], n, fps)
         .map_err(model_err)?
         .squeeze(0)
         .map_err(model_err)?
@@ -305,6 +309,8 @@ pub enum LandmarkSource<'a> {
     LabelMean,
     /// A landmark generator's rollout from the test `lm_0`.
     Generator(&'a LandmarkGenerator),
+    /// The same, conditioned on each test sequence's true controls.
+    GeneratorWithControls(&'a LandmarkGenerator),
 }
 
 /// One row group of Table 1: a landmark source and the decoder that turns it into meshes.
@@ -336,6 +342,20 @@ pub fn bundle_pipelines(bundle: &ModelBundle) -> Vec<E2ePipeline<'_>> {
             decoder,
         },
     ]
+    .into_iter()
+    .chain(controls_pipeline(bundle))
+    .collect()
+}
+
+/// `fc+tl+controls/<decoder>`: the shipped pipeline given each test sequence's true controls,
+/// when its generator takes them.
+pub fn controls_pipeline(bundle: &ModelBundle) -> Option<E2ePipeline<'_>> {
+    bundle.landmarks.config().controls.as_ref()?;
+    Some(E2ePipeline {
+        name: format!("fc+tl+controls/{}", bundle.decoder_variant_name()),
+        landmarks: LandmarkSource::GeneratorWithControls(&bundle.landmarks),
+        decoder: Some(bundle.decoder.as_dyn() as &dyn MeshDecoder),
+    })
 }
 
 /// Run the evaluation of the bundle's own pipelines ([`bundle_pipelines`]).
@@ -393,13 +413,18 @@ pub fn evaluate_pipelines(
                 let lms = match pipeline.landmarks {
                     LandmarkSource::GroundTruth => &gt_lms,
                     LandmarkSource::LabelMean => &lm_mean,
-                    LandmarkSource::Generator(g) => {
+                    LandmarkSource::Generator(g) | LandmarkSource::GeneratorWithControls(g) => {
+                        let controls = match pipeline.landmarks {
+                            LandmarkSource::GeneratorWithControls(_) => ds.controls(seq),
+                            _ => None,
+                        };
                         generated = rollout(
                             g,
                             &bundle.normalizer,
                             &gt_lms[0],
                             info.label,
                             info.profile,
+                            controls,
                             n,
                             cfg.fps,
                         )?;

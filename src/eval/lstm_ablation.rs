@@ -1,4 +1,4 @@
-//! The paper's Table 3 on ICT-4D: E_lm (mm) of the landmark generators and of the label-mean baseline on the test identities, per profile and length.
+//! The paper's Table 3 on ICT-4D: E_lm (mm) of the landmark generators and of the label-mean baseline on the test identities, per profile and length, two ways: without controls (every model at the mean controls, against the label-mean trajectory) and with each test sequence's true controls given (against the control-aware label-mean).
 
 use std::collections::BTreeMap;
 
@@ -7,8 +7,12 @@ use serde::Serialize;
 
 use super::e2e::{EvalError, label_means, model_err, offset_trajectory};
 use super::metrics::{MeanStd, accumulate_point_errors};
+use crate::data::controls::{ControlStats, Controls, Timing};
+use crate::data::motion::MotionConfig;
 use crate::data::{Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
+use crate::nn::landmarks::Condition;
+use crate::nn::landmarks::pos_enc::TimeWarp;
 use crate::nn::lstm_baselines::LandmarkGenerator;
 
 /// The baseline's name in the table.
@@ -25,7 +29,29 @@ pub struct LstmRow {
     pub sequences: usize,
     /// Whether `length` lies inside the lengths the generators were trained on.
     pub seen_in_training: bool,
+    /// `none`: every method at the mean controls; `given`: each test sequence's true controls
+    /// (the label-mean row is then the control-aware label-mean).
+    pub controls: String,
 }
+
+/// The two ways of Table 3.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlsMode {
+    None,
+    Given,
+}
+
+impl ControlsMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ControlsMode::None => "none",
+            ControlsMode::Given => "given",
+        }
+    }
+}
+
+/// Points of the control-aware label-mean's canonical trajectories over [0, 1].
+const CANONICAL_STEPS: usize = 241;
 
 /// Settings of [`evaluate_lstm`].
 #[derive(Debug, Clone)]
@@ -48,6 +74,7 @@ pub struct NamedGenerator {
 struct TestSet {
     profiles: Vec<Profile>,
     labels: Vec<u32>,
+    controls: Vec<Option<Controls>>,
     gt: Vec<Vec<Vec<[f32; 3]>>>,
 }
 
@@ -59,12 +86,14 @@ fn test_set(ds: &Dataset, n: usize) -> Result<TestSet, EvalError> {
     let mut set = TestSet {
         profiles: Vec::new(),
         labels: Vec::new(),
+        controls: Vec::new(),
         gt: Vec::new(),
     };
     for seq in test {
         let info = ds.sequences()[seq];
         set.profiles.push(info.profile);
         set.labels.push(info.label as u32);
+        set.controls.push(ds.controls(seq));
         set.gt.push(ds.sample_landmarks(seq, n)?);
     }
     Ok(set)
@@ -77,8 +106,10 @@ fn rollouts(
     set: &TestSet,
     n: usize,
     cfg: &LstmEvalConfig,
+    mode: ControlsMode,
 ) -> Result<Vec<Vec<Vec<[f32; 3]>>>, EvalError> {
     let l = set.gt[0][0].len();
+    let n_labels = generator.config().n_labels;
     let mut out = Vec::with_capacity(set.gt.len());
     for start in (0..set.gt.len()).step_by(cfg.batch.max(1)) {
         let end = (start + cfg.batch.max(1)).min(set.gt.len());
@@ -87,12 +118,17 @@ fn rollouts(
             .flat_map(|g| norm.normalize_flat(&g[0]))
             .collect();
         let lm0 = Tensor::from_vec(lm0, (end - start, l, 3), &Device::Cpu).map_err(model_err)?;
-        let profiles: Vec<u32> = set.profiles[start..end]
-            .iter()
-            .map(|p| p.index() as u32)
+        let conds: Vec<Condition> = (start..end)
+            .map(|i| {
+                let c = Condition::pure(set.labels[i] as usize, n_labels, set.profiles[i]);
+                match mode {
+                    ControlsMode::None => c,
+                    ControlsMode::Given => c.with_controls(set.controls[i]),
+                }
+            })
             .collect();
         let flat: Vec<f32> = generator
-            .rollout(&lm0, &set.labels[start..end], &profiles, n, cfg.fps)
+            .rollout_with(&lm0, &conds, n, cfg.fps)
             .map_err(model_err)?
             .flatten_all()
             .map_err(model_err)?
@@ -135,6 +171,135 @@ fn label_mean_predictions(
         .collect()
 }
 
+/// The control-aware label-mean: per label and profile, the mean of the training sequences'
+/// landmark displacements after each is warped in time to the mean timing and divided by its
+/// intensity (a canonical trajectory, sharper than the plain mean); for a test sequence, that
+/// trajectory warped to its true timing and scaled by its true intensity, added to its `lm_0`.
+struct ControlAwareMean {
+    /// Per (label, profile): displacements at `CANONICAL_STEPS` canonical times.
+    canonical: BTreeMap<(usize, Profile), Vec<Vec<[f32; 3]>>>,
+    /// Per profile, the training sequences' mean controls.
+    stats: ControlStats,
+}
+
+impl ControlAwareMean {
+    fn fit(ds: &Dataset) -> Result<Self, EvalError> {
+        let train = ds.split(Split::Train);
+        let samples: Vec<(Profile, Controls)> = train
+            .iter()
+            .filter_map(|&s| Some((ds.sequences()[s].profile, ds.controls(s)?)))
+            .collect();
+        let stats =
+            ControlStats::from_samples(&samples, MotionConfig::default()).ok_or_else(|| {
+                EvalError::Setup(
+                    "the control-aware label-mean needs controls for both profiles".into(),
+                )
+            })?;
+        let grid: Vec<f32> = (0..CANONICAL_STEPS)
+            .map(|j| j as f32 / (CANONICAL_STEPS - 1) as f32)
+            .collect();
+        let mut sums: BTreeMap<(usize, Profile), (Vec<Vec<[f64; 3]>>, usize)> = BTreeMap::new();
+        for &seq in &train {
+            let info = ds.sequences()[seq];
+            let Some(c) = ds.controls(seq) else { continue };
+            // canonical time q is sequence time p = warp(mean -> this sequence)(q)
+            let to_seq = timing_warp_between(&stats.mean_controls(info.profile).timing, &c.timing);
+            let times: Vec<f32> = grid
+                .iter()
+                .map(|&q| to_seq.map_or(q, |w| w.apply(q)).clamp(0.0, 1.0))
+                .collect();
+            let lms = ds.landmarks_at_times(seq, &times)?;
+            let base = ds.landmarks_at_times(seq, &[0.0])?;
+            let entry = sums
+                .entry((info.label, info.profile))
+                .or_insert_with(|| (vec![vec![[0.0; 3]; base[0].len()]; CANONICAL_STEPS], 0));
+            let k = 1.0 / f64::from(c.intensity.max(1e-3));
+            for (t, frame) in lms.iter().enumerate() {
+                for (j, p) in frame.iter().enumerate() {
+                    for d in 0..3 {
+                        entry.0[t][j][d] += f64::from(p[d] - base[0][j][d]) * k;
+                    }
+                }
+            }
+            entry.1 += 1;
+        }
+        let canonical = sums
+            .into_iter()
+            .map(|(key, (sum, count))| {
+                let mean = sum
+                    .into_iter()
+                    .map(|f| {
+                        f.into_iter()
+                            .map(|p| p.map(|x| (x / count as f64) as f32))
+                            .collect()
+                    })
+                    .collect();
+                (key, mean)
+            })
+            .collect();
+        Ok(Self { canonical, stats })
+    }
+
+    /// The prediction for a test sequence of `label`/`profile` with `controls`, at `n` frames.
+    fn predict(
+        &self,
+        label: usize,
+        profile: Profile,
+        controls: &Controls,
+        lm0: &[[f32; 3]],
+        n: usize,
+    ) -> Result<Vec<Vec<[f32; 3]>>, EvalError> {
+        let canon = self.canonical.get(&(label, profile)).ok_or_else(|| {
+            EvalError::Setup(format!(
+                "no training sequence for label {label} ({profile})"
+            ))
+        })?;
+        let to_mean =
+            timing_warp_between(&controls.timing, &self.stats.mean_controls(profile).timing);
+        let frames = (0..n)
+            .map(|t| {
+                let p = t as f32 / (n - 1) as f32;
+                let q = to_mean.map_or(p, |w| w.apply(p)).clamp(0.0, 1.0);
+                let x = q * (CANONICAL_STEPS - 1) as f32;
+                let i = (x.floor() as usize).min(CANONICAL_STEPS - 2);
+                let a = x - i as f32;
+                lm0.iter()
+                    .enumerate()
+                    .map(|(j, p0)| {
+                        std::array::from_fn(|d| {
+                            let v = (1.0 - a) * canon[i][j][d] + a * canon[i + 1][j][d];
+                            p0[d] + v * controls.intensity
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        Ok(frames)
+    }
+}
+
+/// The warp of relative time taking timing `from`'s phase boundaries to `to`'s.
+fn timing_warp_between(from: &Timing, to: &Timing) -> Option<TimeWarp> {
+    let knots = |t: &Timing| [t.onset, t.onset + t.apex];
+    TimeWarp::new(knots(from), knots(to))
+}
+
+fn control_aware_predictions(
+    model: &ControlAwareMean,
+    set: &TestSet,
+    n: usize,
+) -> Result<Vec<Vec<Vec<[f32; 3]>>>, EvalError> {
+    set.gt
+        .iter()
+        .enumerate()
+        .map(|(i, gt)| {
+            let c = set.controls[i]
+                .ok_or_else(|| EvalError::Setup("a test sequence has no controls".into()))?;
+            model.predict(set.labels[i] as usize, set.profiles[i], &c, &gt[0], n)
+        })
+        .collect()
+}
+
 /// E_lm (frames 1..n; frame 0 is `lm_0` for every method) per profile.
 fn rows_for(
     name: &str,
@@ -143,6 +308,7 @@ fn rows_for(
     n: usize,
     mm: f32,
     seen: bool,
+    mode: ControlsMode,
 ) -> Vec<LstmRow> {
     let mut acc: BTreeMap<Profile, (MeanStd, usize)> = BTreeMap::new();
     for ((p, gt), profile) in pred.iter().zip(&set.gt).zip(&set.profiles) {
@@ -161,6 +327,7 @@ fn rows_for(
             std: stats.std(),
             sequences,
             seen_in_training: seen,
+            controls: mode.as_str().into(),
         })
         .collect()
 }
@@ -174,12 +341,18 @@ pub fn evaluate_lstm(
     cfg: &LstmEvalConfig,
 ) -> Result<Vec<LstmRow>, EvalError> {
     let mut rows = Vec::new();
+    // the second way only where the data records controls
+    let aware = match ds.controls(ds.split(Split::Test).first().copied().unwrap_or(0)) {
+        Some(_) => Some(ControlAwareMean::fit(ds)?),
+        None => None,
+    };
     for &n in &cfg.lengths {
         if n < 2 {
             return Err(EvalError::Setup(format!("length {n} is below 2 frames")));
         }
         let seen = (cfg.train_lengths.0..=cfg.train_lengths.1).contains(&n);
         let set = test_set(ds, n)?;
+        let none = ControlsMode::None;
         rows.extend(rows_for(
             LABEL_MEAN,
             &label_mean_predictions(ds, &set, n)?,
@@ -187,10 +360,23 @@ pub fn evaluate_lstm(
             n,
             mm,
             seen,
+            none,
         ));
         for g in generators {
-            let pred = rollouts(&g.generator, norm, &set, n, cfg)?;
-            rows.extend(rows_for(&g.name, &pred, &set, n, mm, seen));
+            let pred = rollouts(&g.generator, norm, &set, n, cfg, none)?;
+            rows.extend(rows_for(&g.name, &pred, &set, n, mm, seen, none));
+        }
+        if let Some(aware) = &aware {
+            let given = ControlsMode::Given;
+            let pred = control_aware_predictions(aware, &set, n)?;
+            rows.extend(rows_for(LABEL_MEAN, &pred, &set, n, mm, seen, given));
+            for g in generators
+                .iter()
+                .filter(|g| g.generator.config().controls.is_some())
+            {
+                let pred = rollouts(&g.generator, norm, &set, n, cfg, given)?;
+                rows.extend(rows_for(&g.name, &pred, &set, n, mm, seen, given));
+            }
         }
         tracing::info!(frames = n, "lstm ablation length done");
     }
@@ -283,6 +469,7 @@ mod tests {
             std: 0.1,
             sequences: 3,
             seen_in_training: length <= 60,
+            controls: "none".into(),
         }
     }
 
