@@ -5,7 +5,7 @@ use super::error::{ApiError, ErrorResponse};
 use super::generation::{Chunk, Document};
 use super::request::{
     BatchRequest, Format, GenerateQuery, GenerateRequest, Prepared, RequestFields, RequestLimits,
-    media_type, parse_raw_request, prepare,
+    VARIATIONS_FIELD, media_type, parse_raw_request, prepare,
 };
 use super::request_body::{NeutralMode, parse_batch_body, parse_generate_body};
 use super::schema::{
@@ -125,6 +125,7 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
             body_limit: config.body_limit,
             request_timeout_secs: config.request_timeout.as_secs(),
         },
+        controls: info.controls.as_ref().map(super::schema::model_controls),
     }))
 }
 
@@ -468,16 +469,20 @@ fn stream_body(
 }
 
 /// Many sequences; NDJSON, one line per item in completion order.
+///
+/// An item with `variations: N` is answered by N lines, variation k generated with seed
+/// `seed + k` (`seed` 0 when the item gives none), each line naming its `variation` and `seed`;
+/// every variation counts against max_batch_items.
 #[utoipa::path(post, path = "/v1/batch", tag = "generation",
     request_body(content = BatchRequest, content_type = "application/json"),
     responses(
-        (status = 200, description = "One line per item, in completion order; a bad item fails only itself",
+        (status = 200, description = "One line per item (per variation of an item with `variations`), in completion order; a bad item fails only itself",
             body = BatchLine, content_type = "application/x-ndjson"),
         (status = 400, description = "Malformed JSON", body = ErrorResponse),
         (status = 401, description = "API key missing or wrong", body = ErrorResponse),
         (status = 413, description = "Body larger than the server's limit", body = ErrorResponse),
         (status = 415, description = "Content-Type is not application/json", body = ErrorResponse),
-        (status = 422, description = "`requests` missing, empty or longer than max_batch_items", body = ErrorResponse),
+        (status = 422, description = "`requests` missing, empty or longer than max_batch_items (`field` `requests`), or its items' `variations` asking for more lines than max_batch_items (`field` `variations`)", body = ErrorResponse),
         (status = 429, description = "Queue full or too many concurrent requests", body = ErrorResponse,
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
         (status = 503, description = "Not ready or draining", body = ErrorResponse),
@@ -492,28 +497,31 @@ pub async fn batch(State(state): State<AppState>, request: Request) -> Result<Re
     let parse = {
         let (generator, limits) = (generator.clone(), state.request_limits());
         let max_items = state.config().max_batch_items;
-        move || -> Result<Vec<Result<Prepared, ApiError>>, ApiError> {
+        move || -> Result<Vec<BatchJob>, ApiError> {
             let items = parse_batch_body(&body, max_items, generator.info().vertex_count)?;
             Ok(items
                 .into_iter()
-                .map(|item| prepare_batch_item(item?, generator.as_ref(), limits))
+                .enumerate()
+                .flat_map(|(index, item)| batch_jobs(index, item, generator.as_ref(), limits))
                 .collect())
         }
     };
-    let prepared = tokio::task::spawn_blocking(parse)
+    let jobs = tokio::task::spawn_blocking(parse)
         .await
         .map_err(parse_panicked)??;
-    // The first valid item is queued now, so a full queue answers 429 before anything is sent.
+    // The first valid job is queued now, so a full queue answers 429 before anything is sent.
     let mut first = None;
     // (An item with a `neutral.mesh` is fitted first, when its turn comes.)
-    let ready = |p: &Result<Prepared, ApiError>| p.as_ref().is_ok_and(|p| p.retarget.is_none());
-    if let Some((index, Ok(p))) = prepared.iter().enumerate().find(|(_, p)| ready(p)) {
+    let ready = |j: &BatchJob| j.prepared.as_ref().is_ok_and(|p| p.retarget.is_none());
+    if let Some((position, job)) = jobs.iter().enumerate().find(|(_, j)| ready(j))
+        && let Ok(p) = &job.prepared
+    {
         let receiver = state
             .start_job(generator.clone(), p, false, deadline)
             .await?;
-        first = Some((index, receiver));
+        first = Some((position, receiver));
     }
-    let lines = batch_lines(state, generator, prepared, first, deadline);
+    let lines = batch_lines(state, generator, jobs, first, deadline);
     let stream = lines.map(move |line| {
         let _held = &in_flight;
         Ok::<Bytes, Infallible>(line)
@@ -524,6 +532,83 @@ pub async fn batch(State(state): State<AppState>, request: Request) -> Result<Re
         HeaderValue::from_static("application/x-ndjson"),
     );
     Ok(response)
+}
+
+/// One answer line's work: the item's position in `requests`, which of its variations it is
+/// (if it asked for variations), and the prepared request or its refusal.
+struct BatchJob {
+    index: usize,
+    variation: Option<Variation>,
+    prepared: Result<Prepared, ApiError>,
+}
+
+/// Variation `number` of an item, generated with `seed`.
+#[derive(Debug, Clone, Copy)]
+struct Variation {
+    number: usize,
+    seed: u64,
+}
+
+/// The jobs of batch item `index`: one, or one per variation, each with its seed (the item's
+/// `seed`, else 0, plus the variation's number). An item refused as a whole answers one line.
+fn batch_jobs(
+    index: usize,
+    item: Result<RequestFields, ApiError>,
+    generator: &dyn Generator,
+    limits: RequestLimits,
+) -> Vec<BatchJob> {
+    let refused = |error: ApiError| {
+        vec![BatchJob {
+            index,
+            variation: None,
+            prepared: Err(error),
+        }]
+    };
+    let mut fields = match item {
+        Ok(fields) => fields,
+        Err(error) => return refused(error),
+    };
+    let Some(count) = fields.variations else {
+        return vec![BatchJob {
+            index,
+            variation: None,
+            prepared: prepare_batch_item(fields, generator, limits),
+        }];
+    };
+    if generator.info().controls.is_none() {
+        return refused(ApiError::validation(
+            VARIATIONS_FIELD,
+            "this model's landmark generator takes no controls, so it has no seeded variations",
+        ));
+    }
+    let base = fields.spec.controls.seed.unwrap_or(0);
+    let last = u64::try_from(count - 1)
+        .ok()
+        .and_then(|k| base.checked_add(k));
+    if last.is_none() {
+        return refused(ApiError::validation(
+            VARIATIONS_FIELD,
+            format!("seed {base} + {count} variations passes the largest seed, 2^64 - 1"),
+        ));
+    }
+    // Checked once (with the first seed; no check depends on the seed's value), then copied.
+    fields.spec.controls.seed = Some(base);
+    let prepared = match prepare_batch_item(fields, generator, limits) {
+        Ok(prepared) => prepared,
+        Err(error) => return refused(error),
+    };
+    (0..count)
+        .zip(base..)
+        .map(|(number, seed)| {
+            let mut p = prepared.clone();
+            p.params.controls.seed = Some(seed);
+            BatchJob {
+                index,
+                variation: Some(Variation { number, seed }),
+                prepared: Ok(p),
+            }
+        })
+        .collect()
 }
 
 fn prepare_batch_item(
@@ -546,21 +631,26 @@ fn prepare_batch_item(
 fn batch_lines(
     state: AppState,
     generator: Arc<dyn Generator>,
-    prepared: Vec<Result<Prepared, ApiError>>,
+    jobs: Vec<BatchJob>,
     mut first: Option<(usize, mpsc::Receiver<Chunk>)>,
     deadline: Instant,
 ) -> FuturesUnordered<impl std::future::Future<Output = Bytes>> {
     let parallel = Arc::new(tokio::sync::Semaphore::new(state.config().workers.max(1)));
-    prepared
-        .into_iter()
+    jobs.into_iter()
         .enumerate()
-        .map(|(index, item)| {
-            let receiver = first.take_if(|(i, _)| *i == index).map(|(_, r)| r);
+        .map(|(position, job)| {
+            let receiver = first.take_if(|(p, _)| *p == position).map(|(_, r)| r);
             let (state, generator, parallel) = (state.clone(), generator.clone(), parallel.clone());
             async move {
+                let BatchJob {
+                    index,
+                    variation,
+                    prepared,
+                } = job;
                 let result =
-                    run_batch_item(&state, generator, item, receiver, &parallel, deadline).await;
-                batch_line(index, result)
+                    run_batch_item(&state, generator, prepared, receiver, &parallel, deadline)
+                        .await;
+                batch_line(index, variation, result)
             }
         })
         .collect()
@@ -612,10 +702,18 @@ fn csv_as_json(document: &[u8]) -> Result<Bytes, ApiError> {
         .map_err(|e| ApiError::internal(format!("could not encode the CSV: {e}")))
 }
 
-fn batch_line(index: usize, result: Result<Bytes, ApiError>) -> Bytes {
+fn batch_line(
+    index: usize,
+    variation: Option<Variation>,
+    result: Result<Bytes, ApiError>,
+) -> Bytes {
     match result {
         Ok(document) => {
-            let mut line = format!("{{\"index\":{index},\"ok\":true,\"result\":").into_bytes();
+            let which = variation.map_or_else(String::new, |v| {
+                format!("\"variation\":{},\"seed\":{},", v.number, v.seed)
+            });
+            let mut line =
+                format!("{{\"index\":{index},{which}\"ok\":true,\"result\":").into_bytes();
             line.extend_from_slice(&document);
             line.extend_from_slice(b"}\n");
             line.into()
@@ -623,6 +721,8 @@ fn batch_line(index: usize, result: Result<Bytes, ApiError>) -> Bytes {
         Err(error) => {
             let line = BatchLine {
                 index,
+                variation: variation.map(|v| v.number),
+                seed: variation.map(|v| v.seed),
                 ok: false,
                 result: None,
                 error: Some(error.detail()),

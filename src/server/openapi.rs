@@ -6,12 +6,13 @@
 use super::error::ErrorResponse;
 use super::handlers;
 use super::request::{
-    BatchRequest, Format, GenerateRequest, Interpolation, NeutralInput, OutputName, Precision,
-    ProfileName, RigName, Units,
+    BatchItem, BatchRequest, Format, GenerateRequest, Interpolation, LabelInput, NeutralInput,
+    OutputName, Precision, ProfileName, RigName, TimingInput, Units,
 };
 use super::schema::{
-    BatchLine, BinaryBody, HealthResponse, JsonAnswer, ModelLimits, ModelResponse, NdjsonLine,
-    ReadyResponse, RigInfo, TemplateJson,
+    BatchLine, BinaryBody, ControlRanges, ControlValues, HealthResponse, JsonAnswer, ModelControls,
+    ModelLimits, ModelResponse, NdjsonLine, ProfileControlStats, ReadyResponse, RigInfo,
+    TemplateJson, TimingValues,
 };
 use crate::export::arkit::{ArkitDocument, CurveHeader, CurveLine};
 use crate::export::json::SequenceDocument;
@@ -43,6 +44,8 @@ use utoipa::{Modify, OpenApi};
         Precision, Interpolation, ProfileName, OutputName, SequenceHeader, FrameRecord, SequenceDocument,
         DoneLine, ErrorLine, NdjsonLine, BinaryBody, HealthResponse, ReadyResponse, ModelResponse, ModelLimits,
         TemplateJson, RigName, RigInfo, JsonAnswer, ArkitDocument, CurveHeader, CurveLine,
+        BatchItem, LabelInput, TimingInput, ModelControls, ProfileControlStats, ControlValues,
+        TimingValues, ControlRanges,
     )),
     modifiers(&BearerAuth),
     tags(

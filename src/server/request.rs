@@ -234,7 +234,7 @@ pub enum LandmarkInput {
 
 /// A request for one sequence.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-#[schema(example = json!({"label": "high_smile", "profile": "return", "frames": 30, "fps": 30, "units": "cm", "intensity": 1.0, "output": "positions", "include_landmarks": false, "format": "ndjson"}))]
+#[schema(example = json!({"label": {"happy": 0.6, "surprise": 0.4}, "timing": {"onset": 0.3, "apex": 0.4, "offset": 0.3}, "asymmetry": 0.2, "seed": 7, "profile": "return", "frames": 30, "fps": 30, "units": "cm", "intensity": 1.0, "output": "positions", "include_landmarks": false, "format": "ndjson"}))]
 pub struct GenerateRequest {
     /// Expression label (see `/v1/model`), or a mix of labels with weights summing to 1, such
     /// as `{"happy": 0.6, "surprise": 0.4}`.
@@ -326,10 +326,29 @@ pub struct GenerateQuery {
 
 /// `POST /v1/batch` body.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[schema(example = json!({"requests": [
+    {"label": "happy", "frames": 30, "seed": 100, "variations": 4},
+    {"label": {"happy": 0.5, "sad": 0.5}, "frames": 30, "timing": {"onset": 0.2, "apex": 0.5, "offset": 0.3}},
+]}))]
 pub struct BatchRequest {
-    /// The items; each is answered by one NDJSON line, in completion order. Items answer JSON
-    /// documents (`json` or `arkit`; `livelink-csv` answers the CSV text as a JSON string).
-    pub requests: Vec<GenerateRequest>,
+    /// The items; each is answered by one NDJSON line (one per variation for an item with
+    /// `variations`), in completion order. Items answer JSON documents (`json` or `arkit`;
+    /// `livelink-csv` answers the CSV text as a JSON string). A batch answers at most
+    /// `max_batch_items` lines (`/v1/model`'s limits): each variation counts as one item.
+    pub requests: Vec<BatchItem>,
+}
+
+/// One `/v1/batch` item: a GenerateRequest, optionally asking for seeded variations of itself.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct BatchItem {
+    #[serde(flatten)]
+    pub request: GenerateRequest,
+    /// Answer this many seeded variations of the request (1..=max_batch_items, for a model
+    /// whose `/v1/model` has `controls`): variation k (0-based) is generated with seed
+    /// `seed + k` (`seed` 0 when the item gives none), and its line says `variation` k and its
+    /// `seed`. Absent: the request once, as given.
+    #[schema(minimum = 1)]
+    pub variations: Option<usize>,
 }
 
 /// A request's fields after parsing, before checks against the model: the generation core's
@@ -348,6 +367,22 @@ pub struct RequestFields {
     pub precision: Option<Precision>,
     pub interpolation: Option<Interpolation>,
     pub rig: Option<RigName>,
+    /// `variations` of a `/v1/batch` item: that many seeded variations of the request (never set
+    /// for `/v1/generate`, which refuses the field).
+    pub variations: Option<usize>,
+}
+
+/// The one batch-only field of a request.
+pub const VARIATIONS_FIELD: &str = "variations";
+
+/// The refusal of a field no generate request has (`variations` is told where it belongs).
+fn unknown_field(key: &str, what: &str) -> ApiError {
+    let message = if key == VARIATIONS_FIELD {
+        "`variations` belongs to a `/v1/batch` item; `/v1/generate` answers one sequence (set `seed` for one variation)".to_string()
+    } else {
+        format!("unknown {what} `{key}`")
+    };
+    ApiError::validation(key, message)
 }
 
 const SCALAR_FIELDS: &[&str] = &[
@@ -379,10 +414,7 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
         .keys()
         .find(|k| *k != "neutral" && !SCALAR_FIELDS.contains(&k.as_str()))
     {
-        return Err(ApiError::validation(
-            unknown.clone(),
-            format!("unknown field `{unknown}`"),
-        ));
+        return Err(unknown_field(unknown, "field"));
     }
     let mut fields = parse_scalars(object)?;
     match object.get("neutral") {
@@ -402,10 +434,7 @@ pub fn parse_json_request(value: &Value) -> Result<RequestFields, ApiError> {
 /// refuses them.
 pub(crate) fn parse_fields_object(object: &Map<String, Value>) -> Result<RequestFields, ApiError> {
     if let Some(unknown) = object.keys().find(|k| !SCALAR_FIELDS.contains(&k.as_str())) {
-        return Err(ApiError::validation(
-            unknown.clone(),
-            format!("unknown field `{unknown}`"),
-        ));
+        return Err(unknown_field(unknown, "field"));
     }
     parse_scalars(object)
 }
@@ -418,10 +447,7 @@ pub fn parse_raw_request(
     let mut object = Map::new();
     for (key, text) in query {
         if !SCALAR_FIELDS.contains(&key.as_str()) {
-            return Err(ApiError::validation(
-                key.clone(),
-                format!("unknown query parameter `{key}`"),
-            ));
+            return Err(unknown_field(key, "query parameter"));
         }
         object.insert(key.clone(), query_value(key, text)?);
     }
@@ -556,6 +582,7 @@ fn parse_scalars(object: &Map<String, Value>) -> Result<RequestFields, ApiError>
         precision: field(object, "precision")?,
         interpolation: field(object, "interpolation")?,
         rig: field(object, "rig")?,
+        variations: None,
     })
 }
 

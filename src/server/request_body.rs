@@ -4,10 +4,14 @@
 //! `serde_json::Value` of two million vertex rows takes (`docs/api.md`, "Limits").
 //!
 //! Field errors are the same 422s, naming the same fields, as [`super::request::parse_json_request`].
+//! A batch item may also have `variations` (that many seeded variations of it), and the
+//! batch's answer lines, variations included, are held to the batch item limit.
 
 use super::error::ApiError;
 use super::fitting::{MeshInput, parse_mesh_input};
-use super::request::{RequestFields, parse_fields_object, parse_obj_vertices_capped};
+use super::request::{
+    RequestFields, VARIATIONS_FIELD, parse_fields_object, parse_obj_vertices_capped,
+};
 use base64::Engine as _;
 use serde::de::{self, DeserializeSeed, Deserializer, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde_json::{Map, Value};
@@ -25,15 +29,20 @@ pub enum NeutralMode {
 /// Read a `/v1/generate` JSON body; a refused field is `Err` (400 for malformed JSON).
 pub fn parse_generate_body(body: &[u8], mode: NeutralMode) -> Result<RequestFields, ApiError> {
     let mut deserializer = serde_json::Deserializer::from_slice(body);
-    let fields = RequestSeed { mode }
-        .deserialize(&mut deserializer)
-        .map_err(json_error)?;
+    let fields = RequestSeed {
+        mode,
+        batch_item: false,
+    }
+    .deserialize(&mut deserializer)
+    .map_err(json_error)?;
     deserializer.end().map_err(json_error)?;
     fields
 }
 
 /// Read a `/v1/batch` JSON body: `{"requests": [...]}` with 1..=`max_items` items, each read as
-/// [`parse_generate_body`] reads a body; a bad item is that item's `Err` only.
+/// [`parse_generate_body`] reads a body, plus the batch-only `variations`; the items' answer
+/// lines (an item's `variations`, else 1) are at most `max_items` too. A bad item is that
+/// item's `Err` only (and counts one line).
 pub fn parse_batch_body(
     body: &[u8],
     max_items: usize,
@@ -57,6 +66,8 @@ fn json_error(e: serde_json::Error) -> ApiError {
 /// One request object; its value is the request's fields or the refusal of one of them.
 struct RequestSeed {
     mode: NeutralMode,
+    /// A `/v1/batch` item, which may also have `variations`.
+    batch_item: bool,
 }
 
 impl<'de> DeserializeSeed<'de> for RequestSeed {
@@ -129,10 +140,19 @@ impl<'de> Visitor<'de> for RequestSeed {
                 }
             };
         }
+        let variations = if self.batch_item {
+            scalars.remove(VARIATIONS_FIELD).map(|v| variations_of(&v))
+        } else {
+            None
+        };
         let mut fields = match parse_fields_object(&scalars) {
             Ok(fields) => fields,
             Err(e) => return Ok(Err(e)),
         };
+        match variations.transpose() {
+            Ok(n) => fields.variations = n.flatten(),
+            Err(e) => return Ok(Err(e)),
+        }
         fields.neutral_skipped = skipped;
         match neutral.transpose() {
             Ok(Some(NeutralValue::Vertices(vertices))) => fields.spec.neutral = Some(vertices),
@@ -142,6 +162,24 @@ impl<'de> Visitor<'de> for RequestSeed {
         }
         Ok(Ok(fields))
     }
+}
+
+/// A batch item's `variations`: a whole number, at least 1 (`null`: absent).
+fn variations_of(value: &Value) -> Result<Option<usize>, ApiError> {
+    if value.is_null() {
+        return Ok(None);
+    }
+    value
+        .as_u64()
+        .filter(|n| *n >= 1)
+        .and_then(|n| usize::try_from(n).ok())
+        .map(Some)
+        .ok_or_else(|| {
+            ApiError::validation(
+                VARIATIONS_FIELD,
+                format!("`variations` must be a whole number of at least 1, got {value}"),
+            )
+        })
 }
 
 /// `neutral`: `null`, or an object with exactly one of `vertices`, `obj`, `vertices_b64`, `mesh`.
@@ -414,7 +452,8 @@ impl<'de> Visitor<'de> for BatchSeed {
         Ok(match items {
             None => Err(items_error()),
             Some(Ok(items)) if items.is_empty() => Err(count_error(self.max_items, 0)),
-            Some(items) => items,
+            Some(Ok(items)) => check_lines(items, self.max_items),
+            Some(Err(e)) => Err(e),
         })
     }
 }
@@ -424,6 +463,24 @@ fn items_error() -> ApiError {
         "requests",
         "`requests` must be an array of generate requests",
     )
+}
+
+/// The answer lines of `items` (each item's `variations`, else 1) within `max_items`.
+fn check_lines(items: Vec<Result<RequestFields, ApiError>>, max_items: usize) -> BatchItems {
+    let lines = items.iter().fold(0usize, |sum, item| {
+        let n = item.as_ref().ok().and_then(|f| f.variations).unwrap_or(1);
+        sum.saturating_add(n)
+    });
+    if lines > max_items {
+        return Err(ApiError::validation(
+            VARIATIONS_FIELD,
+            format!(
+                "a batch answers 1..={max_items} sequences and each variation counts as one; these {} requests ask for {lines}",
+                items.len()
+            ),
+        ));
+    }
+    Ok(items)
 }
 
 fn count_error(max_items: usize, got: usize) -> ApiError {
@@ -485,6 +542,7 @@ impl<'de> Visitor<'de> for ItemsSeed {
                     mode: NeutralMode::Read {
                         max_vertices: self.max_vertices,
                     },
+                    batch_item: true,
                 };
                 match seq.next_element_seed(seed)? {
                     Some(item) => items.push(item),
@@ -593,5 +651,32 @@ mod tests {
         assert!(parse_batch_body(&body(json!({"requests": []})), 4, 10).is_err());
         assert!(parse_batch_body(&body(json!({"requests": [], "x": 1})), 4, 10).is_err());
         assert!(parse_batch_body(&body(json!([])), 4, 10).is_err());
+    }
+
+    #[test]
+    fn variations_are_a_batch_items_field_and_count_as_items() {
+        let value = json!({"requests": [
+            {"label": "a", "seed": 5, "variations": 3},
+            {"label": "b", "variations": 0},
+            {"label": "c"},
+        ]});
+        let items = parse_batch_body(&body(value), 5, 10).unwrap();
+        assert_eq!(items[0].as_ref().unwrap().variations, Some(3));
+        assert_eq!(
+            items[1].as_ref().unwrap_err().field.as_deref(),
+            Some(VARIATIONS_FIELD)
+        );
+        assert_eq!(items[2].as_ref().unwrap().variations, None);
+        // 3 + 1 + 1 lines fit 5, not 4.
+        let value =
+            json!({"requests": [{"label": "a", "variations": 3}, {"label": "b"}, {"label": "c"}]});
+        let got = parse_batch_body(&body(value), 4, 10).unwrap_err();
+        assert_eq!(got.field.as_deref(), Some(VARIATIONS_FIELD));
+        // `/v1/generate` has no such field.
+        let read = NeutralMode::Read { max_vertices: 4 };
+        let got =
+            parse_generate_body(&body(json!({"label": "a", "variations": 2})), read).unwrap_err();
+        assert_eq!(got.field.as_deref(), Some(VARIATIONS_FIELD));
+        assert!(got.message.contains("/v1/batch"), "{got:?}");
     }
 }

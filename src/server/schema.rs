@@ -1,4 +1,5 @@
-//! Response types of the small routes and the schema-only types of the OpenAPI document.
+//! Response types of the small routes (`/v1/model` with its `controls`, `/v1/template`, a batch
+//! line) and the schema-only types of the OpenAPI document.
 
 use crate::export::arkit::{ArkitDocument, CurveHeader, CurveLine};
 use crate::export::json::SequenceDocument;
@@ -70,6 +71,71 @@ pub struct ModelResponse {
     /// bundle ships an ARKit basis, each with its shape names in weight order.
     pub rigs: Vec<RigInfo>,
     pub limits: ModelLimits,
+    /// The controls a request may set beside the label (DESIGN section 10): `timing`,
+    /// `asymmetry`, `seed` and a label mix. Absent when the model's landmark generator takes
+    /// no controls (such a model refuses them with a 422).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controls: Option<ModelControls>,
+}
+
+/// `GET /v1/model`'s `controls`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ModelControls {
+    /// Per profile (`return`, `hold`): the training mean of each control (what a request that
+    /// sets neither the control nor `seed` gets) and the smallest and largest values seen in
+    /// training.
+    pub profiles: Vec<ProfileControlStats>,
+    /// What a request accepts.
+    pub accepted: ControlRanges,
+    /// What `seed` does.
+    pub seed: String,
+}
+
+/// One profile's control statistics over the training sequences.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ProfileControlStats {
+    /// `return` or `hold`.
+    pub profile: String,
+    pub mean: ControlValues,
+    pub min: ControlValues,
+    pub max: ControlValues,
+}
+
+/// A set of control values, named as a request names them.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
+pub struct ControlValues {
+    pub timing: TimingValues,
+    /// > 0 weakens the left (`_L`) side by this fraction, < 0 the right side.
+    pub asymmetry: f32,
+    /// Apex intensity multiplying the label's recipe.
+    pub intensity: f32,
+}
+
+/// Timing fractions of a sequence (a mean sums to 1; a minimum or maximum is per fraction).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
+pub struct TimingValues {
+    pub onset: f32,
+    pub apex: f32,
+    pub offset: f32,
+}
+
+/// The accepted ranges of the controls of a request.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ControlRanges {
+    /// `asymmetry`, inclusive.
+    pub asymmetry_min: f32,
+    pub asymmetry_max: f32,
+    /// `intensity`, inclusive.
+    pub intensity_min: f32,
+    pub intensity_max: f32,
+    /// `timing`'s `onset + apex + offset` must be 1 within this tolerance.
+    pub timing_sum_tolerance: f32,
+    /// The rule on `timing`, in words.
+    pub timing: String,
+    /// A label mix's weights must sum to 1 within this tolerance.
+    pub mix_sum_tolerance: f32,
+    /// The rule on a label mix, in words.
+    pub mix: String,
 }
 
 /// A rig of `GET /v1/model`.
@@ -98,6 +164,13 @@ pub struct TemplateJson {
 pub struct BatchLine {
     /// The item's position in `requests`.
     pub index: usize,
+    /// Which of the item's `variations` this line answers (0-based); only for an item that asked
+    /// for variations.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variation: Option<usize>,
+    /// The seed this variation was generated with (the item's `seed`, or 0, plus `variation`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     pub ok: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub result: Option<SequenceDocument>,
@@ -132,4 +205,53 @@ pub enum NdjsonLine {
 pub enum JsonAnswer {
     Sequence(SequenceDocument),
     Curves(ArkitDocument),
+}
+
+/// What `seed` does, as `/v1/model` says it.
+pub const SEED_SENTENCE: &str = "Absent, every control a request does not set takes its profile's training mean, so the \
+answer is deterministic; present (an unsigned 64-bit integer), the controls not set are drawn from the training \
+distribution with that seed, so the same seed gives the same frames and different seeds give varied performances \
+of one label. A /v1/batch item with `variations: N` is generated with seeds seed, seed + 1, ..., seed + N - 1 \
+(seed 0 when it gives none).";
+
+/// `/v1/model`'s `controls` of a generator's control statistics.
+pub fn model_controls(info: &crate::core::ControlsInfo) -> ModelControls {
+    use crate::core::validate;
+    let values = |c: &crate::core::Controls| ControlValues {
+        timing: TimingValues {
+            onset: c.timing.onset,
+            apex: c.timing.apex,
+            offset: c.timing.offset,
+        },
+        asymmetry: c.asymmetry,
+        intensity: c.intensity,
+    };
+    ModelControls {
+        profiles: info
+            .profiles
+            .iter()
+            .map(|p| ProfileControlStats {
+                profile: p.profile.clone(),
+                mean: values(&p.mean),
+                min: values(&p.min),
+                max: values(&p.max),
+            })
+            .collect(),
+        accepted: ControlRanges {
+            asymmetry_min: validate::ASYMMETRY_RANGE.0,
+            asymmetry_max: validate::ASYMMETRY_RANGE.1,
+            intensity_min: validate::INTENSITY_RANGE.0,
+            intensity_max: validate::INTENSITY_RANGE.1,
+            timing_sum_tolerance: crate::data::controls::TIMING_SUM_TOLERANCE,
+            timing: "`timing` is {onset, apex, offset}: fractions of the sequence, finite and \
+non-negative, onset and apex positive, summing to 1; profile `return` needs a positive offset, profile `hold` \
+an offset of 0 (its apex lasts to the end)"
+                .into(),
+            mix_sum_tolerance: validate::MIX_SUM_TOLERANCE,
+            mix: "`label` may be {name: weight, ...}: known labels, each once, with finite \
+non-negative weights summing to 1"
+                .into(),
+        },
+        seed: SEED_SENTENCE.into(),
+    }
 }
