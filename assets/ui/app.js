@@ -123,6 +123,7 @@ function fillModel(model) {
   $('download-csv').dataset.available = model.formats.includes('livelink-csv');
   $('download-arkit').dataset.available = curves;
   for (const id of ['label', 'profile', 'rig', 'generate']) $(id).disabled = false;
+  fillControls(model);
   updateNeutralInfo();
   updateDownloads();
 }
@@ -136,10 +137,55 @@ function requestBody(format) {
   body.fps = Number($('fps').value);
   body.intensity = Number($('intensity').value);
   if ($('rig').value && $('rig').value !== 'vertex') body.rig = $('rig').value;
+  Object.assign(body, controlFields());
   const neutral = neutralField();
   if (neutral) body.neutral = neutral;
   body.format = format;
   return body;
+}
+
+// --- the controls (only for a model whose /v1/model has `controls`) -------------------
+
+const TIMING_PARTS = ['onset', 'apex', 'offset'];
+
+// The controls the form sets: a field left empty is not sent (the server then uses the
+// training mean, or a draw with the seed). A partly filled timing is sent as it is, so the
+// server's 422 names what is missing.
+function controlFields() {
+  if (!state.model || !state.model.controls) return {};
+  const out = {};
+  const filled = TIMING_PARTS.filter((k) => $(`ctl-${k}`).value.trim() !== '');
+  if (filled.length) {
+    out.timing = {};
+    for (const k of filled) out.timing[k] = Number($(`ctl-${k}`).value);
+  }
+  if ($('ctl-asymmetry').value.trim() !== '') out.asymmetry = Number($('ctl-asymmetry').value);
+  if ($('ctl-seed').value.trim() !== '') out.seed = Number($('ctl-seed').value);
+  return out;
+}
+
+// The placeholders show the chosen profile's training mean.
+function updateControlHints() {
+  const controls = state.model && state.model.controls;
+  if (!controls) return;
+  const stats = controls.profiles.find((p) => p.profile === $('profile').value) || controls.profiles[0];
+  if (!stats) return;
+  for (const k of TIMING_PARTS) $(`ctl-${k}`).placeholder = stats.mean.timing[k].toFixed(2);
+  $('ctl-asymmetry').placeholder = stats.mean.asymmetry.toFixed(2);
+  $('ctl-seed').placeholder = 'none';
+}
+
+function fillControls(model) {
+  const controls = model.controls;
+  $('controls-fieldset').hidden = !controls;
+  if (!controls) return;
+  const accepted = controls.accepted || {};
+  if (accepted.asymmetry_min !== undefined) {
+    Object.assign($('ctl-asymmetry'), { min: accepted.asymmetry_min, max: accepted.asymmetry_max });
+  }
+  if (controls.seed) $('ctl-seed').title = controls.seed;
+  if (accepted.timing) for (const k of TIMING_PARTS) $(`ctl-${k}`).title = accepted.timing;
+  updateControlHints();
 }
 
 function neutralMode() {
@@ -352,6 +398,13 @@ function wire() {
     if (file) await readNeutral(file);
   });
   $('neutral-mode').addEventListener('change', updateNeutralInfo);
+  $('profile').addEventListener('change', updateControlHints);
+  $('ctl-seed-new').addEventListener('click', () => {
+    $('ctl-seed').value = String(Math.floor(Math.random() * 1e9));
+  });
+  $('ctl-clear').addEventListener('click', () => {
+    for (const id of ['ctl-onset', 'ctl-apex', 'ctl-offset', 'ctl-asymmetry', 'ctl-seed']) $(id).value = '';
+  });
   $('neutral-clear').addEventListener('click', () => {
     state.neutral = null;
     $('neutral-file').value = '';
