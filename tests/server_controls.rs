@@ -301,10 +301,16 @@ async fn every_bad_control_is_a_422_naming_its_field() {
             {"label": "happy", "frames": 3, "variations": "two"},
             {"label": "happy", "frames": 3, "asymmetry": 3},
             {"label": "happy", "frames": 3, "seed": u64::MAX, "variations": 2},
-            {"label": "happy", "frames": 3},
+            {"label": "happy", "frames": 3, "seed": u64::MAX, "variations": 1},
         ]}))
         .await;
     assert_eq!(lines.len(), 6, "{lines:?}");
+    let last = lines.iter().find(|l| l["index"] == 5).unwrap();
+    assert_eq!(
+        (&last["variation"], &last["seed"]),
+        (&json!(0), &json!(u64::MAX)),
+        "the largest seed is a seed"
+    );
     for line in &lines {
         let index = line["index"].as_u64().unwrap();
         let want = [

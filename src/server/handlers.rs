@@ -582,8 +582,9 @@ fn batch_jobs(
         ));
     }
     let base = fields.spec.controls.seed.unwrap_or(0);
-    let last = u64::try_from(count - 1)
-        .ok()
+    let last = count
+        .checked_sub(1)
+        .and_then(|k| u64::try_from(k).ok())
         .and_then(|k| base.checked_add(k));
     if last.is_none() {
         return refused(ApiError::validation(
@@ -598,8 +599,9 @@ fn batch_jobs(
         Err(error) => return refused(error),
     };
     (0..count)
-        .zip(base..)
-        .map(|(number, seed)| {
+        .map(|number| {
+            // within `last`, checked above
+            let seed = base.saturating_add(number as u64);
             let mut p = prepared.clone();
             p.params.controls.seed = Some(seed);
             BatchJob {
