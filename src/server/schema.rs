@@ -107,7 +107,8 @@ pub struct ControlValues {
     pub timing: TimingValues,
     /// > 0 weakens the left (`_L`) side by this fraction, < 0 the right side.
     pub asymmetry: f32,
-    /// Apex intensity multiplying the label's recipe.
+    /// The apex intensity the generator is conditioned on: the training mean, or drawn with
+    /// `seed` (a request does not set it; its own `intensity` multiplies the generated motion).
     pub intensity: f32,
 }
 
@@ -125,7 +126,7 @@ pub struct ControlRanges {
     /// `asymmetry`, inclusive.
     pub asymmetry_min: f32,
     pub asymmetry_max: f32,
-    /// `intensity`, inclusive.
+    /// The request's `intensity` (a multiplier of the generated motion, 1 by default), inclusive.
     pub intensity_min: f32,
     pub intensity_max: f32,
     /// `timing`'s `onset + apex + offset` must be 1 within this tolerance.
