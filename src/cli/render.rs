@@ -1,4 +1,5 @@
-//! `fc4dfs render`: a contact-sheet PNG of one mesh or a directory of mesh frames.
+//! `fc4dfs render`: a contact-sheet PNG of one mesh or of directories of mesh frames (one row
+//! each), or of a dataset identity's sequences.
 
 use anyhow::bail;
 use fc4dfs::mesh::Mesh;
@@ -10,9 +11,10 @@ use std::path::{Path, PathBuf};
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
     /// A mesh file (.obj or .ply), or a directory of them: one frame per file,
-    /// in natural name order, drawn as one row.
-    #[arg(long = "in", env = "FC4DFS_RENDER_IN")]
-    pub input: PathBuf,
+    /// in natural name order, drawn as one row. Repeat `--in` for more rows (one per input,
+    /// each labelled with its name), e.g. several seeds or timings of one label.
+    #[arg(long = "in", env = "FC4DFS_RENDER_IN", required = true, num_args = 1.., value_delimiter = ',')]
+    pub inputs: Vec<PathBuf>,
     /// The PNG to write.
     #[arg(long, env = "FC4DFS_RENDER_OUT")]
     pub out: PathBuf,
@@ -29,28 +31,38 @@ pub struct RenderArgs {
     pub identity: usize,
 }
 
-/// Render the input to a contact sheet and write it as PNG.
+/// Render the inputs to a contact sheet (one row each) and write it as PNG.
 pub fn run(args: RenderArgs) -> anyhow::Result<()> {
-    if args.input.join("dataset.json").is_file() {
-        return render_dataset(&args);
+    if let [input] = args.inputs.as_slice()
+        && input.join("dataset.json").is_file()
+    {
+        return render_dataset(&args, input);
     }
-    let files = input_files(&args.input)?;
-    let keep = even_subset(files.len(), args.max_frames.unwrap_or(files.len()));
-    let frames = keep
-        .iter()
-        .filter_map(|&i| files.get(i))
-        .map(|p| read_mesh(p))
-        .collect::<Result<Vec<Mesh>, _>>()?;
-    let label = row_label(&args.input);
-    let image = render_sheet(&[frames], args.cell, Some(&[label]))?;
+    let (mut rows, mut labels) = (Vec::new(), Vec::new());
+    let (mut shown, mut total) = (0, 0);
+    for input in &args.inputs {
+        let files = input_files(input)?;
+        let keep = even_subset(files.len(), args.max_frames.unwrap_or(files.len()));
+        let frames = keep
+            .iter()
+            .filter_map(|&i| files.get(i))
+            .map(|p| read_mesh(p))
+            .collect::<Result<Vec<Mesh>, _>>()?;
+        shown += keep.len();
+        total += files.len();
+        rows.push(frames);
+        labels.push(row_label(input));
+    }
+    let image = render_sheet(&rows, args.cell, Some(&labels))?;
     save_png(&image, &args.out)?;
     tracing::info!(
-        "wrote {} ({} x {} px, {} of {} frames)",
+        "wrote {} ({} x {} px, {} rows, {} of {} frames)",
         args.out.display(),
         image.width(),
         image.height(),
-        keep.len(),
-        files.len()
+        rows.len(),
+        shown,
+        total
     );
     Ok(())
 }
@@ -82,9 +94,9 @@ fn row_label(input: &Path) -> String {
 }
 
 /// Every label of one identity of a dataset, one row each.
-fn render_dataset(args: &RenderArgs) -> anyhow::Result<()> {
+fn render_dataset(args: &RenderArgs, input: &Path) -> anyhow::Result<()> {
     use fc4dfs::render::{Sequence, sheet_from_sequences};
-    let ds = fc4dfs::data::Dataset::open(&args.input)?;
+    let ds = fc4dfs::data::Dataset::open(input)?;
     if args.identity >= ds.identity_count() {
         bail!(
             "--identity {} is out of range: the dataset has {} identities",
