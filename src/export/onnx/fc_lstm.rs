@@ -3,17 +3,43 @@
 //! with the same structure as [`crate::nn::landmarks::fc_lstm::RecurrentGenerator::rollout`].
 //!
 //! Step `t` (1..n-1) reads `lm_prev` (frame t-1's landmarks; `lm0` at t = 1), the states `h`
-//! and `c` of every layer (zeros at t = 1), the label, the profile, `t` and `n`, and answers
-//! frame t's landmarks and the next states. The positional encoding is computed in the graph.
+//! and `c` of every layer (zeros at t = 1), the label weights (one-hot or a mix), the profile,
+//! the normalised controls (a model conditioned on them, DESIGN section 10) and `progress`, the
+//! warped relative positions of frames t-1, t, t+1; it answers frame t's landmarks and the next
+//! states. The positional encoding of `progress` is computed in the graph; the timing warp is
+//! the caller's ([`progress`] and `docs/onnx.md` give the formula).
 
 use super::OnnxExportError;
 use super::graph::{Attr, Dim, Elem, GraphBuilder};
 use super::weights::Weights;
+use crate::data::controls::N_CONTROLS;
+use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::Variant;
-use crate::nn::landmarks::fc_lstm::LandmarkGeneratorConfig;
+use crate::nn::landmarks::fc_lstm::{Conditioning, LandmarkGeneratorConfig};
+use crate::nn::landmarks::pos_enc::{TimeWarp, check_length, relative_position};
 
 /// The dynamic batch dimension of the step (sequences stepped together).
 pub const BATCH: Dim = Dim::Named("batch");
+
+/// The `progress` input of every step t = 1..n-1 of an `n`-frame sequence at `fps`, as the
+/// Candle rollout computes its positions: `[W(p~_{t-1}), W(p~_t), W(p~_{t+1})]` with
+/// `p~_k = k / (n - 1)` (`p~_n = n / (n - 1)`, one frame past the end) and `W` the sequence's
+/// timing warp (the identity without one).
+pub fn progress(
+    n: usize,
+    fps: f32,
+    warp: Option<&TimeWarp>,
+) -> Result<Vec<[f32; 3]>, OnnxExportError> {
+    let invalid = |e: LandmarkError| OnnxExportError::Unsupported(format!("progress: {e}"));
+    check_length(n, fps).map_err(invalid)?;
+    let at = |k: usize| -> Result<f32, OnnxExportError> {
+        let p = relative_position(k, n, fps).map_err(invalid)?;
+        Ok(warp.map_or(p, |w| w.apply(p)))
+    };
+    (1..n)
+        .map(|t| Ok([at(t - 1)?, at(t)?, at(t + 1)?]))
+        .collect()
+}
 
 /// The step graph of `variant` (`fc` or `lstm`) sized by `cfg`.
 pub fn step_graph(
@@ -49,32 +75,49 @@ pub fn step_graph(
     );
     let h = g.input("h", Elem::F32, &state_dims, "hidden state (zeros at t = 1)");
     let c = g.input("c", Elem::F32, &state_dims, "cell state (zeros at t = 1)");
-    let label = g.input("label", Elem::I64, &[BATCH], "expression label index");
+    let label_weights = g.input(
+        "label_weights",
+        Elem::F32,
+        &[BATCH, Dim::Fixed(cfg.n_labels)],
+        "one weight per label of fc4dfs.labels, non-negative, summing to 1 (one-hot for a pure \
+         label, a mix otherwise)",
+    );
     let profile = g.input(
         "profile",
         Elem::I64,
         &[BATCH],
         "profile index (0 return, 1 hold)",
     );
-    let frame = g.input(
-        "frame",
+    let controls = cfg.controls.is_some().then(|| {
+        g.input(
+            "controls",
+            Elem::F32,
+            &[BATCH, Dim::Fixed(N_CONTROLS)],
+            "normalised controls (onset, apex, offset, asymmetry, intensity): \
+             (c - mean[profile]) / scale with fc4dfs.controls; zeros = the mean controls",
+        )
+    });
+    let progress = g.input(
+        "progress",
         Elem::F32,
-        &[BATCH],
-        "t, the frame this step makes (1..n-1)",
-    );
-    let count = g.input(
-        "frame_count",
-        Elem::F32,
-        &[BATCH],
-        "n, the sequence's frames",
+        &[BATCH, Dim::Fixed(3)],
+        "relative positions of frames t-1, t, t+1 (k / (n - 1)) after the timing warp",
     );
 
     let lm0_flat = g.reshape(&lm0, &[0, k as i64]);
     let prev = g.op("Sub", &[&lm_prev, &lm0], &[]);
     let prev = g.reshape(&prev, &[0, k as i64]);
-    let cond = conditioning(&mut g, cfg, w, &lm0_flat, &label, &profile)?;
+    let cond = conditioning(
+        &mut g,
+        cfg,
+        w,
+        &lm0_flat,
+        &label_weights,
+        &profile,
+        controls.as_deref(),
+    )?;
     let mut x = features(&mut g, cfg, w, &prev, &cond)?;
-    let freq = frequency(&mut g, cfg, w, &frame, &count)?;
+    let freq = frequency(&mut g, cfg, w, &progress)?;
     if !use_freq {
         x = g.op("Concat", &[&x, &freq], &[Attr::Int("axis", 1)]);
     }
@@ -118,14 +161,17 @@ pub fn step_graph(
     Ok(g)
 }
 
-/// `l1_cond([lm_0, E_label, E_profile])`: the feature network's constant term `[B, hidden]`.
+/// `l1_cond([lm_0, E_label, E_profile, c])`: the feature network's constant term
+/// `[B, hidden]`, `E_label = label_weights @ label_emb` (the embedding row for a one-hot
+/// label), `c` the normalised controls when the model takes them.
 fn conditioning(
     g: &mut GraphBuilder,
     cfg: &LandmarkGeneratorConfig,
     w: &Weights,
     lm0: &str,
-    label: &str,
+    label_weights: &str,
     profile: &str,
+    controls: Option<&str>,
 ) -> Result<String, OnnxExportError> {
     let labels = w.get("cond.label_emb.weight", &[cfg.n_labels, cfg.label_dim])?;
     let profiles = w.get(
@@ -142,14 +188,12 @@ fn conditioning(
         &[cfg.n_profiles, cfg.profile_dim],
         &profiles,
     );
-    let e_label = g.op("Gather", &[&labels, label], &[Attr::Int("axis", 0)]);
+    let e_label = g.op("MatMul", &[label_weights, &labels], &[]);
     let e_profile = g.op("Gather", &[&profiles, profile], &[Attr::Int("axis", 0)]);
-    let joined = g.op(
-        "Concat",
-        &[lm0, &e_label, &e_profile],
-        &[Attr::Int("axis", 1)],
-    );
-    let width = cfg.flat_dim() + cfg.label_dim + cfg.profile_dim;
+    let mut parts = vec![lm0, e_label.as_str(), e_profile.as_str()];
+    parts.extend(controls);
+    let joined = g.op("Concat", &parts, &[Attr::Int("axis", 1)]);
+    let width = Conditioning::width(cfg);
     let w1 = w.get("feat.l1_cond.weight", &[cfg.feature_hidden, width])?;
     let b1 = w.get("feat.l1_cond.bias", &[cfg.feature_hidden])?;
     Ok(g.linear(
@@ -188,30 +232,22 @@ fn features(
     ))
 }
 
-/// `freq_t = Emb(PE(p~_{t-1}), PE(p~_t), PE(p~_{t+1}))` with `p~_k = k / (n - 1)` and
-/// `PE(p)^{2j} = sin(s p / 10000^{2j/d})`, `PE(p)^{2j+1} = cos(...)`: `[B, freq_dim]`.
+/// `freq_t = Emb(PE(p_{t-1}), PE(p_t), PE(p_{t+1}))` with `p` the `progress` input `[B, 3]`
+/// (the warped `k / (n - 1)`) and `PE(p)^{2j} = sin(s p / 10000^{2j/d})`,
+/// `PE(p)^{2j+1} = cos(...)`: `[B, freq_dim]`.
 fn frequency(
     g: &mut GraphBuilder,
     cfg: &LandmarkGeneratorConfig,
     w: &Weights,
-    frame: &str,
-    count: &str,
+    progress: &str,
 ) -> Result<String, OnnxExportError> {
     let d = cfg.pe_dim;
-    let axes1 = g.i64s("axes[1]", &[1], &[1]);
-    let t = g.op("Unsqueeze", &[frame, &axes1], &[]);
-    let n = g.op("Unsqueeze", &[count, &axes1], &[]);
-    let one = g.scalar("one", 1.0);
-    let span = g.op("Sub", &[&n, &one], &[]);
-    let offsets = g.f32s("pe.neighbours", &[1, 3], &[-1.0, 0.0, 1.0]);
-    let frames = g.op("Add", &[&t, &offsets], &[]);
-    let p = g.op("Div", &[&frames, &span], &[]); // [B, 3]
     let rates: Vec<f32> = (0..d / 2)
         .map(|j| (f64::from(cfg.pe_scale) / 10000f64.powf(2.0 * j as f64 / d as f64)) as f32)
         .collect();
     let rates = g.f32s("pe.rates", &[1, 1, d / 2], &rates);
     let axes2 = g.i64s("axes[2]", &[1], &[2]);
-    let p = g.op("Unsqueeze", &[&p, &axes2], &[]);
+    let p = g.op("Unsqueeze", &[progress, &axes2], &[]);
     let angle = g.op("Mul", &[&p, &rates], &[]); // [B, 3, d/2]
     let axes3 = g.i64s("axes[3]", &[1], &[3]);
     let sin = g.op("Sin", &[&angle], &[]);
@@ -284,4 +320,131 @@ fn cell(
     let squashed = g.op("Tanh", &[&c_new], &[]);
     let h_new = g.op("Mul", &[&o, &squashed], &[]);
     Ok((h_new, c_new))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::Profile;
+    use crate::data::controls::{ControlStats, Controls, Timing};
+    use crate::data::motion::MotionConfig;
+    use crate::nn::landmarks::{LandmarkModel, ModelSpec};
+    use candle_core::Device;
+
+    fn small_config(controls: Option<ControlStats>) -> LandmarkGeneratorConfig {
+        LandmarkGeneratorConfig {
+            n_landmarks: 4,
+            n_labels: 3,
+            label_dim: 4,
+            profile_dim: 2,
+            feature_hidden: 8,
+            input_dim: 6,
+            hidden: 5,
+            pe_dim: 4,
+            freq_dim: 3,
+            controls,
+            ..Default::default()
+        }
+    }
+
+    fn stats() -> ControlStats {
+        let samples: Vec<(Profile, Controls)> = (0..8)
+            .flat_map(|s| Profile::ALL.map(|p| (p, Controls::draw(p, &MotionConfig::default(), s))))
+            .collect();
+        ControlStats::from_samples(&samples, MotionConfig::default()).unwrap()
+    }
+
+    /// The step graph of a freshly initialised model of `cfg`: its inputs as `name[dims]`.
+    fn step_inputs(variant: Variant, cfg: LandmarkGeneratorConfig) -> Vec<String> {
+        let model =
+            LandmarkModel::new(ModelSpec::new(variant, cfg.clone()), &Device::Cpu, 3).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        model.save_weights(&path).unwrap();
+        let graph = step_graph(variant, &cfg, &Weights::load(&path).unwrap())
+            .unwrap()
+            .finish("");
+        graph
+            .input
+            .iter()
+            .map(|v| {
+                let Some(crate::export::onnx::proto::type_proto::Value::TensorType(t)) =
+                    v.r#type.as_ref().and_then(|t| t.value.clone())
+                else {
+                    panic!("{} untyped", v.name);
+                };
+                let dims: Vec<String> = t
+                    .shape
+                    .into_iter()
+                    .flat_map(|s| s.dim)
+                    .filter_map(|d| d.value)
+                    .map(|d| match d {
+                        crate::export::onnx::proto::tensor_shape_proto::dimension::Value::DimValue(n) => n.to_string(),
+                        crate::export::onnx::proto::tensor_shape_proto::dimension::Value::DimParam(s) => s,
+                    })
+                    .collect();
+                format!("{}[{}]", v.name, dims.join(","))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_model_without_controls_exports_without_the_controls_input() {
+        let inputs = step_inputs(Variant::Fc, small_config(None));
+        assert_eq!(
+            inputs,
+            [
+                "lm0[batch,4,3]",
+                "lm_prev[batch,4,3]",
+                "h[1,batch,5]",
+                "c[1,batch,5]",
+                "label_weights[batch,3]",
+                "profile[batch]",
+                "progress[batch,3]",
+            ]
+        );
+    }
+
+    #[test]
+    fn a_model_with_controls_takes_them_beside_the_label_weights() {
+        for variant in [Variant::Fc, Variant::Lstm] {
+            let inputs = step_inputs(variant, small_config(Some(stats())));
+            assert_eq!(
+                inputs[4..],
+                [
+                    "label_weights[batch,3]",
+                    "profile[batch]",
+                    "controls[batch,5]",
+                    "progress[batch,3]"
+                ]
+            );
+        }
+    }
+
+    #[test]
+    fn progress_is_the_warped_relative_position_of_three_neighbours() {
+        let identity = progress(5, 30.0, None).unwrap();
+        assert_eq!(identity.len(), 4);
+        assert_eq!(identity[0], [0.0, 0.25, 0.5]);
+        assert_eq!(identity[3], [0.75, 1.0, 1.25]);
+        let s = stats();
+        let slow = Controls {
+            timing: Timing {
+                onset: 0.5,
+                apex: 0.3,
+                offset: 0.2,
+            },
+            ..s.mean_controls(Profile::Return)
+        };
+        let warp = crate::nn::landmarks::condition::timing_warp(&s, Profile::Return, &slow)
+            .expect("a timing other than the mean warps");
+        let warped = progress(5, 30.0, Some(&warp)).unwrap();
+        let mean_onset = s.mean[Profile::Return.index()][0];
+        // p~ = 0.5 is the requested end of the rise: it lands on the mean's
+        assert!((warped[0][2] - mean_onset).abs() < 1e-6, "{warped:?}");
+        assert_eq!(warped[0][0], 0.0);
+        assert!((warped[2][2] - 1.0).abs() < 1e-6, "p~ = 1 stays the end");
+        assert!(warped[3][2] > 1.0, "one frame past the end stays past it");
+        assert!(progress(1, 30.0, None).is_err());
+    }
 }

@@ -16,6 +16,7 @@ use crate::bundle::model::{
     MIADNET_FILE, ModelBundle, section,
 };
 use crate::core::Profile;
+use crate::data::controls::{CONTROL_NAMES, ControlStats};
 use crate::nn::decoders::miadnet::Variant as DecoderVariant;
 use crate::nn::landmarks::ModelSpec;
 use graph::GraphBuilder;
@@ -32,6 +33,8 @@ pub const IR_VERSION: i64 = 8;
 pub const ENCODER_FILE: &str = "miadnet_encoder.onnx";
 pub const DECODER_FILE: &str = "miadnet_decoder.onnx";
 pub const LSTM_STEP_FILE: &str = "fc_lstm_step.onnx";
+/// The step graph's metadata key for the control statistics (a model with controls only).
+pub const CONTROLS_METADATA_KEY: &str = "fc4dfs.controls";
 /// Every operator the exporter may emit (all in the default ONNX domain).
 pub const ALLOWED_OPS: [&str; 21] = [
     "Add",
@@ -85,8 +88,30 @@ pub struct ExportedGraph {
     pub ops: BTreeSet<String>,
 }
 
-/// A model's metadata: what an engine needs beside the graph (units, normaliser, labels).
-fn metadata(bundle: &ModelBundle, role: &str) -> Vec<StringStringEntryProto> {
+/// The `fc4dfs.controls` metadata entry (JSON) of a step graph conditioned on controls: what an
+/// engine needs to build the `controls` input, `(c - mean[profile]) / scale` in `order`, and
+/// the `progress` input's timing warp (the mean timing of the profile), with the training
+/// range per profile (`profiles` gives the rows of `mean`, `min` and `max`).
+pub fn controls_metadata(stats: &ControlStats) -> String {
+    let profiles: Vec<&str> = Profile::ALL.iter().map(|p| p.as_str()).collect();
+    serde_json::json!({
+        "order": CONTROL_NAMES,
+        "profiles": profiles,
+        "mean": stats.mean,
+        "scale": stats.scale,
+        "min": stats.min,
+        "max": stats.max,
+    })
+    .to_string()
+}
+
+/// A model's metadata: what an engine needs beside the graph (units, normaliser, labels), and
+/// the graph's own `extra` entries.
+fn metadata(
+    bundle: &ModelBundle,
+    role: &str,
+    extra: Vec<(String, String)>,
+) -> Vec<StringStringEntryProto> {
     let norm = &bundle.normalizer;
     let entry = |key: &str, value: String| StringStringEntryProto {
         key: key.to_string(),
@@ -94,7 +119,7 @@ fn metadata(bundle: &ModelBundle, role: &str) -> Vec<StringStringEntryProto> {
     };
     let labels = serde_json::to_string(&bundle.labels).unwrap_or_default();
     let profiles: Vec<&str> = Profile::ALL.iter().map(|p| p.as_str()).collect();
-    vec![
+    let mut entries = vec![
         entry("fc4dfs.graph", role.to_string()),
         entry("fc4dfs.bundle", bundle.manifest.name.clone()),
         entry("fc4dfs.units", bundle.manifest.units.clone()),
@@ -116,11 +141,19 @@ fn metadata(bundle: &ModelBundle, role: &str) -> Vec<StringStringEntryProto> {
             "fc4dfs.decoder_variant",
             bundle.decoder_variant_name().into(),
         ),
-    ]
+    ];
+    entries.extend(extra.into_iter().map(|(key, value)| entry(&key, value)));
+    entries
 }
 
 /// The model around a finished graph.
-fn model(bundle: &ModelBundle, role: &str, g: GraphBuilder, doc: &str) -> ModelProto {
+fn model(
+    bundle: &ModelBundle,
+    role: &str,
+    g: GraphBuilder,
+    doc: &str,
+    extra: Vec<(String, String)>,
+) -> ModelProto {
     ModelProto {
         ir_version: IR_VERSION,
         producer_name: "fc4dfs".into(),
@@ -133,7 +166,7 @@ fn model(bundle: &ModelBundle, role: &str, g: GraphBuilder, doc: &str) -> ModelP
             domain: String::new(),
             version: OPSET,
         }],
-        metadata_props: metadata(bundle, role),
+        metadata_props: metadata(bundle, role, extra),
     }
 }
 
@@ -168,30 +201,40 @@ pub fn export_bundle(
         path: out.to_path_buf(),
         source,
     })?;
+    let step_extra: Vec<(String, String)> = spec
+        .config
+        .controls
+        .as_ref()
+        .map(|stats| (CONTROLS_METADATA_KEY.to_string(), controls_metadata(stats)))
+        .into_iter()
+        .collect();
     let graphs = [
         (
             ENCODER_FILE,
             "encoder",
             miad.encoder()?,
             "MIADNet identity encoder: once per neutral mesh",
+            Vec::new(),
         ),
         (
             DECODER_FILE,
             "decoder",
             miad.decoder()?,
             "MIADNet decoder: landmark displacements of a batch of frames to vertex displacements",
+            Vec::new(),
         ),
         (
             LSTM_STEP_FILE,
             "fc_lstm_step",
             fc_lstm::step_graph(spec.variant, &spec.config, &lstm_weights)?,
             "FC-LSTM landmark generator: one frame, the rollout's state in and out",
+            step_extra,
         ),
     ];
     let mut written = Vec::new();
-    for (file, role, g, doc) in graphs {
+    for (file, role, g, doc, extra) in graphs {
         let ops = g.op_types();
-        let model = model(bundle, role, g, doc);
+        let model = model(bundle, role, g, doc, extra);
         let graph = model.graph.as_ref();
         let (nodes, initializers) = graph.map_or((0, 0), |g| (g.node.len(), g.initializer.len()));
         let bytes = model.encode_to_vec();
