@@ -4,7 +4,11 @@ ONNX Runtime's outputs against Candle's (reference.safetensors) on the template 
 inputs: the encoder, the decoder and 3 FC-LSTM steps (the step fed its own state, as an engine
 would loop it). Errors are max abs in normalised units (the decoder's bundle-unit displacement
 divided by the normaliser's scale); the decoder's generator feature maps are compared too, before
-the output scaling shrinks the network's share. Prints one JSON object; exits 1 on any failure.
+the output scaling shrinks the network's share. The step's `controls` and `progress` inputs are
+built here as docs/onnx.md tells an engine to (`engine_controls`, `engine_progress`, from the
+raw controls and the graph's `fc4dfs.controls` metadata) and compared with Candle's own
+(`controls_formula`, `progress_formula`, every step of the sequence) before they are fed.
+Prints one JSON object; exits 1 on any failure.
 
 Needs numpy, onnx and onnxruntime (PyPI).
 """
@@ -78,28 +82,92 @@ def check_decoder(sess, ins, outs, inner, encoded, scale):
     return errors
 
 
-def check_lstm(sess, ins, outs):
+def engine_controls(raw, profile, stats):
+    """The step's `controls` input: (c - mean[profile]) / scale per control, in stats["order"]
+    (onset, apex, offset, asymmetry, intensity); the mean controls give zeros."""
+    mean = np.asarray(stats["mean"], np.float32)[profile]
+    scale = np.asarray(stats["scale"], np.float32)
+    return ((np.asarray(raw, np.float32) - mean) / scale).astype(np.float32)
+
+
+def timing_warp(timing, mean):
+    """The piecewise-linear warp of relative time for a requested timing (onset, apex, ...):
+    through (0, 0), (onset, mean onset), (onset + apex, mean onset + mean apex), (1, 1), the last
+    segment's slope continued past 1 (the apex segment's where the last is empty, as for `hold`);
+    None (the identity) when the knots are the mean's or not increasing inside (0, 1]."""
+    f32 = np.float32
+    frm = [f32(timing[0]), f32(timing[0]) + f32(timing[1])]
+    to = [f32(mean[0]), f32(mean[0]) + f32(mean[1])]
+
+    def ok(k):
+        return k[0] > 0 and k[1] > k[0] and k[1] <= 1 + 1e-6
+
+    if not (ok(frm) and ok(to)) or frm == to:
+        return None
+    xs = [f32(0), frm[0], frm[1], f32(1)]
+    ys = [f32(0), to[0], to[1], f32(1)]
+    last = 2 if xs[3] - xs[2] > f32(1e-6) else 1
+
+    def warp(p):
+        p = f32(p)
+        seg = next((i for i in range(last + 1) if p <= xs[i + 1]), last)
+        slope = (ys[seg + 1] - ys[seg]) / (xs[seg + 1] - xs[seg])
+        return f32(ys[seg] + (p - xs[seg]) * slope)
+
+    return warp
+
+
+def engine_progress(n, warp):
+    """`progress` of every step t = 1..n-1: [W((t-1)/(n-1)), W(t/(n-1)), W((t+1)/(n-1))],
+    W the timing warp (identity without one): [n - 1, 3]."""
+    rows = []
+    for t in range(1, n):
+        ps = [np.float32(k / (n - 1)) for k in (t - 1, t, t + 1)]
+        rows.append([warp(p) if warp else p for p in ps])
+    return np.asarray(rows, np.float32)
+
+
+def check_lstm(sess, ins, outs, stats):
+    """3 steps on their own state; `stats` is the graph's fc4dfs.controls (None without)."""
     lm0 = ins["lm0"].astype(np.float32)
     batch = lm0.shape[0]
+    names = {i.name for i in sess.get_inputs()}
     state_shape = [d if isinstance(d, int) else batch for d in sess.get_inputs()[2].shape]
     h = np.zeros(state_shape, np.float32)
     c = np.zeros(state_shape, np.float32)
-    lm = lm0
+    profile = ins["profile"].astype(np.int64)
     errors = {}
+    exercised = {"mixes": int(np.sum(np.count_nonzero(ins["label_weights"], axis=1) > 1))}
+    if ("controls" in names) != (stats is not None):
+        raise SystemExit("fc_lstm_step: a `controls` input needs fc4dfs.controls metadata and back")
+    warps = [None] * batch
+    controls = None
+    if stats is not None:
+        raw = ins["controls_raw"]
+        controls = np.stack([engine_controls(raw[b], profile[b], stats) for b in range(batch)])
+        errors["controls_formula"] = max_abs(controls, ins["controls"])
+        warps = [timing_warp(raw[b], stats["mean"][profile[b]]) for b in range(batch)]
+        exercised["nonzero_controls"] = int(np.sum(np.any(np.abs(controls) > 1e-3, axis=1)))
+        exercised["warped"] = sum(w is not None for w in warps)
+    n = [int(v) for v in ins["frame_count"]]
+    progress = np.stack([engine_progress(n[b], warps[b]) for b in range(batch)], axis=1)
+    errors["progress_formula"] = max_abs(progress, ins["progress"])
+    lm = lm0
     for step, want in enumerate(outs["lm_steps"], start=1):
         feed = {
             "lm0": lm0,
             "lm_prev": lm,
             "h": h,
             "c": c,
-            "label": ins["label"].astype(np.int64),
-            "profile": ins["profile"].astype(np.int64),
-            "frame": np.full([batch], step, np.float32),
-            "frame_count": ins["frame_count"].astype(np.float32),
+            "label_weights": ins["label_weights"].astype(np.float32),
+            "profile": profile,
+            "progress": progress[step - 1],
         }
+        if controls is not None:
+            feed["controls"] = controls
         lm, h, c = sess.run(["lm", "h_out", "c_out"], feed)
         errors[f"lm_step{step}"] = max_abs(lm, want)
-    return errors
+    return errors, exercised
 
 
 def main():
@@ -114,9 +182,11 @@ def main():
     report = {"onnx": onnx.__version__, "onnxruntime": ort.__version__, "graphs": {}}
     failures = []
     sessions = {}
+    metadata = {}
     for graph, file in GRAPHS.items():
         path = args.dir / file
         model = onnx.load(str(path))
+        metadata[graph] = {p.key: p.value for p in model.metadata_props}
         onnx.checker.check_model(model, full_check=True)
         ops = sorted({n.op_type for n in model.graph.node})
         domains = sorted({n.domain for n in model.graph.node if n.domain})
@@ -145,10 +215,21 @@ def main():
         ins, outs, inner = case_tensors(ref, "decoder", case, ("in", "out", "inner"))
         errors = check_decoder(sessions["decoder"], ins, outs, inner, encoded, scale)
         report["graphs"]["decoder"]["max_abs"][case] = errors
+
+    # the step's cases: template, random and short (4 frames: the whole warp in 3 steps)
+    controls_meta = metadata["fc_lstm_step"].get("fc4dfs.controls")
+    stats = json.loads(controls_meta) if controls_meta else None
+    step_cases = sorted({k.split(".")[1] for k in ref if k.startswith("fc_lstm_step.")})
+    exercised = {}
+    for case in step_cases:
         ins, outs = case_tensors(ref, "fc_lstm_step", case)
-        report["graphs"]["fc_lstm_step"]["max_abs"][case] = check_lstm(
-            sessions["fc_lstm_step"], ins, outs
-        )
+        errors, exercised[case] = check_lstm(sessions["fc_lstm_step"], ins, outs, stats)
+        report["graphs"]["fc_lstm_step"]["max_abs"][case] = errors
+    report["graphs"]["fc_lstm_step"]["exercised"] = exercised
+    if not any(e["mixes"] for e in exercised.values()):
+        failures.append("fc_lstm_step: no case has a label mix")
+    if stats is not None and not any(e["nonzero_controls"] and e["warped"] for e in exercised.values()):
+        failures.append("fc_lstm_step: no case has non-zero controls and a timing warp")
 
     for graph, info in report["graphs"].items():
         if info["opset"] != 17:

@@ -2,16 +2,20 @@
 //! hand-written onnx.proto messages) to IR 8 / opset 17 models of the default domain, use only
 //! the allowed operators, name the documented inputs and outputs with their shapes, are
 //! well-formed (every node input defined before use, every initializer's bytes fit its shape),
-//! and embed the bundle's weights as they are. ONNX Runtime's agreement with Candle is
+//! and embed the bundle's weights as they are; the step graph takes label weights, controls and
+//! progress and carries the control statistics in its metadata; the reference holds a mix,
+//! controls and a warped timing. ONNX Runtime's agreement with Candle is
 //! `scripts/onnx_check.py` (CI).
 
 use fc4dfs::bundle::model::ModelBundle;
+use fc4dfs::core::Profile;
 use fc4dfs::export::onnx::proto::{
     DATA_TYPE_FLOAT, DATA_TYPE_INT64, GraphProto, ModelProto, ValueInfoProto, tensor_shape_proto,
     type_proto,
 };
 use fc4dfs::export::onnx::{
-    ALLOWED_OPS, DECODER_FILE, ENCODER_FILE, IR_VERSION, LSTM_STEP_FILE, OPSET, export_bundle,
+    ALLOWED_OPS, CONTROLS_METADATA_KEY, DECODER_FILE, ENCODER_FILE, IR_VERSION, LSTM_STEP_FILE,
+    OPSET, export_bundle,
 };
 use prost::Message;
 use std::collections::HashSet;
@@ -145,10 +149,10 @@ fn shipped_bundle_exports_three_plain_opset17_graphs() {
                 "lm_prev: f32[batch,68,3]".into(),
                 "h: f32[1,batch,128]".into(),
                 "c: f32[1,batch,128]".into(),
-                "label: i64[batch]".into(),
+                "label_weights: f32[batch,18]".into(),
                 "profile: i64[batch]".into(),
-                "frame: f32[batch]".into(),
-                "frame_count: f32[batch]".into(),
+                "controls: f32[batch,5]".into(),
+                "progress: f32[batch,3]".into(),
             ],
             &[
                 "lm: f32[batch,68,3]".into(),
@@ -186,6 +190,12 @@ fn shipped_bundle_exports_three_plain_opset17_graphs() {
             Some(bundle.normalizer.scale.to_string()),
             "{file}"
         );
+        // the control statistics ride with the step graph only
+        assert_eq!(
+            meta(CONTROLS_METADATA_KEY).is_some(),
+            file == LSTM_STEP_FILE,
+            "{file}"
+        );
     }
 
     // the decoder holds the attention of levels 2-4 and the linear prior, weights as shipped
@@ -213,6 +223,53 @@ fn shipped_bundle_exports_three_plain_opset17_graphs() {
         .to_vec1::<f32>()
         .unwrap();
     assert_eq!(floats(&basis.raw_data), want);
+}
+
+#[test]
+fn step_metadata_holds_the_control_statistics_an_engine_normalises_by() {
+    let bundle = ModelBundle::load(Path::new(BUNDLE)).unwrap();
+    let stats = bundle
+        .landmarks
+        .config()
+        .controls
+        .clone()
+        .expect("the shipped generator is conditioned on controls");
+    let dir = tempfile::tempdir().unwrap();
+    export_bundle(&bundle, dir.path()).unwrap();
+    let model = load(dir.path(), LSTM_STEP_FILE);
+    let entry = model
+        .metadata_props
+        .iter()
+        .find(|e| e.key == CONTROLS_METADATA_KEY)
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_str(&entry.value).unwrap();
+    assert_eq!(
+        v["order"],
+        serde_json::json!(["onset", "apex", "offset", "asymmetry", "intensity"])
+    );
+    assert_eq!(v["profiles"], serde_json::json!(["return", "hold"]));
+    let rows = |key: &str| -> Vec<Vec<f32>> { serde_json::from_value(v[key].clone()).unwrap() };
+    assert_eq!(rows("mean"), stats.mean.map(Vec::from).to_vec());
+    assert_eq!(rows("min"), stats.min.map(Vec::from).to_vec());
+    assert_eq!(rows("max"), stats.max.map(Vec::from).to_vec());
+    let scale: Vec<f32> = serde_json::from_value(v["scale"].clone()).unwrap();
+    assert_eq!(scale, stats.scale.to_vec());
+    // what docs/onnx.md tells an engine: (c - mean[profile]) / scale, zeros at the mean
+    let hold = Profile::Hold;
+    let c = stats.mean_controls(hold);
+    let z: Vec<f32> = c
+        .to_array()
+        .iter()
+        .enumerate()
+        .map(|(j, x)| (x - rows("mean")[hold.index()][j]) / scale[j])
+        .collect();
+    assert_eq!(z, stats.normalise(hold, &c).to_vec());
+    // the label embedding is a MatMul of the label weights, no Gather of an index
+    let g = model.graph.unwrap();
+    assert!(
+        g.node.iter().any(|n| n.op_type == "MatMul"
+            && n.input.first().map(String::as_str) == Some("label_weights"))
+    );
 }
 
 #[test]
@@ -255,16 +312,54 @@ fn cli_writes_the_graphs_and_the_reference() {
             "encoder.{c}.out.identity_keys_4",
             "decoder.{c}.in.delta_lm",
             "decoder.{c}.out.displacement",
+            "fc_lstm_step.{c}.in.label_weights",
+            "fc_lstm_step.{c}.in.progress",
+            "fc_lstm_step.{c}.in.controls",
+            "fc_lstm_step.{c}.in.controls_raw",
             "fc_lstm_step.{c}.out.lm_steps",
         ] {
             let key = key.replace("{c}", case);
             assert!(names.contains(&key), "reference lacks {key}");
         }
     }
-    let steps = reference
-        .tensor("fc_lstm_step.random.out.lm_steps")
-        .unwrap();
-    assert_eq!(steps.shape(), [3, 3, 68, 3]);
+    let shape = |key: &str| reference.tensor(key).unwrap().shape().to_vec();
+    assert_eq!(shape("fc_lstm_step.random.out.lm_steps"), [3, 4, 68, 3]);
+    assert_eq!(shape("fc_lstm_step.random.in.progress"), [29, 4, 3]);
+    assert_eq!(shape("fc_lstm_step.random.in.label_weights"), [4, 18]);
+    assert_eq!(shape("fc_lstm_step.random.in.controls"), [4, 5]);
+    // the short case: 4 frames, its 3 steps the whole (warped) sequence
+    assert_eq!(shape("fc_lstm_step.short.out.lm_steps"), [3, 2, 68, 3]);
+    assert_eq!(shape("fc_lstm_step.short.in.progress"), [3, 2, 3]);
+    let f32s = |key: &str| -> Vec<f32> {
+        reference
+            .tensor(key)
+            .unwrap()
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    // random: a two-label mix, non-zero controls and a warped (non-identity) progress
+    let weights = f32s("fc_lstm_step.random.in.label_weights");
+    assert!(
+        weights
+            .chunks(18)
+            .any(|w| w.iter().filter(|x| **x > 0.0).count() == 2)
+    );
+    for w in weights.chunks(18) {
+        assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    }
+    let controls = f32s("fc_lstm_step.random.in.controls");
+    assert!(controls[..5].iter().all(|x| *x == 0.0), "row 0: the mean");
+    assert!(controls[5..].iter().any(|x| x.abs() > 0.5));
+    let progress = f32s("fc_lstm_step.random.in.progress");
+    let identity = |t: usize, k: usize| (t + k) as f32 / 29.0;
+    let warped = (0..29).any(|t| {
+        (0..4)
+            .any(|b| (0..3).any(|k| (progress[(t * 4 + b) * 3 + k] - identity(t, k)).abs() > 1e-3))
+    });
+    assert!(warped, "some sequence's timing is not the mean");
+    assert!((0..29).all(|t| (0..3).all(|k| (progress[t * 12 + k] - identity(t, k)).abs() < 1e-6)));
 
     let missing = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
         .args(["export", "onnx", "--bundle", "no/such/bundle", "--out"])

@@ -6,14 +6,27 @@
 //! Runtime with.
 //!
 //! Cases: `template` (the bundle's template; the decoder on 8 frames of a real rollout) and
-//! `random` (a seeded perturbation of the template, random landmark displacements, random
-//! labels and profiles). The landmark step's reference is the rollout's frames 1 to 3.
+//! `random` (a seeded perturbation of the template, random landmark displacements). The
+//! landmark step's reference is the rollout's frames 1 to 3 ([`rollout_with`] on per-sequence
+//! [`Condition`]s), with its inputs: `label_weights`, `profile`, `frame_count`, `progress` (every
+//! step's warped positions, `[n - 1, B, 3]`) and, for a model with controls, `controls` (the
+//! normalised input) beside `controls_raw` (the controls themselves; the profile's mean where a
+//! sequence has none), so that a checker can rebuild `controls` and `progress` from the
+//! documented formulas. Its cases: `template` (pure labels, mean controls), `random` (30
+//! frames: a pure label at the mean controls, two-label mixes, drawn and set controls whose
+//! timing is not the mean) and `short` (4 frames, so that the 3 steps cover the whole warp).
+//!
+//! [`rollout_with`]: crate::nn::landmarks::LandmarkModel::rollout_with
 
 use super::OnnxExportError;
 use super::miadnet::{Join, generator_level_name, identity_output, join_of};
 use crate::bundle::model::{Decoder, ModelBundle};
+use crate::data::Profile;
+use crate::data::controls::{Controls, N_CONTROLS, Timing};
 use crate::nn::decoders::miadnet::MiadNet;
 use crate::nn::decoders::{IdentityFeatures, MeshDecoder};
+use crate::nn::landmarks::Condition;
+use crate::nn::landmarks::condition::timing_warp;
 use crate::tensors::{NamedTensor, serialize};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -28,6 +41,8 @@ pub const REFERENCE_FILE: &str = "reference.safetensors";
 pub const LSTM_STEPS: usize = 3;
 /// Frames of the rollouts the references are taken from.
 const ROLLOUT_FRAMES: usize = 30;
+/// Frames of the `short` landmark case: its [`LSTM_STEPS`] steps are the whole sequence.
+const SHORT_FRAMES: usize = LSTM_STEPS + 1;
 const FPS: f32 = 30.0;
 
 fn reference_err(e: impl std::fmt::Display) -> OnnxExportError {
@@ -105,23 +120,38 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
     ] {
         tensors.extend(decoder_case(bundle, miad, case, face, delta)?);
     }
+    let n_labels = bundle.labels.len();
     let pair = [&template_face, &template_face];
+    let pure = [
+        Condition::pure(label as usize, n_labels, Profile::Return),
+        Condition::pure(0, n_labels, Profile::Hold),
+    ];
     tensors.extend(lstm_reference(
         bundle,
         "template",
         &pair,
-        &[label, 0],
-        &[0, 1],
+        &pure,
+        ROLLOUT_FRAMES,
     )?);
-    let faces: Vec<Face> = (0..3)
+    let faces: Vec<Face> = (0..4)
         .map(|i| Face::new(bundle, perturbed(&template, 0.2, 30 + i)?))
         .collect::<Result<_, _>>()?;
-    let mut rng = ChaCha8Rng::seed_from_u64(19);
-    let n_labels = bundle.labels.len() as u32;
-    let labels: Vec<u32> = (0..3).map(|_| rng.random_range(0..n_labels)).collect();
-    let profiles: Vec<u32> = (0..3).map(|_| rng.random_range(0..2)).collect();
     let refs: Vec<&Face> = faces.iter().collect();
-    tensors.extend(lstm_reference(bundle, "random", &refs, &labels, &profiles)?);
+    let (random, short) = random_conditions(bundle, 19)?;
+    tensors.extend(lstm_reference(
+        bundle,
+        "random",
+        &refs,
+        &random,
+        ROLLOUT_FRAMES,
+    )?);
+    tensors.extend(lstm_reference(
+        bundle,
+        "short",
+        &refs[..2],
+        &short,
+        SHORT_FRAMES,
+    )?);
     let mut meta = BTreeMap::new();
     meta.insert(
         "normalizer_scale".to_string(),
@@ -222,34 +252,164 @@ fn random_delta(frames: usize, landmarks: usize, seed: u64) -> Result<Tensor, On
     tensor(values, &[frames, landmarks, 3])
 }
 
-/// The landmark step's case: a batch of faces, labels and profiles, and the rollout's frames
-/// 1..=[`LSTM_STEPS`] `[steps, B, L, 3]`.
+/// Seeded conditions of the `random` case (4 sequences) and the `short` one (2): pure labels
+/// and two-label mixes; with a model of controls, drawn and set controls whose timing is not
+/// the mean (one `random` sequence keeps the mean: a zero `controls` row, no warp).
+fn random_conditions(
+    bundle: &ModelBundle,
+    seed: u64,
+) -> Result<(Vec<Condition>, Vec<Condition>), OnnxExportError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = bundle.labels.len();
+    if n < 2 {
+        return Err(reference_err(format!(
+            "a mix needs two labels, the bundle has {n}"
+        )));
+    }
+    let stats = bundle.landmarks.config().controls.clone();
+    let pick = |rng: &mut ChaCha8Rng| rng.random_range(0..n);
+    let mix = |rng: &mut ChaCha8Rng, a: usize, share: f32| {
+        let mut b = rng.random_range(0..n - 1);
+        if b >= a {
+            b += 1;
+        }
+        let mut w = vec![0.0; n];
+        w[a] = share;
+        w[b] = 1.0 - share;
+        w
+    };
+    let set = |onset, apex, offset, asymmetry, intensity| Controls {
+        timing: Timing {
+            onset,
+            apex,
+            offset,
+        },
+        asymmetry,
+        intensity,
+    };
+    let cond = |label: Vec<f32>, profile: Profile, controls: Option<Controls>| Condition {
+        label,
+        profile,
+        controls: stats.as_ref().and(controls),
+    };
+    let one_hot = |a: usize| {
+        let mut w = vec![0.0; n];
+        w[a] = 1.0;
+        w
+    };
+    let drawn = stats
+        .as_ref()
+        .map(|s| Controls::draw(Profile::Return, &s.draw, seed));
+    let (a, b, c, d) = (
+        pick(&mut rng),
+        pick(&mut rng),
+        pick(&mut rng),
+        pick(&mut rng),
+    );
+    let random = vec![
+        cond(one_hot(a), Profile::Return, None),
+        cond(mix(&mut rng, b, 0.65), Profile::Return, drawn),
+        cond(
+            one_hot(c),
+            Profile::Hold,
+            Some(set(0.3, 0.7, 0.0, -0.4, 0.95)),
+        ),
+        cond(
+            mix(&mut rng, d, 0.3),
+            Profile::Return,
+            Some(set(0.2, 0.3, 0.5, 0.6, 0.7)),
+        ),
+    ];
+    let (e, f) = (pick(&mut rng), pick(&mut rng));
+    let short = vec![
+        cond(
+            mix(&mut rng, e, 0.6),
+            Profile::Return,
+            Some(set(0.5, 0.3, 0.2, 0.25, 0.9)),
+        ),
+        cond(
+            one_hot(f),
+            Profile::Hold,
+            Some(set(0.25, 0.75, 0.0, -0.7, 0.8)),
+        ),
+    ];
+    Ok((random, short))
+}
+
+/// The landmark step's case: a batch of faces with their conditions, the step's inputs and the
+/// rollout's frames 1..=[`LSTM_STEPS`] `[steps, B, L, 3]` of `frames` frames.
 fn lstm_reference(
     bundle: &ModelBundle,
     case: &str,
     faces: &[&Face],
-    labels: &[u32],
-    profiles: &[u32],
+    conds: &[Condition],
+    frames: usize,
 ) -> Result<Vec<NamedTensor>, OnnxExportError> {
     let lms: Vec<&Tensor> = faces.iter().map(|f| &f.lm0).collect();
     let lm0 = Tensor::cat(&lms, 0).map_err(reference_err)?;
-    let rolled = rollout(bundle, &lm0, labels, profiles)?;
+    let rolled = bundle
+        .landmarks
+        .rollout_with(&lm0, conds, frames, FPS)
+        .map_err(reference_err)?;
     let steps = rolled
         .narrow(1, 1, LSTM_STEPS)
         .and_then(|s| s.transpose(0, 1))
         .and_then(|s| s.contiguous())
         .map_err(reference_err)?;
     let key = |io: &str, name: &str| format!("fc_lstm_step.{case}.{io}.{name}");
-    let batch = labels.len();
-    Ok(vec![
+    let batch = conds.len();
+    let stats = bundle.landmarks.config().controls.as_ref();
+    let mut progress = vec![Vec::new(); batch];
+    let mut raw = Vec::with_capacity(batch * N_CONTROLS);
+    let mut normalised = Vec::with_capacity(batch * N_CONTROLS);
+    for (row, c) in progress.iter_mut().zip(conds) {
+        let warp = match (stats, &c.controls) {
+            (Some(stats), Some(ctl)) => timing_warp(stats, c.profile, ctl),
+            _ => None,
+        };
+        *row = super::fc_lstm::progress(frames, FPS, warp.as_ref())?;
+        if let Some(stats) = stats {
+            let ctl = c.controls.unwrap_or_else(|| stats.mean_controls(c.profile));
+            raw.extend(ctl.to_array());
+            normalised.extend(match &c.controls {
+                Some(ctl) => stats.normalise(c.profile, ctl),
+                None => [0.0; N_CONTROLS],
+            });
+        }
+    }
+    // [n - 1, B, 3]: step-major, as the steps are fed
+    let progress: Vec<f32> = (0..frames - 1)
+        .flat_map(|t| progress.iter().flat_map(move |row| row[t]))
+        .collect();
+    let labels: Vec<f32> = conds.iter().flat_map(|c| c.label.iter().copied()).collect();
+    let profiles: Vec<u32> = conds.iter().map(|c| c.profile.index() as u32).collect();
+    let mut tensors = vec![
         named(key("in", "lm0"), &lm0)?,
-        NamedTensor::u32(key("in", "label"), vec![batch], labels.to_vec()),
-        NamedTensor::u32(key("in", "profile"), vec![batch], profiles.to_vec()),
+        NamedTensor::f32(
+            key("in", "label_weights"),
+            vec![batch, bundle.labels.len()],
+            labels,
+        ),
+        NamedTensor::u32(key("in", "profile"), vec![batch], profiles),
         NamedTensor::f32(
             key("in", "frame_count"),
             vec![batch],
-            vec![ROLLOUT_FRAMES as f32; batch],
+            vec![frames as f32; batch],
         ),
+        NamedTensor::f32(key("in", "progress"), vec![frames - 1, batch, 3], progress),
         named(key("out", "lm_steps"), &steps)?,
-    ])
+    ];
+    if stats.is_some() {
+        tensors.push(NamedTensor::f32(
+            key("in", "controls"),
+            vec![batch, N_CONTROLS],
+            normalised,
+        ));
+        tensors.push(NamedTensor::f32(
+            key("in", "controls_raw"),
+            vec![batch, N_CONTROLS],
+            raw,
+        ));
+    }
+    Ok(tensors)
 }
