@@ -11,7 +11,6 @@ use super::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
 use super::quality::{QualityAcc, QualityContext, QualitySummary};
 use crate::arkit::ArkitBasis;
 use crate::bundle::model::ModelBundle;
-use crate::data::controls::Controls;
 use crate::data::{DataError, Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
 use crate::nn::landmarks::Condition;
@@ -252,15 +251,12 @@ fn rollout(
     generator: &LandmarkGenerator,
     norm: &LandmarkNormalizer,
     lm0: &[[f32; 3]],
-    label: usize,
-    profile: Profile,
-    controls: Option<Controls>,
+    cond: Condition,
     n: usize,
     fps: f32,
 ) -> Result<Vec<Vec<[f32; 3]>>, EvalError> {
     let t = Tensor::from_vec(norm.normalize_flat(lm0), (1, lm0.len(), 3), &Device::Cpu)
         .map_err(model_err)?;
-    let cond = Condition::pure(label, generator.config().n_labels, profile).with_controls(controls);
     let out = generator
         .rollout_with(&t, &[cond], n, fps)
         .map_err(model_err)?
@@ -418,16 +414,9 @@ pub fn evaluate_pipelines(
                             LandmarkSource::GeneratorWithControls(_) => ds.controls(seq),
                             _ => None,
                         };
-                        generated = rollout(
-                            g,
-                            &bundle.normalizer,
-                            &gt_lms[0],
-                            info.label,
-                            info.profile,
-                            controls,
-                            n,
-                            cfg.fps,
-                        )?;
+                        let cond = Condition::pure(info.label, g.config().n_labels, info.profile)
+                            .with_controls(controls);
+                        generated = rollout(g, &bundle.normalizer, &gt_lms[0], cond, n, cfg.fps)?;
                         &generated
                     }
                 };

@@ -50,6 +50,9 @@ impl ControlsMode {
     }
 }
 
+/// Running sums of a trajectory and how many were added.
+type TrajectorySum = (Vec<Vec<[f64; 3]>>, usize);
+
 /// Points of the control-aware label-mean's canonical trajectories over [0, 1].
 const CANONICAL_STEPS: usize = 241;
 
@@ -198,7 +201,7 @@ impl ControlAwareMean {
         let grid: Vec<f32> = (0..CANONICAL_STEPS)
             .map(|j| j as f32 / (CANONICAL_STEPS - 1) as f32)
             .collect();
-        let mut sums: BTreeMap<(usize, Profile), (Vec<Vec<[f64; 3]>>, usize)> = BTreeMap::new();
+        let mut sums: BTreeMap<(usize, Profile), TrajectorySum> = BTreeMap::new();
         for &seq in &train {
             let info = ds.sequences()[seq];
             let Some(c) = ds.controls(seq) else { continue };
