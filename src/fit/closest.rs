@@ -35,8 +35,11 @@ pub struct Closest {
 
 impl Surface {
     pub fn new(mesh: &Mesh) -> Result<Self, SamplingError> {
-        // Cells of at least 1/64 of the mesh's size: the fit's queries reach several mm.
-        let grid = TriangleGrid::with_min_cell(mesh, f64::from(mesh.bbox_diagonal()) / 64.0)?;
+        // Cells of at least 1/128 of the mesh's size (the fit's queries reach several mm). On the
+        // bench's 50k-vertex mesh the fit took 5.2 s with 1/64 (dense meshes put many triangles
+        // in a cell), 3.1 s with 1/128, 3.6 s with 1/256 (far queries visit many empty cells);
+        // closest points are exact, so the fit is the same.
+        let grid = TriangleGrid::with_min_cell(mesh, f64::from(mesh.bbox_diagonal()) / 128.0)?;
         let vertices: Vec<[f64; 3]> = mesh.vertices.iter().map(|v| v.map(f64::from)).collect();
         let normals = mesh
             .faces
