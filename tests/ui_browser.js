@@ -265,6 +265,24 @@ async function run(browser, url, downloads) {
   await page.evaluate(() => window.scrollTo(0, 0));
   await page.screenshot({ path: path.join(args.out, 'ui-error.png') });
 
+  // the controls: a 60/40 mix with a timing and a seed goes into the request and its curl
+  await page.click('#neutral-clear');
+  await page.select('#mix-label', 'happy');
+  await page.$eval('#mix-weight', (e) => { e.value = '0.4'; e.dispatchEvent(new Event('input')); });
+  for (const [id, v] of [['#ctl-onset', '0.3'], ['#ctl-apex', '0.4'], ['#ctl-offset', '0.3'], ['#ctl-seed', '7']]) {
+    await page.$eval(id, (e, x) => { e.value = x; }, v);
+  }
+  await page.click('#generate');
+  await page.waitForFunction(() => document.body.dataset.state === 'playing' || document.body.dataset.state === 'error', { timeout: 120_000 });
+  const mixState = await page.evaluate(() => document.body.dataset.state);
+  const mixCurl = await page.$eval('#curl', (e) => e.textContent);
+  check(mixState === 'playing' && mixCurl.includes('"label":{"surprise":0.6,"happy":0.4}')
+    && mixCurl.includes('"timing":{"onset":0.3,"apex":0.4,"offset":0.3}') && mixCurl.includes('"seed":7'),
+    `a surprise/happy mix with a timing and a seed plays and is in the curl command (${await page.$eval('#message', (e) => e.textContent)})`);
+  await page.screenshot({ path: path.join(args.out, 'ui-controls.png') });
+  await page.select('#mix-label', '');
+  await page.click('#ctl-clear');
+
   // keyboard: Tab reaches the Generate button and the focus ring is visible
   await page.focus('#label');
   let reached = false;

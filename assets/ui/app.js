@@ -107,6 +107,8 @@ function fillModel(model) {
   const previous = label.value;
   label.replaceChildren(...model.labels.map((l) => option(l, l.replaceAll('_', ' '))));
   if (model.labels.includes(previous)) label.value = previous;
+  const mix = $('mix-label');
+  mix.replaceChildren(option('', 'none'), ...model.labels.map((l) => option(l, l.replaceAll('_', ' '))));
   const profile = $('profile');
   profile.replaceChildren(...model.profiles.map((p) => option(p)));
   const limits = model.limits || {};
@@ -122,7 +124,7 @@ function fillModel(model) {
   const curves = model.formats.includes('arkit');
   $('download-csv').dataset.available = model.formats.includes('livelink-csv');
   $('download-arkit').dataset.available = curves;
-  for (const id of ['label', 'profile', 'rig', 'generate']) $(id).disabled = false;
+  for (const id of ['label', 'mix-label', 'mix-weight', 'profile', 'rig', 'generate']) $(id).disabled = false;
   fillControls(model);
   updateNeutralInfo();
   updateDownloads();
@@ -130,8 +132,22 @@ function fillModel(model) {
 
 // --- the request ----------------------------------------------------------------------
 
+// `label` as a name, or as a mix `{first: 1 - w, second: w}` when a second label is chosen.
+function labelField() {
+  const first = $('label').value;
+  const second = $('mix-label').value;
+  if (!second || second === first) return first;
+  const w = Number($('mix-weight').value);
+  return { [first]: Number((1 - w).toFixed(2)), [second]: w };
+}
+
+// A file and message name for a request's label (a mix: its labels joined by `+`).
+function labelName(label) {
+  return typeof label === 'string' ? label : Object.keys(label).join('+');
+}
+
 function requestBody(format) {
-  const body = { label: $('label').value, profile: $('profile').value };
+  const body = { label: labelField(), profile: $('profile').value };
   if ($('length-kind').value === 'duration') body.duration = Number($('duration').value);
   else body.frames = Number($('frames').value);
   body.fps = Number($('fps').value);
@@ -234,7 +250,7 @@ function curlCommand(body) {
   if (apiKey()) parts.push('-H "Authorization: Bearer $FC4DFS_API_KEY"');
   parts.push(json.length <= CURL_INLINE_MAX ? `--data ${shellQuote(json)}` : '--data-binary @request.json');
   const extension = { glb: 'glb', 'livelink-csv': 'csv' }[body.format] || 'json';
-  parts.push(`-o ${body.label}.${extension}`);
+  parts.push(`-o ${labelName(body.label)}.${extension}`);
   return { text: parts.join(' \\\n  '), inline: json.length <= CURL_INLINE_MAX };
 }
 
@@ -267,7 +283,7 @@ async function generate(event) {
   setBusy(true);
   resetTiming();
   document.body.dataset.state = 'generating';
-  say(`Generating ${body.label}…`);
+  say(`Generating ${labelName(body.label)}…`);
   try {
     const response = await fetch('v1/generate', {
       method: 'POST', headers: headers(true), body: JSON.stringify(body),
@@ -291,7 +307,7 @@ async function generate(event) {
     $('t-first-frame').textContent = ms(firstFrame);
     document.body.dataset.firstFrameMs = String(Math.round(firstFrame));
     document.body.dataset.state = 'playing';
-    say(`${body.label}: ${frames} frames at ${body.fps} fps.`);
+    say(`${labelName(body.label)}: ${frames} frames at ${body.fps} fps.`);
   } catch (e) {
     for (const id of ['t-total', 't-first-frame', 't-size']) $(id).textContent = '–';
     document.body.dataset.state = 'error';
@@ -345,8 +361,8 @@ async function downloadAs(format, extension) {
       method: 'POST', headers: headers(true), body: JSON.stringify(body),
     });
     if (!response.ok) throw new Error(await apiError(response));
-    saveBlob(await response.blob(), `${body.label}.${extension}`);
-    say(`Saved ${body.label}.${extension}.`);
+    saveBlob(await response.blob(), `${labelName(body.label)}.${extension}`);
+    say(`Saved ${labelName(body.label)}.${extension}.`);
   } catch (e) {
     say(e.message, 'error');
   }
@@ -399,6 +415,9 @@ function wire() {
   });
   $('neutral-mode').addEventListener('change', updateNeutralInfo);
   $('profile').addEventListener('change', updateControlHints);
+  $('mix-weight').addEventListener('input', () => {
+    $('mix-weight-value').textContent = Number($('mix-weight').value).toFixed(2);
+  });
   $('ctl-seed-new').addEventListener('click', () => {
     $('ctl-seed').value = String(Math.floor(Math.random() * 1e9));
   });
