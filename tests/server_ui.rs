@@ -162,6 +162,60 @@ async fn the_page_and_every_file_it_loads_are_served_with_types_and_cache_header
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn files_go_gzipped_to_a_client_that_accepts_gzip_with_their_own_etag() {
+    let server = server_with(config()).await;
+    let mut sent = 0;
+    let mut raw = 0;
+    for path in [
+        "/",
+        "/ui/app.js",
+        "/ui/vendor/three-0.180.0/build/three.core.min.js",
+    ] {
+        let plain = server.get(path).await;
+        assert!(plain.headers().get("content-encoding").is_none(), "{path}");
+        assert_eq!(plain.headers()["vary"], "accept-encoding");
+        let plain_tag = plain.headers()["etag"].to_str().unwrap().to_string();
+        let plain_body = plain.bytes().await.unwrap();
+        let gz = server
+            .send(Req::get(path).header("accept-encoding", "br, gzip;q=0.8"))
+            .await;
+        assert_eq!(gz.status(), 200, "{path}");
+        assert_eq!(gz.headers()["content-encoding"], "gzip", "{path}");
+        assert_eq!(gz.headers()["vary"], "accept-encoding");
+        let gz_tag = gz.headers()["etag"].to_str().unwrap().to_string();
+        assert_ne!(gz_tag, plain_tag, "{path}: one tag per encoding");
+        let body = gz.bytes().await.unwrap();
+        let mut back = Vec::new();
+        std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&body[..]), &mut back)
+            .unwrap();
+        assert_eq!(back, plain_body, "{path}: the gzip copy is the file");
+        sent += body.len();
+        raw += plain_body.len();
+        let again = server
+            .send(
+                Req::get(path)
+                    .header("accept-encoding", "gzip")
+                    .header("if-none-match", &gz_tag),
+            )
+            .await;
+        assert_eq!(again.status(), 304, "{path}");
+        let other = server
+            .send(Req::get(path).header("if-none-match", &gz_tag))
+            .await;
+        assert_eq!(
+            other.status(),
+            200,
+            "{path}: the gzip tag does not match the plain file"
+        );
+    }
+    assert!(sent * 3 < raw, "gzip sent {sent} of {raw} bytes");
+    let refused = server
+        .send(Req::get("/ui/app.js").header("accept-encoding", "gzip;q=0"))
+        .await;
+    assert!(refused.headers().get("content-encoding").is_none());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_matching_etag_is_304_without_a_body_and_unknown_files_are_json_404() {
     let server = server_with(config()).await;
     for path in ["/", "/ui/app.js"] {

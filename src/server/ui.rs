@@ -102,11 +102,24 @@ fn serve_asset(path: &str, request: &HeaderMap) -> Response {
     let Some((index, asset)) = ASSETS.iter().enumerate().find(|(_, a)| a.path == path) else {
         return ApiError::not_found("no such route").into_response();
     };
-    let etag = etag(index);
+    // the gzip copy when the client takes it (three.js: 888 KB as sent, about 230 KB gzipped)
+    let gzip = accepts_gzip(request).then(|| gzipped(index)).flatten();
+    let etag = match gzip {
+        Some(_) => gzip_etag(index),
+        None => etag(index),
+    };
     let mut response = if if_none_match(request, etag) {
         StatusCode::NOT_MODIFIED.into_response()
     } else {
-        let mut ok = asset.body.into_response();
+        let mut ok = match gzip {
+            Some(body) => {
+                let mut r = body.into_response();
+                r.headers_mut()
+                    .insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
+                r
+            }
+            None => asset.body.into_response(),
+        };
         ok.headers_mut().insert(
             header::CONTENT_TYPE,
             HeaderValue::from_static(asset.content_type),
@@ -115,6 +128,7 @@ fn serve_asset(path: &str, request: &HeaderMap) -> Response {
     };
     let headers = response.headers_mut();
     headers.insert(header::ETAG, etag.clone());
+    headers.insert(header::VARY, HeaderValue::from_static("accept-encoding"));
     headers.insert(
         header::CACHE_CONTROL,
         HeaderValue::from_static(match asset.caching {
@@ -147,6 +161,58 @@ fn if_none_match(request: &HeaderMap, etag: &HeaderValue) -> bool {
     tags.split(',')
         .map(|t| t.trim().trim_start_matches("W/"))
         .any(|t| t == "*" || t == ours)
+}
+
+/// Whether `Accept-Encoding` takes gzip (named, or `*`, with a q-value above 0).
+fn accepts_gzip(request: &HeaderMap) -> bool {
+    let Some(value) = request
+        .get(header::ACCEPT_ENCODING)
+        .and_then(|v| v.to_str().ok())
+    else {
+        return false;
+    };
+    value.split(',').any(|item| {
+        let mut parts = item.split(';');
+        let coding = parts.next().unwrap_or_default().trim();
+        let q = parts
+            .filter_map(|p| p.trim().strip_prefix("q="))
+            .find_map(|q| q.trim().parse::<f32>().ok())
+            .unwrap_or(1.0);
+        (coding.eq_ignore_ascii_case("gzip") || coding == "*") && q > 0.0
+    })
+}
+
+/// Asset `index` gzipped, compressed once on first use; `None` when gzip does not make it
+/// smaller (or failed, which cannot happen writing to memory).
+fn gzipped(index: usize) -> Option<&'static [u8]> {
+    static GZ: OnceLock<Vec<OnceLock<Option<Vec<u8>>>>> = OnceLock::new();
+    let cells = GZ.get_or_init(|| ASSETS.iter().map(|_| OnceLock::new()).collect());
+    cells
+        .get(index)?
+        .get_or_init(|| {
+            let body = ASSETS.get(index)?.body;
+            let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+            std::io::Write::write_all(&mut enc, body).ok()?;
+            let out = enc.finish().ok()?;
+            (out.len() < body.len()).then_some(out)
+        })
+        .as_deref()
+}
+
+/// The `ETag` of asset `index`'s gzip copy: its identity tag with `-gz`, so a cache that holds
+/// one encoding never revalidates it as the other.
+fn gzip_etag(index: usize) -> &'static HeaderValue {
+    static TAGS: OnceLock<Vec<HeaderValue>> = OnceLock::new();
+    let tags = TAGS.get_or_init(|| {
+        (0..ASSETS.len())
+            .map(|i| {
+                let plain = etag(i).to_str().unwrap_or("\"0\"").trim_matches('"');
+                HeaderValue::from_str(&format!("\"{plain}-gz\""))
+                    .unwrap_or(HeaderValue::from_static("\"0-gz\""))
+            })
+            .collect()
+    });
+    &tags[index]
 }
 
 /// The strong `ETag` of asset `index`: the first 128 bits of its SHA-256, computed once.
@@ -187,6 +253,35 @@ mod tests {
                 assert!(asset.path.starts_with(THREE_DIR), "{}", asset.path);
             }
         }
+    }
+
+    #[test]
+    fn gzip_is_taken_only_when_accepted_and_round_trips() {
+        let with = |v: &'static str| {
+            let mut h = HeaderMap::new();
+            h.insert(header::ACCEPT_ENCODING, HeaderValue::from_static(v));
+            accepts_gzip(&h)
+        };
+        assert!(with("gzip, deflate, br"));
+        assert!(with("br;q=1.0, GZIP;q=0.5"));
+        assert!(with("*"));
+        assert!(!with("gzip;q=0"));
+        assert!(!with("br, deflate"));
+        assert!(!accepts_gzip(&HeaderMap::new()));
+        let three = ASSETS
+            .iter()
+            .position(|a| a.path.ends_with("three.core.min.js"))
+            .unwrap();
+        let gz = gzipped(three).unwrap();
+        assert!(
+            gz.len() * 3 < ASSETS[three].body.len(),
+            "{} bytes",
+            gz.len()
+        );
+        let mut back = Vec::new();
+        std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(gz), &mut back).unwrap();
+        assert_eq!(back, ASSETS[three].body);
+        assert_ne!(gzip_etag(three), etag(three));
     }
 
     #[test]
