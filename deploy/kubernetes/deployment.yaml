@@ -58,6 +58,14 @@ spec:
             # and uncomment this variable and the volume below.
             # - name: FC4DFS_API_KEY_FILE
             #   value: /var/run/fc4dfs/api-key
+            # Neutrals of any topology (`neutral.mesh`) need the ICT Face Model Light, which the
+            # image does not ship (MIT, from ICT-FaceKit): put ict_face_light.safetensors in a
+            # ConfigMap or volume, uncomment this variable and the `face-model` volume below.
+            # Without it such requests get a 422 and everything else works.
+            # - name: FC4DFS_FACE_MODEL
+            #   value: /var/lib/fc4dfs/ict_face_light.safetensors
+            # - name: FC4DFS_FIT_CACHE
+            #   value: "32"
           livenessProbe:
             httpGet:
               path: /health
@@ -100,7 +108,13 @@ spec:
       #       - name: api-key
       #         mountPath: /var/run/fc4dfs
       #         readOnly: true
+      #       - name: face-model
+      #         mountPath: /var/lib/fc4dfs
+      #         readOnly: true
       # volumes:
       #   - name: api-key
       #     secret:
       #       secretName: fc4dfs-api-key
+      #   - name: face-model
+      #     persistentVolumeClaim:
+      #       claimName: fc4dfs-face-model
