@@ -441,3 +441,35 @@ fn parse_label_arg(text: &str) -> anyhow::Result<(String, Option<fc4dfs::core::L
         .unwrap_or_default();
     Ok((heaviest, Some(mix)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn label_arg_is_a_name_or_a_mix_whose_heaviest_label_names_it() {
+        assert_eq!(parse_label_arg("happy").unwrap(), ("happy".into(), None));
+        let (name, mix) = parse_label_arg("happy=0.4, surprise=0.6").unwrap();
+        assert_eq!(name, "surprise");
+        assert_eq!(
+            mix,
+            Some(vec![("happy".into(), 0.4), ("surprise".into(), 0.6)])
+        );
+        let err = parse_label_arg("happy=0.5,sad").unwrap_err().to_string();
+        assert!(err.contains("`sad` is not name=weight"), "{err}");
+        let err = parse_label_arg("happy=lots").unwrap_err().to_string();
+        assert!(err.contains("the weight of `happy`"), "{err}");
+    }
+
+    #[test]
+    fn timing_arg_takes_three_fractions() {
+        let t = parse_timing("0.3, 0.2,0.5").unwrap();
+        assert_eq!((t.onset, t.apex, t.offset), (0.3, 0.2, 0.5));
+        assert!(
+            parse_timing("0.3,0.7")
+                .unwrap_err()
+                .contains("onset,apex,offset")
+        );
+        assert!(parse_timing("0.3,x,0.7").unwrap_err().contains("`x`"));
+    }
+}
