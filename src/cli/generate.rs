@@ -271,7 +271,7 @@ fn write_curves(
     let header = CurveHeader {
         rig: "arkit".into(),
         model: info.name.clone(),
-        label: params.label.clone(),
+        label: params.label_text(),
         profile: params.profile.as_str().to_string(),
         fps: params.fps,
         names: ARKIT_NAMES.iter().map(|n| n.to_string()).collect(),
@@ -335,7 +335,7 @@ fn write_output(
     let (neutral, faces) = (mesh.vertices.as_slice(), &mesh.faces);
     let header = SequenceHeader {
         model: info.name.clone(),
-        label: params.label.clone(),
+        label: params.label_text(),
         profile: params.profile.as_str().to_string(),
         frames: frames.len(),
         fps: params.fps,

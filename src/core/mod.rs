@@ -94,6 +94,21 @@ pub struct GenerateParams {
 /// A mix of labels: `(name, weight)`, weights summing to 1.
 pub type LabelMix = Vec<(String, f32)>;
 
+impl GenerateParams {
+    /// The label as answers name it: the label, or a mix as `happy=0.6,surprise=0.4` (the
+    /// command line's syntax).
+    pub fn label_text(&self) -> String {
+        match &self.controls.mix {
+            Some(mix) => mix
+                .iter()
+                .map(|(name, w)| format!("{name}={w}"))
+                .collect::<Vec<_>>()
+                .join(","),
+            None => self.label.clone(),
+        }
+    }
+}
+
 /// The controls of a request (DESIGN section 10). Absent parts take the training mean, or,
 /// with `seed`, a draw from the training distribution with that seed.
 #[derive(Debug, Clone, Default, PartialEq)]

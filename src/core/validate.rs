@@ -356,6 +356,24 @@ fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
 mod tests {
     use super::*;
 
+    #[test]
+    fn a_mix_is_named_in_the_command_line_syntax() {
+        let mut p = GenerateParams {
+            label: "happy".into(),
+            profile: Profile::Return,
+            frames: 10,
+            fps: 30.0,
+            neutral: None,
+            intensity: 1.0,
+            output: OutputKind::Positions,
+            include_landmarks: false,
+            controls: ControlParams::default(),
+        };
+        assert_eq!(p.label_text(), "happy");
+        p.controls.mix = Some(vec![("happy".into(), 0.6), ("surprise".into(), 0.4)]);
+        assert_eq!(p.label_text(), "happy=0.6,surprise=0.4");
+    }
+
     fn info() -> ModelInfo {
         ModelInfo {
             name: "t".into(),

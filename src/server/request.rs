@@ -815,7 +815,7 @@ pub fn prepare(
     let (frames, fps, output) = (params.frames, params.fps, params.output);
     let header = SequenceHeader {
         model: info.name.clone(),
-        label: params.label.clone(),
+        label: params.label_text(),
         profile: params.profile.as_str().to_string(),
         frames,
         fps,
@@ -905,7 +905,7 @@ fn prepare_retarget(
     generator.validate(&params)?;
     let header = SequenceHeader {
         model: info.name.clone(),
-        label: params.label.clone(),
+        label: params.label_text(),
         profile: params.profile.as_str().to_string(),
         frames: params.frames,
         fps: params.fps,
