@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use super::e2e::{EvalError, label_means, model_err, offset_trajectory};
 use super::metrics::{MeanStd, accumulate_point_errors};
-use crate::data::controls::{ControlStats, Controls, Timing};
+use crate::data::controls::{ControlStats, Controls};
 use crate::data::motion::MotionConfig;
 use crate::data::{Dataset, Profile, Split};
 use crate::nn::fc_lstm::LandmarkNormalizer;
@@ -206,7 +206,7 @@ impl ControlAwareMean {
             let info = ds.sequences()[seq];
             let Some(c) = ds.controls(seq) else { continue };
             // canonical time q is sequence time p = warp(mean -> this sequence)(q)
-            let to_seq = timing_warp_between(&stats.mean_controls(info.profile).timing, &c.timing);
+            let to_seq = TimeWarp::between(&stats.mean_controls(info.profile).timing, &c.timing);
             let times: Vec<f32> = grid
                 .iter()
                 .map(|&q| to_seq.map_or(q, |w| w.apply(q)).clamp(0.0, 1.0))
@@ -258,7 +258,7 @@ impl ControlAwareMean {
             ))
         })?;
         let to_mean =
-            timing_warp_between(&controls.timing, &self.stats.mean_controls(profile).timing);
+            TimeWarp::between(&controls.timing, &self.stats.mean_controls(profile).timing);
         let frames = (0..n)
             .map(|t| {
                 let p = t as f32 / (n - 1) as f32;
@@ -279,12 +279,6 @@ impl ControlAwareMean {
             .collect();
         Ok(frames)
     }
-}
-
-/// The warp of relative time taking timing `from`'s phase boundaries to `to`'s.
-fn timing_warp_between(from: &Timing, to: &Timing) -> Option<TimeWarp> {
-    let knots = |t: &Timing| [t.onset, t.onset + t.apex];
-    TimeWarp::new(knots(from), knots(to))
 }
 
 fn control_aware_predictions(

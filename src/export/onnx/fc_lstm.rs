@@ -16,7 +16,7 @@ use crate::data::controls::N_CONTROLS;
 use crate::nn::landmarks::LandmarkError;
 use crate::nn::landmarks::Variant;
 use crate::nn::landmarks::fc_lstm::{Conditioning, LandmarkGeneratorConfig};
-use crate::nn::landmarks::pos_enc::{TimeWarp, check_length, relative_position};
+use crate::nn::landmarks::pos_enc::{TimeWarp, step_positions};
 
 /// The dynamic batch dimension of the step (sequences stepped together).
 pub const BATCH: Dim = Dim::Named("batch");
@@ -30,15 +30,8 @@ pub fn progress(
     fps: f32,
     warp: Option<&TimeWarp>,
 ) -> Result<Vec<[f32; 3]>, OnnxExportError> {
-    let invalid = |e: LandmarkError| OnnxExportError::Unsupported(format!("progress: {e}"));
-    check_length(n, fps).map_err(invalid)?;
-    let at = |k: usize| -> Result<f32, OnnxExportError> {
-        let p = relative_position(k, n, fps).map_err(invalid)?;
-        Ok(warp.map_or(p, |w| w.apply(p)))
-    };
-    (1..n)
-        .map(|t| Ok([at(t - 1)?, at(t)?, at(t + 1)?]))
-        .collect()
+    step_positions(n, fps, warp)
+        .map_err(|e: LandmarkError| OnnxExportError::Unsupported(format!("progress: {e}")))
 }
 
 /// The step graph of `variant` (`fc` or `lstm`) sized by `cfg`.

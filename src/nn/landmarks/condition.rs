@@ -7,7 +7,7 @@ use super::LandmarkError;
 use super::fc_lstm::LandmarkGeneratorConfig;
 use super::pos_enc::TimeWarp;
 use crate::data::Profile;
-use crate::data::controls::{ControlStats, Controls, N_CONTROLS, Timing};
+use crate::data::controls::{ControlStats, Controls, N_CONTROLS};
 
 /// One sequence's conditioning.
 #[derive(Debug, Clone, PartialEq)]
@@ -88,9 +88,7 @@ pub fn timing_warp(
     profile: Profile,
     controls: &Controls,
 ) -> Option<TimeWarp> {
-    let knots = |t: &Timing| [t.onset, t.onset + t.apex];
-    let mean = stats.mean_controls(profile).timing;
-    TimeWarp::new(knots(&controls.timing), knots(&mean))
+    TimeWarp::between(&controls.timing, &stats.mean_controls(profile).timing)
 }
 
 /// Checks `conds` against `cfg` (a batch of `batch`) and builds their tensors.

@@ -16,6 +16,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
 use super::LandmarkError;
+use crate::data::controls::Timing;
 
 /// Checks `n >= 2` and a finite, positive frame rate.
 pub fn check_length(n: usize, fps: f32) -> Result<(), LandmarkError> {
@@ -99,15 +100,9 @@ impl PositionalEncoding {
         warps: &[Option<TimeWarp>],
         device: &Device,
     ) -> Result<Tensor, LandmarkError> {
-        let mut data = Vec::with_capacity(warps.len() * (n - 1) * 3 * self.dim);
-        for w in warps {
-            data.extend(self.step_rows(n, fps, w.as_ref())?);
-        }
-        Ok(Tensor::from_vec(
-            data,
-            (warps.len(), n - 1, 3 * self.dim),
-            device,
-        )?)
+        per_sequence(warps, n, 3 * self.dim, device, |w| {
+            self.step_rows(n, fps, w)
+        })
     }
 
     fn step_rows(
@@ -116,13 +111,11 @@ impl PositionalEncoding {
         fps: f32,
         warp: Option<&TimeWarp>,
     ) -> Result<Vec<f32>, LandmarkError> {
-        check_length(n, fps)?;
         let width = 3 * self.dim;
+        let positions = step_positions(n, fps, warp)?;
         let mut data = vec![0f32; (n - 1) * width];
-        for t in 1..n {
-            let row = &mut data[(t - 1) * width..t * width];
-            for (k, frame) in [t - 1, t, t + 1].into_iter().enumerate() {
-                let p = warp_position(relative_position(frame, n, fps)?, warp);
+        for (row, triple) in data.chunks_exact_mut(width).zip(&positions) {
+            for (k, &p) in triple.iter().enumerate() {
                 self.encode_into(p, &mut row[k * self.dim..(k + 1) * self.dim]);
             }
         }
@@ -149,15 +142,9 @@ impl PositionalEncoding {
         warps: &[Option<TimeWarp>],
         device: &Device,
     ) -> Result<Tensor, LandmarkError> {
-        let mut data = Vec::with_capacity(warps.len() * (n - 1) * (1 + self.dim));
-        for w in warps {
-            data.extend(self.frame_rows(n, fps, w.as_ref())?);
-        }
-        Ok(Tensor::from_vec(
-            data,
-            (warps.len(), n - 1, 1 + self.dim),
-            device,
-        )?)
+        per_sequence(warps, n, 1 + self.dim, device, |w| {
+            self.frame_rows(n, fps, w)
+        })
     }
 
     fn frame_rows(
@@ -202,6 +189,13 @@ impl TimeWarp {
         (ok(from) && ok(to) && from != to).then_some(Self { from, to })
     }
 
+    /// The warp taking timing `from`'s phase boundaries (end of the rise, end of the apex) to
+    /// `to`'s; `None` when they are equal or not increasing.
+    pub fn between(from: &Timing, to: &Timing) -> Option<Self> {
+        let knots = |t: &Timing| [t.onset, t.onset + t.apex];
+        Self::new(knots(from), knots(to))
+    }
+
     /// Warped relative time of `p`.
     pub fn apply(&self, p: f32) -> f32 {
         let xs = [0.0, self.from[0], self.from[1], 1.0];
@@ -215,6 +209,41 @@ impl TimeWarp {
 
 fn warp_position(p: f32, warp: Option<&TimeWarp>) -> f32 {
     warp.map_or(p, |w| w.apply(p))
+}
+
+/// Per step t = 1..n-1, the (warped) relative positions of frames t-1, t and t+1: what the
+/// step table encodes, and the FC-LSTM step graph's `progress` input.
+pub fn step_positions(
+    n: usize,
+    fps: f32,
+    warp: Option<&TimeWarp>,
+) -> Result<Vec<[f32; 3]>, LandmarkError> {
+    check_length(n, fps)?;
+    let at = |k: usize| -> Result<f32, LandmarkError> {
+        Ok(warp_position(relative_position(k, n, fps)?, warp))
+    };
+    (1..n)
+        .map(|t| Ok([at(t - 1)?, at(t)?, at(t + 1)?]))
+        .collect()
+}
+
+/// One `[n - 1, width]` table per sequence from `rows` (of its warp), stacked: `[B, n - 1, width]`.
+fn per_sequence(
+    warps: &[Option<TimeWarp>],
+    n: usize,
+    width: usize,
+    device: &Device,
+    rows: impl Fn(Option<&TimeWarp>) -> Result<Vec<f32>, LandmarkError>,
+) -> Result<Tensor, LandmarkError> {
+    let mut data = Vec::with_capacity(warps.len() * n.saturating_sub(1) * width);
+    for w in warps {
+        data.extend(rows(w.as_ref())?);
+    }
+    Ok(Tensor::from_vec(
+        data,
+        (warps.len(), n.saturating_sub(1), width),
+        device,
+    )?)
 }
 
 #[derive(Debug, Clone)]
