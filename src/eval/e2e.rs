@@ -91,41 +91,65 @@ type Trajectory = Vec<Vec<[f32; 3]>>;
 /// Running sums of a trajectory and how many were added.
 type TrajectorySum = (Vec<Vec<[f64; 3]>>, usize);
 
-/// Mean training landmark-displacement trajectory per (label, profile) at `n` frames.
-pub(crate) fn label_means(
-    ds: &Dataset,
-    n: usize,
-) -> Result<BTreeMap<(usize, Profile), Trajectory>, EvalError> {
-    let mut sums: BTreeMap<(usize, Profile), TrajectorySum> = BTreeMap::new();
-    for seq in ds.split(Split::Train) {
-        let info = ds.sequences()[seq];
-        let lms = ds.sample_landmarks(seq, n)?;
-        let entry = sums
-            .entry((info.label, info.profile))
-            .or_insert_with(|| (vec![vec![[0.0; 3]; lms[0].len()]; n], 0));
-        for (t, frame) in lms.iter().enumerate() {
+/// Per (label, profile), the mean of landmark-displacement trajectories (each frame minus the
+/// trajectory's frame 0, scaled by a weight).
+#[derive(Default)]
+pub(crate) struct TrajectoryMeans {
+    sums: BTreeMap<(usize, Profile), TrajectorySum>,
+}
+
+impl TrajectoryMeans {
+    /// Adds `frames`' displacements from `frames[0]`, times `scale`, to `key`'s sum.
+    pub(crate) fn add(&mut self, key: (usize, Profile), frames: &[Vec<[f32; 3]>], scale: f64) {
+        let Some(first) = frames.first() else { return };
+        let entry = self
+            .sums
+            .entry(key)
+            .or_insert_with(|| (vec![vec![[0.0; 3]; first.len()]; frames.len()], 0));
+        for (t, frame) in frames.iter().enumerate() {
             for (j, p) in frame.iter().enumerate() {
                 for k in 0..3 {
-                    entry.0[t][j][k] += f64::from(p[k] - lms[0][j][k]);
+                    entry.0[t][j][k] += f64::from(p[k] - first[j][k]) * scale;
                 }
             }
         }
         entry.1 += 1;
     }
-    Ok(sums
-        .into_iter()
-        .map(|(key, (sum, count))| {
-            let mean = sum
-                .into_iter()
-                .map(|f| {
-                    f.into_iter()
-                        .map(|p| p.map(|x| (x / count as f64) as f32))
-                        .collect()
-                })
-                .collect();
-            (key, mean)
-        })
-        .collect())
+
+    /// The mean trajectory of every key.
+    pub(crate) fn finish(self) -> BTreeMap<(usize, Profile), Trajectory> {
+        self.sums
+            .into_iter()
+            .map(|(key, (sum, count))| {
+                let mean = sum
+                    .into_iter()
+                    .map(|f| {
+                        f.into_iter()
+                            .map(|p| p.map(|x| (x / count as f64) as f32))
+                            .collect()
+                    })
+                    .collect();
+                (key, mean)
+            })
+            .collect()
+    }
+}
+
+/// Mean training landmark-displacement trajectory per (label, profile) at `n` frames.
+pub(crate) fn label_means(
+    ds: &Dataset,
+    n: usize,
+) -> Result<BTreeMap<(usize, Profile), Trajectory>, EvalError> {
+    let mut means = TrajectoryMeans::default();
+    for seq in ds.split(Split::Train) {
+        let info = ds.sequences()[seq];
+        means.add(
+            (info.label, info.profile),
+            &ds.sample_landmarks(seq, n)?,
+            1.0,
+        );
+    }
+    Ok(means.finish())
 }
 
 /// A displacement trajectory added to starting points `lm0`: the label-mean prediction.

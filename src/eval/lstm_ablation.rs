@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
-use super::e2e::{EvalError, label_means, model_err, offset_trajectory};
+use super::e2e::{EvalError, TrajectoryMeans, label_means, model_err, offset_trajectory};
 use super::metrics::{MeanStd, accumulate_point_errors};
 use crate::data::controls::{ControlStats, Controls};
 use crate::data::motion::MotionConfig;
@@ -49,9 +49,6 @@ impl ControlsMode {
         }
     }
 }
-
-/// Running sums of a trajectory and how many were added.
-type TrajectorySum = (Vec<Vec<[f64; 3]>>, usize);
 
 /// Points of the control-aware label-mean's canonical trajectories over [0, 1].
 const CANONICAL_STEPS: usize = 241;
@@ -201,45 +198,25 @@ impl ControlAwareMean {
         let grid: Vec<f32> = (0..CANONICAL_STEPS)
             .map(|j| j as f32 / (CANONICAL_STEPS - 1) as f32)
             .collect();
-        let mut sums: BTreeMap<(usize, Profile), TrajectorySum> = BTreeMap::new();
+        let mut means = TrajectoryMeans::default();
         for &seq in &train {
             let info = ds.sequences()[seq];
             let Some(c) = ds.controls(seq) else { continue };
-            // canonical time q is sequence time p = warp(mean -> this sequence)(q)
+            // canonical time q is sequence time p = warp(mean -> this sequence)(q); q = 0 is
+            // p = 0, so frame 0 is the neutral the displacements are taken from
             let to_seq = TimeWarp::between(&stats.mean_controls(info.profile).timing, &c.timing);
             let times: Vec<f32> = grid
                 .iter()
                 .map(|&q| to_seq.map_or(q, |w| w.apply(q)).clamp(0.0, 1.0))
                 .collect();
-            let lms = ds.landmarks_at_times(seq, &times)?;
-            let base = ds.landmarks_at_times(seq, &[0.0])?;
-            let entry = sums
-                .entry((info.label, info.profile))
-                .or_insert_with(|| (vec![vec![[0.0; 3]; base[0].len()]; CANONICAL_STEPS], 0));
-            let k = 1.0 / f64::from(c.intensity.max(1e-3));
-            for (t, frame) in lms.iter().enumerate() {
-                for (j, p) in frame.iter().enumerate() {
-                    for d in 0..3 {
-                        entry.0[t][j][d] += f64::from(p[d] - base[0][j][d]) * k;
-                    }
-                }
-            }
-            entry.1 += 1;
+            let scale = 1.0 / f64::from(c.intensity.max(1e-3));
+            means.add(
+                (info.label, info.profile),
+                &ds.landmarks_at_times(seq, &times)?,
+                scale,
+            );
         }
-        let canonical = sums
-            .into_iter()
-            .map(|(key, (sum, count))| {
-                let mean = sum
-                    .into_iter()
-                    .map(|f| {
-                        f.into_iter()
-                            .map(|p| p.map(|x| (x / count as f64) as f32))
-                            .collect()
-                    })
-                    .collect();
-                (key, mean)
-            })
-            .collect();
+        let canonical = means.finish();
         Ok(Self { canonical, stats })
     }
 
