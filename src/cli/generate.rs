@@ -431,14 +431,7 @@ fn parse_label_arg(text: &str) -> anyhow::Result<(String, Option<fc4dfs::core::L
             .map_err(|e| anyhow::anyhow!("--label: the weight of `{name}`: {e}"))?;
         mix.push((name.trim().to_string(), w));
     }
-    let heaviest = mix
-        .iter()
-        .fold(None::<&(String, f32)>, |best, e| match best {
-            Some(b) if b.1 >= e.1 => Some(b),
-            _ => Some(e),
-        })
-        .map(|e| e.0.clone())
-        .unwrap_or_default();
+    let heaviest = fc4dfs::core::heaviest_label(&mix).unwrap_or_default();
     Ok((heaviest, Some(mix)))
 }
 

@@ -94,6 +94,17 @@ pub struct GenerateParams {
 /// A mix of labels: `(name, weight)`, weights summing to 1.
 pub type LabelMix = Vec<(String, f32)>;
 
+/// The label a mix is reported under: its heaviest (the first of equal weights); `None` for an
+/// empty mix.
+pub fn heaviest_label(mix: &[(String, f32)]) -> Option<String> {
+    mix.iter()
+        .fold(None::<&(String, f32)>, |best, e| match best {
+            Some(b) if b.1 >= e.1 => Some(b),
+            _ => Some(e),
+        })
+        .map(|e| e.0.clone())
+}
+
 impl GenerateParams {
     /// The label as answers name it: the label, or a mix as `happy=0.6,surprise=0.4` (the
     /// command line's syntax).

@@ -514,16 +514,9 @@ fn parse_label(
         LabelInput::Name(name) => Ok((name, None)),
         LabelInput::Mix(map) => {
             let mix: Vec<(String, f32)> = map.into_iter().collect();
-            let heaviest = mix
-                .iter()
-                .fold(None::<&(String, f32)>, |best, e| match best {
-                    Some(b) if b.1 >= e.1 => Some(b),
-                    _ => Some(e),
-                })
-                .map(|e| e.0.clone())
-                .ok_or_else(|| {
-                    ApiError::validation("label", "a label mix needs at least one label")
-                })?;
+            let heaviest = crate::core::heaviest_label(&mix).ok_or_else(|| {
+                ApiError::validation("label", "a label mix needs at least one label")
+            })?;
             Ok((heaviest, Some(mix)))
         }
     }
