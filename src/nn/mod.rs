@@ -24,3 +24,21 @@ pub mod fc_lstm {
 pub mod lstm_baselines {
     pub use super::landmarks::{LandmarkGenerator, LandmarkModel};
 }
+
+/// Helpers of the networks' unit tests.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use candle_core::Tensor;
+
+    /// The largest absolute difference between two tensors of one shape.
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+}

@@ -289,6 +289,7 @@ fn from_eigen(values: &[f64], vectors: &[Vec<f64>], f: impl Fn(f64) -> f64) -> R
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::max_abs_diff;
 
     fn apply(parts: &[Tensor; 4], x: &Tensor) -> Tensor {
         x.broadcast_sub(&parts[0])
@@ -298,17 +299,6 @@ mod tests {
             .matmul(&parts[2])
             .unwrap()
             .broadcast_add(&parts[3])
-            .unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
             .unwrap()
     }
 
@@ -330,7 +320,7 @@ mod tests {
         assert_eq!(parts[2].dims(), [inputs, outputs]);
         let x = Tensor::randn(0f32, 1.0, (5, inputs), &dev).unwrap();
         let want = x.matmul(&w).unwrap().broadcast_add(&b).unwrap();
-        let err = max_diff(&apply(&parts, &x), &want);
+        let err = max_abs_diff(&apply(&parts, &x), &want);
         assert!(err < 1e-3, "full-rank fit: {err}");
     }
 
@@ -365,7 +355,7 @@ mod tests {
         assert_eq!(exact[1].dims()[1], 2);
         let probe = Tensor::randn(0f32, 1.0, (7, inputs), &dev).unwrap();
         let want = probe.matmul(&w).unwrap();
-        assert!(max_diff(&apply(&exact, &probe), &want) < 1e-2);
+        assert!(max_abs_diff(&apply(&exact, &probe), &want) < 1e-2);
         // more components than the fitted values' rank: still 2
         assert_eq!(fit.fit(8, 0.0).unwrap()[1].dims()[1], 2);
         // rank 1 keeps the strong direction: the error is the weak one's size
@@ -375,9 +365,9 @@ mod tests {
             .unwrap()
             .matmul(&(v.narrow(0, 1, 1).unwrap() * 0.1).unwrap())
             .unwrap();
-        let err = max_diff(&apply(&one, &probe), &want);
+        let err = max_abs_diff(&apply(&one, &probe), &want);
         let weak_out = probe.matmul(&weak).unwrap();
-        let weak_size = max_diff(&weak_out, &weak_out.zeros_like().unwrap());
+        let weak_size = max_abs_diff(&weak_out, &weak_out.zeros_like().unwrap());
         assert!(err < 1.5 * weak_size + 1e-3, "{err} vs {weak_size}");
     }
 
@@ -449,7 +439,7 @@ mod tests {
             assert_eq!(features.dims(), [t, 2 * inputs]);
             // [x, c x]
             let second = features.narrow(1, inputs, inputs).unwrap();
-            assert!(max_diff(&second, &(&x * f64::from(c)).unwrap()) < 1e-6);
+            assert!(max_abs_diff(&second, &(&x * f64::from(c)).unwrap()) < 1e-6);
             plain.push(&x, &y).unwrap();
             bilinear.push(&features, &y).unwrap();
         }
@@ -458,14 +448,18 @@ mod tests {
         let want = truth(&probe, c);
         let parts = bilinear.fit(2 * inputs, 0.0).unwrap();
         let got = apply(&parts, &identity_features(&probe, &code).unwrap());
-        assert!(max_diff(&got, &want) < 1e-2, "{}", max_diff(&got, &want));
+        assert!(
+            max_abs_diff(&got, &want) < 1e-2,
+            "{}",
+            max_abs_diff(&got, &want)
+        );
         // one map for every face cannot: its error is of the size of the identity term
         let flat = apply(&plain.fit(inputs, 0.0).unwrap(), &probe);
-        assert!(max_diff(&flat, &want) > 0.1);
+        assert!(max_abs_diff(&flat, &want) > 0.1);
         // no modes: the features are the displacements themselves
         let none = Tensor::zeros((1, 0), DType::F32, &dev).unwrap();
         assert_eq!(
-            max_diff(&identity_features(&probe, &none).unwrap(), &probe),
+            max_abs_diff(&identity_features(&probe, &none).unwrap(), &probe),
             0.0
         );
     }

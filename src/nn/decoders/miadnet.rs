@@ -966,6 +966,7 @@ fn encoder_channels(filters: &[usize]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::max_abs_diff;
 
     /// A 4-level grid hierarchy of 14x12 -> 7x6 -> 4x3 -> 2x2 (168, 42, 12, 4 vertices).
     fn hierarchy() -> (Arc<MeshHierarchy>, Vec<[f32; 3]>) {
@@ -997,17 +998,6 @@ mod tests {
         let lm0 = Tensor::randn(0f32, 1.0, (5, 3), &dev).unwrap();
         let delta = Tensor::randn(0f32, 0.3, (frames, 5, 3), &dev).unwrap();
         (neutral, lm0, delta)
-    }
-
-    fn diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap()
     }
 
     #[test]
@@ -1046,12 +1036,15 @@ mod tests {
         let bound = model.bind_landmarks(feats.clone(), &lm0).unwrap();
         assert!(bound.landmark_part.is_some());
         let plain = model.decode(&feats, &delta, &lm0).unwrap();
-        assert!(diff(&plain, &model.decode(&bound, &delta, &lm0).unwrap()) < 1e-6);
+        assert!(max_abs_diff(&plain, &model.decode(&bound, &delta, &lm0).unwrap()) < 1e-6);
         // another neutral's landmarks: the bound share must not be reused
         let other = (&lm0 + 0.5).unwrap();
         let fresh = model.decode(&feats, &delta, &other).unwrap();
-        assert!(diff(&fresh, &plain) > 1e-4, "lm0 changes the output");
-        assert!(diff(&fresh, &model.decode(&bound, &delta, &other).unwrap()) < 1e-6);
+        assert!(
+            max_abs_diff(&fresh, &plain) > 1e-4,
+            "lm0 changes the output"
+        );
+        assert!(max_abs_diff(&fresh, &model.decode(&bound, &delta, &other).unwrap()) < 1e-6);
         assert!(matches!(
             model.bind_landmarks(feats, &delta),
             Err(DecoderError::Input(_))
@@ -1077,9 +1070,9 @@ mod tests {
                 .to_scalar::<f32>()
                 .unwrap();
             assert!(
-                diff(&a, &b) <= 1e-5 * (1.0 + scale),
+                max_abs_diff(&a, &b) <= 1e-5 * (1.0 + scale),
                 "{variant}: {}",
-                diff(&a, &b)
+                max_abs_diff(&a, &b)
             );
             assert_eq!(
                 frozen.dense_decode_flops_per_frame(),
@@ -1129,7 +1122,7 @@ mod tests {
                 skip_parts: vec![],
                 ..feats.clone()
             };
-            assert!(diff(&out, &model.decode(&lazy, &delta, &lm0).unwrap()) < 1e-6);
+            assert!(max_abs_diff(&out, &model.decode(&lazy, &delta, &lm0).unwrap()) < 1e-6);
             assert_eq!(out.dims(), &[3, 168, 3]);
             let dims: Vec<Vec<usize>> = levels.iter().map(|t| t.dims().to_vec()).collect();
             assert_eq!(
@@ -1144,7 +1137,7 @@ mod tests {
             );
             let meshes = model.decode_meshes(&feats, &delta, &lm0).unwrap();
             assert!(
-                diff(
+                max_abs_diff(
                     &(meshes - &out).unwrap(),
                     &neutral
                         .unsqueeze(0)
@@ -1173,17 +1166,20 @@ mod tests {
             )
         };
         let (base, mesh_changed, lm_changed) = outputs(Variant::Miad);
-        assert!(diff(&base, &mesh_changed) > 1e-4, "miad ignores M_0");
-        assert!(diff(&base, &lm_changed) > 1e-4, "miad ignores lm_0");
+        assert!(
+            max_abs_diff(&base, &mesh_changed) > 1e-4,
+            "miad ignores M_0"
+        );
+        assert!(max_abs_diff(&base, &lm_changed) > 1e-4, "miad ignores lm_0");
         let (base, mesh_changed, lm_changed) = outputs(Variant::S2d);
-        assert_eq!(diff(&base, &mesh_changed), 0.0);
-        assert_eq!(diff(&base, &lm_changed), 0.0);
+        assert_eq!(max_abs_diff(&base, &mesh_changed), 0.0);
+        assert_eq!(max_abs_diff(&base, &lm_changed), 0.0);
         let (base, mesh_changed, lm_changed) = outputs(Variant::S2dLmn);
-        assert_eq!(diff(&base, &mesh_changed), 0.0);
-        assert!(diff(&base, &lm_changed) > 1e-4);
+        assert_eq!(max_abs_diff(&base, &mesh_changed), 0.0);
+        assert!(max_abs_diff(&base, &lm_changed) > 1e-4);
         let (base, mesh_changed, lm_changed) = outputs(Variant::S2dMeshn);
-        assert!(diff(&base, &mesh_changed) > 1e-4);
-        assert_eq!(diff(&base, &lm_changed), 0.0);
+        assert!(max_abs_diff(&base, &mesh_changed) > 1e-4);
+        assert_eq!(max_abs_diff(&base, &lm_changed), 0.0);
     }
 
     #[test]
@@ -1241,13 +1237,13 @@ mod tests {
         let b = loaded
             .decode(&loaded.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
-        assert_eq!(diff(&a, &b), 0.0);
+        assert_eq!(max_abs_diff(&a, &b), 0.0);
         // a fresh model (different random init) differs, so the equality above is meaningful
         let (other, _) = MiadNet::fresh(small_config(Variant::Miad), h).unwrap();
         let c = other
             .decode(&other.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
-        assert!(diff(&a, &c) > 1e-5);
+        assert!(max_abs_diff(&a, &c) > 1e-5);
     }
 
     #[test]
@@ -1287,7 +1283,11 @@ mod tests {
             .unwrap()
             .reshape((3, 168, 3))
             .unwrap();
-        assert!(diff(&lin, &want) < 1e-4, "{}", diff(&lin, &want));
+        assert!(
+            max_abs_diff(&lin, &want) < 1e-4,
+            "{}",
+            max_abs_diff(&lin, &want)
+        );
         // the same parts as a standalone prior decode the same; parts that do not fit are refused
         let standalone = LinearPrior::from_parts(
             [mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()],
@@ -1297,7 +1297,7 @@ mod tests {
         let alone = standalone
             .decode(&standalone.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
-        assert_eq!(diff(&alone, &lin), 0.0);
+        assert_eq!(max_abs_diff(&alone, &lin), 0.0);
         assert!(
             LinearPrior::from_parts(
                 [mu_l.clone(), coef.clone(), basis.t().unwrap(), mu_m.clone()],
@@ -1305,7 +1305,10 @@ mod tests {
             )
             .is_err()
         );
-        assert!(diff(&full, &lin) > 1e-5, "the network adds a residual");
+        assert!(
+            max_abs_diff(&full, &lin) > 1e-5,
+            "the network adds a residual"
+        );
         // the prior is frozen: no gradient reaches it, every other parameter gets one
         let target = Tensor::randn(0f32, 1.0, full.dims(), &dev).unwrap();
         let grads = (&full - target)
@@ -1331,7 +1334,7 @@ mod tests {
         let again = loaded
             .decode(&loaded.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
-        assert_eq!(diff(&full, &again), 0.0);
+        assert_eq!(max_abs_diff(&full, &again), 0.0);
         // with the output conv zeroed (the training start), the model is the prior exactly
         for (name, var) in vars.data().lock().unwrap().iter() {
             if name.starts_with("out.") {
@@ -1339,7 +1342,7 @@ mod tests {
             }
         }
         let zeroed = model.decode(&feats, &delta, &lm0).unwrap();
-        assert!(diff(&zeroed, &lin) < 1e-6);
+        assert!(max_abs_diff(&zeroed, &lin) < 1e-6);
         // a prior needs the miad-lp variant and the variant needs a prior
         assert!(MiadNet::fresh(small_config(Variant::MiadLp), h.clone()).is_err());
         let lp_miad = MiadConfig {
@@ -1400,10 +1403,10 @@ mod tests {
                 .reshape((2, 168, 3))
                 .unwrap()
         };
-        assert!(diff(&decode(&neutral), &want(1.0)) < 1e-3);
+        assert!(max_abs_diff(&decode(&neutral), &want(1.0)) < 1e-3);
         let big = (&neutral * 3.0).unwrap();
-        assert!(diff(&decode(&big), &want(3.0)) < 1e-3);
-        assert!(diff(&decode(&big), &decode(&neutral)) > 1e-3);
+        assert!(max_abs_diff(&decode(&big), &want(3.0)) < 1e-3);
+        assert!(max_abs_diff(&decode(&big), &decode(&neutral)) > 1e-3);
         // the full model adds the same prior, and a saved model reloads to the same outputs
         let full = model
             .decode(&model.encode(&big).unwrap(), &delta, &lm0)
@@ -1415,7 +1418,7 @@ mod tests {
         let again = loaded
             .decode(&loaded.encode(&big).unwrap(), &delta, &lm0)
             .unwrap();
-        assert_eq!(diff(&full, &again), 0.0);
+        assert_eq!(max_abs_diff(&full, &again), 0.0);
         // standalone: parts and code must agree
         let standalone = LinearPrior::from_parts(
             [mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()],
@@ -1425,7 +1428,7 @@ mod tests {
         let alone = standalone
             .decode(&standalone.encode(&big).unwrap(), &delta, &lm0)
             .unwrap();
-        assert!(diff(&alone, &decode(&big)) < 1e-6);
+        assert!(max_abs_diff(&alone, &decode(&big)) < 1e-6);
         let short = IdentityCode {
             mean: code.mean.clone(),
             directions: code.directions.narrow(0, 0, nv - 3).unwrap(),
@@ -1466,11 +1469,15 @@ mod tests {
             .unwrap()
             * 3.0)
             .unwrap();
-        assert!(diff(&got, &want) < 1e-5, "{}", diff(&got, &want));
+        assert!(
+            max_abs_diff(&got, &want) < 1e-5,
+            "{}",
+            max_abs_diff(&got, &want)
+        );
         let plain = unit
             .decode(&unit.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
-        assert!(diff(&got, &plain) > 1e-4);
+        assert!(max_abs_diff(&got, &plain) > 1e-4);
         let bad = MiadConfig {
             output_scale: 0.0,
             ..small_config(Variant::Miad)

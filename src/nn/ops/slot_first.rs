@@ -331,20 +331,10 @@ impl<'a, 'b, B: Fn(usize) -> &'b [f32]> GatherTile<'a, 'b, B> {
 #[cfg(test)]
 mod tests {
     use crate::nn::spiral_conv::MeshHierarchy;
+    use crate::nn::test_support::max_abs_diff;
     use candle_core::{Device, Tensor};
 
     use super::*;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
 
     #[test]
     fn matches_the_fused_gather_on_every_level_bias_and_activation() {
@@ -372,9 +362,9 @@ mod tests {
                         .to_scalar::<f32>()
                         .unwrap();
                     assert!(
-                        max_diff(&fused, &first) <= 1e-5 * (1.0 + scale),
+                        max_abs_diff(&fused, &first) <= 1e-5 * (1.0 + scale),
                         "level {level}: {}",
-                        max_diff(&fused, &first)
+                        max_abs_diff(&fused, &first)
                     );
                 }
             }
@@ -385,7 +375,7 @@ mod tests {
             let all = up
                 .apply_slot_first(&x, &w, &shared, Activation::Elu)
                 .unwrap();
-            assert!(max_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
+            assert!(max_abs_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
         }
     }
 

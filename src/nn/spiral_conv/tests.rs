@@ -1,6 +1,7 @@
 //! Tests of SpiralConv, its fused kernel against the unfused orders, and the mesh hierarchy.
 
 use super::*;
+use crate::nn::test_support::max_abs_diff;
 use candle_core::{DType, Device, Var};
 use candle_nn::VarMap;
 
@@ -22,17 +23,6 @@ fn conv_with(
         .set(&Tensor::from_slice(bias, c_out, &Device::Cpu).unwrap())
         .unwrap();
     conv
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 /// A triangle strip of 4 vertices, spiral length 3, vertex 3's last entry is padding.
@@ -133,12 +123,12 @@ fn custom_gather_forward_and_backward_match_index_select() {
             ConvOrder::Fused,
         ] {
             let y = conv.forward_with(x.as_tensor(), order).unwrap();
-            assert!(max_diff(&y, &reference) < 1e-5, "{order:?} forward");
+            assert!(max_abs_diff(&y, &reference) < 1e-5, "{order:?} forward");
             let grads = (&y * &g).unwrap().sum_all().unwrap().backward().unwrap();
-            let dx = max_diff(grads.get(&x).unwrap(), ref_grads.get(&x).unwrap());
+            let dx = max_abs_diff(grads.get(&x).unwrap(), ref_grads.get(&x).unwrap());
             assert!(dx < 1e-4, "{order:?} input grad {dx}");
             for var in map.all_vars() {
-                let d = max_diff(grads.get(&var).unwrap(), ref_grads.get(&var).unwrap());
+                let d = max_abs_diff(grads.get(&var).unwrap(), ref_grads.get(&var).unwrap());
                 assert!(d < 1e-4, "{order:?} weight grad {d}");
             }
         }
@@ -157,7 +147,7 @@ fn fused_conv_matches_reference_across_many_tiles() {
     let g = Tensor::randn(0f32, 1.0, (3, 1200, 7), &Device::Cpu).unwrap();
     let reference = conv.forward_reference(x.as_tensor()).unwrap();
     let fused = conv.forward_with(x.as_tensor(), ConvOrder::Fused).unwrap();
-    assert!(max_diff(&reference, &fused) < 1e-4);
+    assert!(max_abs_diff(&reference, &fused) < 1e-4);
     let rg = (&reference * &g)
         .unwrap()
         .sum_all()
@@ -170,11 +160,14 @@ fn fused_conv_matches_reference_across_many_tiles() {
         .unwrap()
         .backward()
         .unwrap();
-    assert!(max_diff(rg.get(&x).unwrap(), fg.get(&x).unwrap()) < 1e-4);
+    assert!(max_abs_diff(rg.get(&x).unwrap(), fg.get(&x).unwrap()) < 1e-4);
     for var in map.all_vars() {
         let (a, b) = (rg.get(&var).unwrap(), fg.get(&var).unwrap());
         let scale: f32 = a.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
-        assert!(max_diff(a, b) < 1e-5 * scale.max(1.0) * 10.0, "weight grad");
+        assert!(
+            max_abs_diff(a, b) < 1e-5 * scale.max(1.0) * 10.0,
+            "weight grad"
+        );
     }
     // deterministic: the same gradient twice, bit for bit
     let again = (&conv.forward(x.as_tensor()).unwrap() * &g)
@@ -185,7 +178,7 @@ fn fused_conv_matches_reference_across_many_tiles() {
         .unwrap();
     for var in map.all_vars() {
         assert_eq!(
-            max_diff(fg.get(&var).unwrap(), again.get(&var).unwrap()),
+            max_abs_diff(fg.get(&var).unwrap(), again.get(&var).unwrap()),
             0.0
         );
     }
@@ -205,10 +198,10 @@ fn split_linear_parts_equal_concatenated_conv() {
     let pa = conv.linear_part(a, 0..3).unwrap();
     let pb = conv.linear_part(b, 3..5).unwrap();
     let split = conv.finish(&pa.broadcast_add(&pb).unwrap()).unwrap();
-    assert!(max_diff(&full, &split) < 1e-5);
+    assert!(max_abs_diff(&full, &split) < 1e-5);
     // the fused join (identity part folded into a per-vertex bias) and its gradients
     let fused = conv.forward_joined(a, &pb).unwrap();
-    assert!(max_diff(&full, &fused) < 1e-5);
+    assert!(max_abs_diff(&full, &fused) < 1e-5);
     let g = Tensor::randn(0f32, 1.0, (3, 30, 4), &Device::Cpu).unwrap();
     let gf = (&full * &g).unwrap().sum_all().unwrap().backward().unwrap();
     let gj = (&fused * &g)
@@ -223,7 +216,7 @@ fn split_linear_parts_equal_concatenated_conv() {
         .cloned()
         .chain(map.all_vars().iter().map(|v| v.as_tensor().clone()))
     {
-        let d = max_diff(gf.get(&t).unwrap(), gj.get(&t).unwrap());
+        let d = max_abs_diff(gf.get(&t).unwrap(), gj.get(&t).unwrap());
         assert!(d < 1e-4, "gradient differs by {d}");
         checked += 1;
     }
@@ -244,7 +237,7 @@ fn forward_up_equals_conv_of_upsampled_features() {
     let reference = conv.forward_reference(&joined).unwrap();
     let part = conv.linear_part(s, 4..6).unwrap();
     let fused = conv.forward_up(c, h.up_spiral(0), Some(&part)).unwrap();
-    assert!(max_diff(&reference, &fused) < 1e-5);
+    assert!(max_abs_diff(&reference, &fused) < 1e-5);
     let g = Tensor::randn(0f32, 1.0, (2, 120, 5), &Device::Cpu).unwrap();
     let gr = (&reference * &g)
         .unwrap()
@@ -263,7 +256,7 @@ fn forward_up_equals_conv_of_upsampled_features() {
         .cloned()
         .chain(map.all_vars().iter().map(|v| v.as_tensor().clone()))
     {
-        let d = max_diff(gr.get(&t).unwrap(), gf.get(&t).unwrap());
+        let d = max_abs_diff(gr.get(&t).unwrap(), gf.get(&t).unwrap());
         assert!(d < 1e-4, "gradient differs by {d}");
     }
     // without a join the coarse input must carry every channel
