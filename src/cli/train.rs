@@ -20,7 +20,7 @@ use fc4dfs::nn::landmarks::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer
 use fc4dfs::nn::landmarks::{ModelSpec, Variant};
 use fc4dfs::train::lstm::{LandmarkBatchSource, LstmJob, LstmTrainConfig, run_job};
 use fc4dfs::train::sources::{
-    control_stats, fit_normalizer, landmark_source, sequences_of, sequences_with_variations_of,
+    fit_normalizer, landmark_source, sequences_of, sequences_with_variations_of,
     split_for_validation,
 };
 
@@ -167,7 +167,7 @@ fn open_sources(args: &TrainLstmArgs) -> anyhow::Result<LstmSources> {
                 );
                 MotionConfig::default()
             });
-        control_stats(&ds, &train_seqs, draw)
+        ds.control_stats(&train_seqs, draw)
     };
     if !args.no_controls && controls.is_none() {
         tracing::warn!(

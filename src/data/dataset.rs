@@ -9,8 +9,8 @@
 //! holds meshes and resamples them linearly in time.
 
 use super::Profile;
-use super::controls::Controls;
-use super::motion::MotionParams;
+use super::controls::{ControlStats, Controls};
+use super::motion::{MotionConfig, MotionParams};
 use super::recipe::RecipeError;
 use super::store::{
     self, FaceModelRef, MeshStore, MixPart, SequenceKind, StoredDataset, StoredSource,
@@ -428,6 +428,16 @@ impl Dataset {
     /// The controls of a synthetic sequence (timing, asymmetry, intensity of its motion).
     pub fn controls(&self, seq: usize) -> Option<Controls> {
         self.motion(seq).map(Controls::of_motion)
+    }
+
+    /// The controls' statistics over `sequences`, with `draw` the distribution a seed draws
+    /// from; `None` when a profile has no sequence with controls (an imported dataset).
+    pub fn control_stats(&self, sequences: &[usize], draw: MotionConfig) -> Option<ControlStats> {
+        let samples: Vec<_> = sequences
+            .iter()
+            .filter_map(|&s| Some((self.sequences.get(s)?.profile, self.controls(s)?)))
+            .collect();
+        ControlStats::from_samples(&samples, draw)
     }
 
     pub fn identity_count(&self) -> usize {

@@ -185,12 +185,9 @@ struct ControlAwareMean {
 impl ControlAwareMean {
     fn fit(ds: &Dataset) -> Result<Self, EvalError> {
         let train = ds.split(Split::Train);
-        let samples: Vec<(Profile, Controls)> = train
-            .iter()
-            .filter_map(|&s| Some((ds.sequences()[s].profile, ds.controls(s)?)))
-            .collect();
-        let stats =
-            ControlStats::from_samples(&samples, MotionConfig::default()).ok_or_else(|| {
+        let stats = ds
+            .control_stats(&train, MotionConfig::default())
+            .ok_or_else(|| {
                 EvalError::Setup(
                     "the control-aware label-mean needs controls for both profiles".into(),
                 )

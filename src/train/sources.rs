@@ -9,8 +9,6 @@ use rand::{Rng, RngCore};
 
 use super::decoder::{DecoderTrainError, FrameBatch, FrameBatchSource};
 use super::lstm::{FnSource, LandmarkBatchSource, SampleError, SampledLandmarks};
-use crate::data::controls::ControlStats;
-use crate::data::motion::MotionConfig;
 use crate::data::{DataError, Dataset, Split};
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use crate::nn::landmarks::{Condition, LandmarkError};
@@ -69,20 +67,6 @@ pub fn condition_of(ds: &Dataset, seq: usize) -> Result<Condition, DataError> {
         profile: info.profile,
         controls: ds.controls(seq),
     })
-}
-
-/// The controls' statistics over `sequences` (for a generator conditioned on them), with the
-/// pure sequences' distribution to draw from; `None` for a dataset without controls.
-pub fn control_stats(
-    ds: &Dataset,
-    sequences: &[usize],
-    draw: MotionConfig,
-) -> Option<ControlStats> {
-    let samples: Vec<_> = sequences
-        .iter()
-        .filter_map(|&s| Some((ds.sequences().get(s)?.profile, ds.controls(s)?)))
-        .collect();
-    ControlStats::from_samples(&samples, draw)
 }
 
 /// The landmark normaliser fitted on the neutral landmarks of `identities`.
