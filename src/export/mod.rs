@@ -19,7 +19,7 @@ use utoipa::ToSchema;
 pub struct SequenceHeader {
     /// Name of the model (bundle) that generated the sequence.
     pub model: String,
-    /// Expression label.
+    /// Expression label, or a label mix as `happy=0.6,surprise=0.4`.
     pub label: String,
     /// Motion profile: `return` or `hold`.
     pub profile: String,
