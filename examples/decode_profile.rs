@@ -3,7 +3,8 @@
 //! `cargo run --release --example decode_profile [BUNDLE] [BATCH SECONDS]`: with a batch and a
 //! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16.
 //! A duration `#N` makes exactly N calls (for instruction counts under callgrind).
-//! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare.
+//! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare;
+//! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone.
 
 use std::time::Instant;
 
@@ -29,7 +30,19 @@ fn main() -> anyhow::Result<()> {
     let norm = &bundle.normalizer;
     let lm0 = Tensor::from_vec(norm.normalize_flat(&lm), (lm.len(), 3), &Device::Cpu)?;
     let features = generator.identity_features(template)?;
-    let decoder = bundle.decoder.as_dyn();
+    // `FC4DFS_PRIOR_ONLY=1`: a miad-lp's linear prior alone (its share of the decode)
+    let prior = match &bundle.decoder {
+        fc4dfs::bundle::model::Decoder::Miad(m)
+            if std::env::var_os("FC4DFS_PRIOR_ONLY").is_some() =>
+        {
+            m.prior_only()
+        }
+        _ => None,
+    };
+    let decoder: &dyn fc4dfs::nn::decoders::MeshDecoder = match prior {
+        Some(p) => p,
+        None => bundle.decoder.as_dyn(),
+    };
     let delta = |b: usize| Tensor::randn(0f32, 0.02, (b, lm.len(), 3), &Device::Cpu);
     if let (Some(b), Some(secs)) = (args.get(1), args.get(2)) {
         // `#N`: exactly N calls (instruction counts under callgrind), else seconds

@@ -109,8 +109,7 @@ impl Activation {
     pub(super) fn apply(self, v: f32) -> f32 {
         match self {
             Activation::None => v,
-            Activation::Elu if v > 0.0 => v,
-            Activation::Elu => v.exp() - 1.0,
+            Activation::Elu => super::fast_math::elu(v),
         }
     }
 }

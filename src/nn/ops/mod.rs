@@ -15,12 +15,15 @@
 //!   family whose variants are the closures they pass.
 //! - [`softmax`]: [`softmax_last_dim`] with a backward pass, and the row softmax the attention
 //!   uses.
+//! - [`fast_math`]: the branch-free `exp` and ELU of the activations and the softmax, which
+//!   their loops vectorise.
 //!
 //! The helpers shared by the ops (storage access, task sizes) live here.
 
 use candle_core::{CpuStorage, Layout, Result};
 
 pub mod attention;
+pub mod fast_math;
 pub mod gather;
 pub mod gather_linear;
 pub mod gemm;

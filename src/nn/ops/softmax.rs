@@ -19,14 +19,25 @@ struct SoftmaxLastDim;
 pub(super) fn softmax_rows(data: &mut [f32], width: usize, scale: f32) {
     for row in data.chunks_exact_mut(width) {
         let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
-        let mut sum = 0f32;
         for x in row.iter_mut() {
-            *x = (*x * scale - max).exp();
-            sum += *x;
+            *x = super::fast_math::exp(*x * scale - max);
         }
-        let inv = 1.0 / sum;
+        let inv = 1.0 / lane_sum(row);
         row.iter_mut().for_each(|x| *x *= inv);
     }
+}
+
+/// The sum of `row` in 8 interleaved partial sums (a loop the compiler vectorises; a single
+/// running sum is a serial chain of adds).
+fn lane_sum(row: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l += v;
+        }
+    }
+    lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
 }
 
 impl CustomOp1 for SoftmaxLastDim {
