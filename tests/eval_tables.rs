@@ -244,6 +244,7 @@ fn assert_quality(row: &serde_json::Value) {
         "noise_ratio_median",
         "noise_ratio_max",
         "extra_flips_pp_max",
+        "extra_tangles_pp_max",
         "lve_mm",
         "jerk_ratio",
     ] {

@@ -194,7 +194,7 @@ pub fn cv_quality_markdown(rows: &[CvRow]) -> String {
         .map(|r| r.variant.as_str())
         .collect();
     let mut s = String::from(
-        "| variant | fold | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio |\n|---|---|---|---|---|---|---|\n",
+        "| variant | fold | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | extra tangles max (pp) | LVE (mm) | jerk ratio |\n|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let shown = match r.fold {
@@ -209,7 +209,7 @@ pub fn cv_quality_markdown(rows: &[CvRow]) -> String {
             FoldId::Fold(k) => k.to_string(),
         };
         s.push_str(&format!(
-            "| {} | {fold} | {:.3} | {} / {} ({}) | {} ({}) | {} | {} |\n",
+            "| {} | {fold} | {:.3} | {} / {} ({}) | {} ({}) | {} ({}) | {} | {} |\n",
             r.variant,
             r.mean,
             f(q.noise_ratio_median, 2),
@@ -217,6 +217,8 @@ pub fn cv_quality_markdown(rows: &[CvRow]) -> String {
             q.noise_ratio_max_label.as_deref().unwrap_or("-"),
             f(q.extra_flips_pp_max, 3),
             q.extra_flips_max_label.as_deref().unwrap_or("-"),
+            f(q.extra_tangles_pp_max, 3),
+            q.extra_tangles_max_label.as_deref().unwrap_or("-"),
             f(q.lve_mm, 3),
             f(q.jerk_ratio, 2),
         ));

@@ -506,12 +506,12 @@ pub fn evaluate_pipelines(
 pub fn e2e_markdown(rows: &[E2eRow]) -> String {
     let f = |x: Option<f64>, d: usize| x.map_or("-".to_string(), |v| format!("{v:.d$}"));
     let mut s = String::from(
-        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | LVE (mm) | jerk ratio | ARKit fit (mm) mean / worst | CA |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| pipeline | profile | frames | E_lm (mm) | E_mesh (mm) | noise ratio median / max | extra flips max (pp) | extra tangles max (pp) | LVE (mm) | jerk ratio | ARKit fit (mm) mean / worst | CA |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let q = r.quality.as_ref();
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.pipeline,
             r.profile,
             r.frames,
@@ -527,6 +527,11 @@ pub fn e2e_markdown(rows: &[E2eRow]) -> String {
                 "{} ({})",
                 f(q.extra_flips_pp_max, 3),
                 q.extra_flips_max_label.as_deref().unwrap_or("-")
+            )),
+            q.map_or("-".into(), |q| format!(
+                "{} ({})",
+                f(q.extra_tangles_pp_max, 3),
+                q.extra_tangles_max_label.as_deref().unwrap_or("-")
             )),
             f(q.and_then(|q| q.lve_mm), 3),
             f(q.and_then(|q| q.jerk_ratio), 2),

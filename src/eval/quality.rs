@@ -5,11 +5,13 @@
 //!   most), `r(D) = |L D| / |D|` with the template's uniform Laplacian;
 //! - extra flipped triangles: the worst frame's share of triangles whose normal points
 //!   against the neutral's, generated minus ground truth, in percentage points;
+//! - extra tangled triangles: the same for triangles whose normal points against the surface
+//!   around them (a local fold; a crease that turns over as a whole is flipped, not tangled);
 //! - LVE: the largest error over the lip vertices of a frame, averaged over the frames (mm);
 //! - jerk: `|x_{t+1} - 2 x_t + x_{t-1}|` summed over vertices and frames, pooled over
 //!   sequences, generated over ground truth.
 //!
-//! Noise ratios and extra flips are averaged per label; a summary gives the median and the
+//! Noise ratios, extra flips and extra tangles are averaged per label; a summary gives the median and the
 //! worst label.
 
 use std::collections::BTreeMap;
@@ -17,7 +19,9 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use super::metrics::MeanStd;
-use crate::mesh::laplacian::{UniformLaplacian, flipped_share};
+use crate::mesh::laplacian::{
+    UniformLaplacian, edge_neighbour_faces, flipped_share, tangled_share,
+};
 
 /// First and last landmark of the lips in the 68-point scheme (48..=67).
 const LIP_LANDMARKS: std::ops::RangeInclusive<usize> = 48..=67;
@@ -31,6 +35,7 @@ const LIP_RADIUS_OF_MOUTH_WIDTH: f32 = 0.2;
 pub struct QualityContext {
     laplacian: UniformLaplacian,
     faces: Vec<[u32; 3]>,
+    face_neighbours: Vec<Vec<u32>>,
     lip_vertices: Vec<u32>,
 }
 
@@ -40,6 +45,7 @@ pub struct SequenceQuality {
     /// `None` when the ground truth does not move.
     pub noise_ratio: Option<f64>,
     pub extra_flips_pp: f64,
+    pub extra_tangles_pp: f64,
     pub lve_mm: f64,
     /// Summed jerk norms (mm) and the count of terms, generated and ground truth.
     pub jerk_gen: f64,
@@ -54,6 +60,7 @@ impl QualityContext {
         Self {
             laplacian: UniformLaplacian::new(template.len(), faces),
             faces: faces.to_vec(),
+            face_neighbours: edge_neighbour_faces(faces),
             lip_vertices: lip_vertices(template, landmark_ids),
         }
     }
@@ -93,10 +100,19 @@ impl QualityContext {
                 .map(|m| flipped_share(&self.faces, neutral, m))
                 .fold(0f64, f64::max)
         };
-        let extra_flips_pp = if n > 1 {
-            100.0 * (worst(generated) - worst(truth))
+        let worst_tangled = |frames: &[Vec<[f32; 3]>]| {
+            frames[1..n]
+                .iter()
+                .map(|m| tangled_share(&self.faces, &self.face_neighbours, neutral, m))
+                .fold(0f64, f64::max)
+        };
+        let (extra_flips_pp, extra_tangles_pp) = if n > 1 {
+            (
+                100.0 * (worst(generated) - worst(truth)),
+                100.0 * (worst_tangled(generated) - worst_tangled(truth)),
+            )
         } else {
-            0.0
+            (0.0, 0.0)
         };
         let mut lve = MeanStd::default();
         for t in 1..n {
@@ -117,6 +133,7 @@ impl QualityContext {
         SequenceQuality {
             noise_ratio,
             extra_flips_pp,
+            extra_tangles_pp,
             lve_mm: lve.mean(),
             jerk_gen,
             jerk_gt,
@@ -170,6 +187,7 @@ fn lip_vertices(template: &[[f32; 3]], landmark_ids: &[u32]) -> Vec<u32> {
 struct LabelAcc {
     noise: MeanStd,
     flips: MeanStd,
+    tangles: MeanStd,
 }
 
 /// Running quality figures of one table row.
@@ -189,6 +207,7 @@ pub struct LabelQuality {
     pub label: String,
     pub noise_ratio: Option<f64>,
     pub extra_flips_pp: f64,
+    pub extra_tangles_pp: f64,
     pub sequences: u64,
 }
 
@@ -200,6 +219,8 @@ pub struct QualitySummary {
     pub noise_ratio_max_label: Option<String>,
     pub extra_flips_pp_max: Option<f64>,
     pub extra_flips_max_label: Option<String>,
+    pub extra_tangles_pp_max: Option<f64>,
+    pub extra_tangles_max_label: Option<String>,
     pub lve_mm: Option<f64>,
     pub jerk_ratio: Option<f64>,
     pub per_label: Vec<LabelQuality>,
@@ -212,6 +233,7 @@ impl QualityAcc {
             acc.noise.push(r);
         }
         acc.flips.push(q.extra_flips_pp);
+        acc.tangles.push(q.extra_tangles_pp);
         self.lve.push(q.lve_mm);
         self.jerk_gen += q.jerk_gen;
         self.jerk_gt += q.jerk_gt;
@@ -224,6 +246,7 @@ impl QualityAcc {
             let mine = self.labels.entry(*label).or_default();
             mine.noise.merge(&acc.noise);
             mine.flips.merge(&acc.flips);
+            mine.tangles.merge(&acc.tangles);
         }
         self.lve.merge(&other.lve);
         self.jerk_gen += other.jerk_gen;
@@ -246,6 +269,7 @@ impl QualityAcc {
                 label: name(l),
                 noise_ratio: (a.noise.count() > 0).then(|| a.noise.mean()),
                 extra_flips_pp: a.flips.mean(),
+                extra_tangles_pp: a.tangles.mean(),
                 sequences: a.flips.count(),
             })
             .collect();
@@ -257,12 +281,17 @@ impl QualityAcc {
         let flips_max = per_label
             .iter()
             .max_by(|a, b| a.extra_flips_pp.total_cmp(&b.extra_flips_pp));
+        let tangles_max = per_label
+            .iter()
+            .max_by(|a, b| a.extra_tangles_pp.total_cmp(&b.extra_tangles_pp));
         QualitySummary {
             noise_ratio_median: median(&noise.iter().map(|x| x.0).collect::<Vec<_>>()),
             noise_ratio_max: noise.last().map(|x| x.0),
             noise_ratio_max_label: noise.last().map(|x| x.1.to_string()),
             extra_flips_pp_max: flips_max.map(|l| l.extra_flips_pp),
             extra_flips_max_label: flips_max.map(|l| l.label.clone()),
+            extra_tangles_pp_max: tangles_max.map(|l| l.extra_tangles_pp),
+            extra_tangles_max_label: tangles_max.map(|l| l.label.clone()),
             lve_mm: (self.lve.count() > 0).then(|| self.lve.mean()),
             jerk_ratio: (self.jerk_gt > 0.0).then(|| self.jerk_gen / self.jerk_gt),
             per_label,
@@ -319,6 +348,7 @@ mod tests {
         let q = ctx.sequence(&seq, &seq, 10.0);
         assert_eq!(q.noise_ratio, Some(1.0));
         assert_eq!(q.extra_flips_pp, 0.0);
+        assert_eq!(q.extra_tangles_pp, 0.0);
         assert_eq!(q.lve_mm, 0.0);
         assert!((q.jerk_gen / q.jerk_gt - 1.0).abs() < 1e-12);
     }
@@ -342,6 +372,19 @@ mod tests {
             (q.extra_flips_pp - 100.0 / f.len() as f64).abs() < 1e-9,
             "{q:?}"
         );
+        // ... and folded against its neighbours: a tangle (its neighbour across the diagonal
+        // sits between a folded and an unfolded face, so it may count too)
+        let one = 100.0 / f.len() as f64;
+        assert!(
+            q.extra_tangles_pp > one - 1e-9 && q.extra_tangles_pp < 2.0 * one + 1e-9,
+            "{q:?}"
+        );
+        // the whole surface turned over in frame 2 (mirrored): flips, no tangle
+        let mut turned = truth.clone();
+        turned[2] = truth[2].iter().map(|p| [-p[0], p[1], p[2]]).collect();
+        let q = ctx.sequence(&turned, &truth, 1.0);
+        assert!((q.extra_flips_pp - 100.0).abs() < 1e-9, "{q:?}");
+        assert_eq!(q.extra_tangles_pp, 0.0, "{q:?}");
     }
 
     #[test]
@@ -367,6 +410,7 @@ mod tests {
             let q = SequenceQuality {
                 noise_ratio: Some(r),
                 extra_flips_pp: flips,
+                extra_tangles_pp: -flips,
                 ..SequenceQuality::default()
             };
             acc.push(label, &q);
@@ -378,6 +422,8 @@ mod tests {
         assert_eq!(s.noise_ratio_max_label.as_deref(), Some("c"));
         assert_eq!(s.extra_flips_pp_max, Some(0.1));
         assert_eq!(s.extra_flips_max_label.as_deref(), Some("b"));
+        assert_eq!(s.extra_tangles_pp_max, Some(0.1));
+        assert_eq!(s.extra_tangles_max_label.as_deref(), Some("c"));
         assert_eq!(median(&[1.0, 2.0, 4.0, 8.0]), Some(3.0));
     }
 

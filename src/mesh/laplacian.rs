@@ -1,4 +1,4 @@
-//! The uniform graph Laplacian of a triangle mesh and the surface-quality measures built on it (noise ratio, flipped triangles).
+//! The uniform graph Laplacian of a triangle mesh and the surface-quality measures built on it (noise ratio, flipped and tangled triangles).
 //!
 //! `(L x)_v = x_v - mean_{u in N(v)} x_u`, `N(v)` the vertices sharing an edge with `v`
 //! (isolated vertices: `(L x)_v = 0`). On a displacement field `D` the noise of a frame is
@@ -125,6 +125,84 @@ pub fn flipped_share(faces: &[[u32; 3]], neutral: &[[f32; 3]], mesh: &[[f32; 3]]
     }
 }
 
+/// The faces sharing an edge with each face (at most 3 on a manifold mesh), ascending.
+pub fn edge_neighbour_faces(faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
+    let mut by_edge: std::collections::HashMap<(u32, u32), Vec<u32>> = Default::default();
+    for (i, f) in faces.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (f[k], f[(k + 1) % 3]);
+            by_edge
+                .entry((a.min(b), a.max(b)))
+                .or_default()
+                .push(i as u32);
+        }
+    }
+    let mut out = vec![BTreeSet::new(); faces.len()];
+    for sharing in by_edge.values() {
+        for &f in sharing {
+            out[f as usize].extend(sharing.iter().copied().filter(|&g| g != f));
+        }
+    }
+    out.into_iter().map(|s| s.into_iter().collect()).collect()
+}
+
+/// Whether face `f` of `points` is tangled: its normal points against the sum of its edge
+/// neighbours' unit normals (`None`: degenerate, or no neighbour to compare with).
+fn is_tangled(
+    points: &[[f32; 3]],
+    faces: &[[u32; 3]],
+    neighbours: &[u32],
+    f: &[u32; 3],
+) -> Option<bool> {
+    let unit = |n: [f64; 3]| {
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        (len > 0.0).then(|| n.map(|x| x / len))
+    };
+    let own = unit(face_normal(points, f)?)?;
+    let mut around = [0f64; 3];
+    for &g in neighbours {
+        if let Some(n) = faces
+            .get(g as usize)
+            .and_then(|g| face_normal(points, g))
+            .and_then(unit)
+        {
+            (0..3).for_each(|k| around[k] += n[k]);
+        }
+    }
+    if around == [0.0; 3] {
+        return None;
+    }
+    Some(own[0] * around[0] + own[1] * around[1] + own[2] * around[2] < 0.0)
+}
+
+/// The share (0..1) of `faces` tangled in `mesh` but not in `neutral`. A face is tangled when
+/// its normal points against the surface around it (the sum of its edge neighbours' unit
+/// normals, `neighbours` from [`edge_neighbour_faces`]): a local fold. Unlike
+/// [`flipped_share`], a region that turns past 90 degrees as a whole (a crease rolling in)
+/// is not counted. Faces that are degenerate or tangled in the neutral are not counted.
+pub fn tangled_share(
+    faces: &[[u32; 3]],
+    neighbours: &[Vec<u32>],
+    neutral: &[[f32; 3]],
+    mesh: &[[f32; 3]],
+) -> f64 {
+    let (mut tangled, mut counted) = (0usize, 0usize);
+    for (f, nb) in faces.iter().zip(neighbours) {
+        if is_tangled(neutral, faces, nb, f) != Some(false) {
+            continue;
+        }
+        counted += 1;
+        if is_tangled(mesh, faces, nb, f) == Some(true) {
+            tangled += 1;
+        }
+    }
+    if counted == 0 {
+        0.0
+    } else {
+        tangled as f64 / counted as f64
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -175,6 +253,25 @@ mod tests {
                 assert!(l[j * 6 + i][2].abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn a_local_fold_is_tangled_and_a_turn_as_a_whole_is_not() {
+        let (v, f) = grid(4);
+        let nb = edge_neighbour_faces(&f);
+        // the first cell's two triangles share their diagonal; an interior face has 3 neighbours
+        assert_eq!(nb[0], vec![1, 3]);
+        assert_eq!(nb.iter().map(Vec::len).max(), Some(3));
+        assert_eq!(tangled_share(&f, &nb, &v, &v), 0.0);
+        // a mirror image turns every triangle over, together: flipped, not tangled
+        let mirrored: Vec<[f32; 3]> = v.iter().map(|p| [-p[0], p[1], p[2]]).collect();
+        assert_eq!(flipped_share(&f, &v, &mirrored), 1.0);
+        assert_eq!(tangled_share(&f, &nb, &v, &mirrored), 0.0);
+        // one corner vertex pushed across the opposite edge of its triangle folds that one
+        // triangle against its neighbour
+        let mut one = v.clone();
+        one[0] = [1.5, 0.0, 0.0];
+        assert_eq!(tangled_share(&f, &nb, &v, &one), 1.0 / f.len() as f64);
     }
 
     #[test]
