@@ -5,7 +5,8 @@
 
 use super::similarity::Similarity;
 use crate::mesh::Mesh;
-use crate::mesh::sampling::{SamplingError, TriangleGrid};
+use crate::mesh::bvh::TriangleBvh;
+use crate::mesh::sampling::SamplingError;
 use crate::mesh::vec3::{norm, sub};
 use rayon::prelude::*;
 
@@ -59,13 +60,13 @@ impl Correspondence {
         to_user: Similarity,
         falloff: Falloff,
     ) -> Result<Self, SamplingError> {
-        let grid = TriangleGrid::new(fitted)?;
+        let index = TriangleBvh::new(fitted)?;
         let links = user
             .vertices
             .par_iter()
             .map(|u| {
                 let p = to_user.invert(u.map(f64::from));
-                let (t, b) = grid.nearest(p);
+                let (t, b) = index.nearest(p);
                 let f = fitted.faces[t].map(|i| fitted.vertices[i as usize].map(f64::from));
                 let q = std::array::from_fn(|k| b[0] * f[0][k] + b[1] * f[1][k] + b[2] * f[2][k]);
                 let distance = norm(sub(p, q));

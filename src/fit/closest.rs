@@ -1,10 +1,11 @@
-//! Closest points on the user's surface (a uniform triangle grid over the user mesh) and the
+//! Closest points on the user's surface (a bounding-volume hierarchy of the user's triangles) and the
 //! pairs a fit step uses: template points matched to the user surface, rejected by distance, by
 //! normal angle and when the closest point lies on the user mesh's border.
 
 use super::similarity::Similarity;
 use crate::mesh::Mesh;
-use crate::mesh::sampling::{SamplingError, TriangleGrid};
+use crate::mesh::bvh::TriangleBvh;
+use crate::mesh::sampling::SamplingError;
 use crate::mesh::vec3::{cross, dot, norm, scale, sub};
 use rayon::prelude::*;
 
@@ -13,7 +14,7 @@ const ON_EDGE: f64 = 1e-6;
 
 /// The user mesh in its own frame, indexed for closest-point queries.
 pub struct Surface {
-    grid: TriangleGrid,
+    index: TriangleBvh,
     vertices: Vec<[f64; 3]>,
     faces: Vec<[u32; 3]>,
     /// Unit normal per triangle (zero for a degenerate one).
@@ -35,11 +36,7 @@ pub struct Closest {
 
 impl Surface {
     pub fn new(mesh: &Mesh) -> Result<Self, SamplingError> {
-        // Cells of at least 1/128 of the mesh's size (the fit's queries reach several mm). On the
-        // bench's 50k-vertex mesh the fit took 5.2 s with 1/64 (dense meshes put many triangles
-        // in a cell), 3.1 s with 1/128, 3.6 s with 1/256 (far queries visit many empty cells);
-        // closest points are exact, so the fit is the same.
-        let grid = TriangleGrid::with_min_cell(mesh, f64::from(mesh.bbox_diagonal()) / 128.0)?;
+        let index = TriangleBvh::new(mesh)?;
         let vertices: Vec<[f64; 3]> = mesh.vertices.iter().map(|v| v.map(f64::from)).collect();
         let normals = mesh
             .faces
@@ -52,7 +49,7 @@ impl Surface {
             })
             .collect();
         Ok(Self {
-            grid,
+            index,
             border_edges: border_edges(&mesh.faces),
             vertices,
             faces: mesh.faces.clone(),
@@ -62,7 +59,7 @@ impl Surface {
 
     /// The closest point within `radius` (user units), if any.
     pub fn closest(&self, p: [f64; 3], radius: f64) -> Option<Closest> {
-        let (triangle, b) = self.grid.nearest_within(p, radius)?;
+        let (triangle, b) = self.index.nearest_within(p, radius)?;
         let f = self.faces[triangle].map(|i| self.vertices[i as usize]);
         let point = std::array::from_fn(|k| b[0] * f[0][k] + b[1] * f[1][k] + b[2] * f[2][k]);
         let edges = self.border_edges[triangle];

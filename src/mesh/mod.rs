@@ -5,6 +5,7 @@
 //! the vector maths of `vec3`. The one pair of files that import each other is `decimate` and
 //! its own child `decimate/refine` (the refinement pass works on the decimation's state).
 
+pub mod bvh;
 pub mod decimate;
 pub mod io;
 pub mod laplacian;
