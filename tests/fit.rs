@@ -192,11 +192,16 @@ fn trimmed_narrow_face_split_in_two_fits_without_landmarks() {
     check_consistency(Region::Narrow, 3, 2, 1, false);
 }
 
-/// Without landmarks this cut is not yet within the bounds (docs/fitting.md, weak points): the
-/// automatic start settles a little off on a mesh with ears, scalp and neck.
 #[test]
 fn full_face_with_ears_and_neck_split_in_two_fits_with_landmarks() {
     check_consistency(Region::Full, 0, 2, 4, true);
+}
+
+/// A face mask on a whole head with ears, scalp and neck: the template can slide over the larger
+/// surface, which point-to-point similarity steps left about 8 mm off (carry 0.8 mm).
+#[test]
+fn full_face_with_ears_and_neck_split_in_two_fits_without_landmarks() {
+    check_consistency(Region::Full, 0, 2, 4, false);
 }
 
 #[test]

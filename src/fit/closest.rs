@@ -104,6 +104,8 @@ pub struct Rejection {
 #[derive(Debug, Clone, Copy)]
 pub struct Pair {
     pub target: [f64; 3],
+    /// The user surface's unit normal there, in the model frame, in the template's winding.
+    pub normal: [f64; 3],
     /// Distance in model units (kept or not).
     pub distance: f64,
     pub kept: bool,
@@ -127,6 +129,7 @@ pub fn match_points(
             let Some(c) = surface.closest(to_user.apply(*p), radius) else {
                 let pair = Pair {
                     target: *p,
+                    normal: *n,
                     distance: f64::INFINITY,
                     kept: false,
                 };
@@ -134,9 +137,11 @@ pub fn match_points(
             };
             let target = to_user.invert(c.point);
             let distance = norm(sub(target, *p));
-            let cos = dot(to_user.invert_direction(c.normal), *n);
+            let normal = to_user.invert_direction(c.normal);
+            let cos = dot(normal, *n);
             let pair = Pair {
                 target,
+                normal,
                 distance,
                 kept: !c.on_border && distance <= rejection.max_distance,
             };
@@ -153,6 +158,7 @@ pub fn match_points(
         .into_iter()
         .map(|(mut pair, cos)| {
             pair.kept &= flip * cos >= rejection.min_cos;
+            pair.normal = scale(pair.normal, flip);
             pair
         })
         .collect()

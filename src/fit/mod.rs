@@ -267,9 +267,11 @@ pub fn fit(
         unit: 1.0 / model.mm_per_unit,
     };
     let start = fitter.start(mesh)?;
+    tracing::debug!(?start, "fit: the similarity stage's transform");
     clock.lap("similarity");
     let (to_user, coefficients, identity_face) = fitter.identity(start);
     let identity_stats = fitter.stats(&identity_face, &to_user);
+    tracing::debug!(?to_user, ?identity_stats, "fit: after the identity stage");
     fitter.refuse_if_poor(&identity_stats)?;
     clock.lap("identity");
     let fitted = fitter.nicp(&identity_face, &to_user)?;
@@ -387,6 +389,15 @@ const REPORT_REACH_MM: f64 = 5.0;
 /// Weight of one landmark against one closest-point pair.
 const LANDMARK_WEIGHT: f64 = 20.0;
 
+/// How a similarity step measures a pair: point to point (Umeyama: robust from a far start, the
+/// automatic start's candidates) or point to the user surface's tangent plane (converges where
+/// point to point creeps along the surface: a face on a whole head settled 8 mm off).
+#[derive(Debug, Clone, Copy)]
+enum Metric {
+    Point,
+    Plane,
+}
+
 struct Fitter<'a> {
     model: &'a FitModel,
     surface: &'a Surface,
@@ -450,7 +461,9 @@ impl Fitter<'_> {
         let points: Vec<[f64; 3]> = sample.iter().map(|&i| template[i]).collect();
         let normals: Vec<[f64; 3]> = sample.iter().map(|&i| normals[i]).collect();
         for reach in SIMILARITY_REACH_MM {
-            to_user = self.sampled_step(&points, &normals, &to_user, reach).0;
+            to_user = self
+                .sampled_step(&points, &normals, &to_user, reach, Metric::Plane)
+                .0;
         }
         Ok(to_user)
     }
@@ -486,7 +499,8 @@ impl Fitter<'_> {
                 sim.translation = [cu[0] - moved[0], cu[1] - moved[1], user_hi[2] - front_t[2]];
                 let mut score = f64::INFINITY;
                 for reach in START_REACH_MM {
-                    let (next, sc) = self.sampled_step(&points, &normals, &sim, reach);
+                    let (next, sc) =
+                        self.sampled_step(&points, &normals, &sim, reach, Metric::Point);
                     sim = next;
                     score = sc;
                 }
@@ -506,6 +520,7 @@ impl Fitter<'_> {
         normals: &[[f64; 3]],
         to_user: &Similarity,
         reach_mm: f64,
+        metric: Metric,
     ) -> (Similarity, f64) {
         let rejection = self.rejection(reach_mm);
         let pairs = match_points(self.surface, to_user, points, normals, rejection);
@@ -517,40 +532,45 @@ impl Fitter<'_> {
             / pairs.len().max(1) as f64;
         let targets: Vec<[f64; 3]> = pairs.iter().map(|p| p.target).collect();
         let weights: Vec<f64> = pairs.iter().map(|p| f64::from(u8::from(p.kept))).collect();
-        let next = match similarity::umeyama(points, &targets, &weights) {
+        let step = match metric {
+            Metric::Plane => {
+                let planes: Vec<[f64; 3]> = pairs.iter().map(|p| p.normal).collect();
+                similarity::point_to_plane(points, &targets, &planes, &weights)
+            }
+            Metric::Point => similarity::umeyama(points, &targets, &weights),
+        };
+        let next = match step {
             Some(a) => to_user.compose(&a),
             None => *to_user,
         };
         (next, score)
     }
 
-    /// One similarity step on all template vertices (and landmarks).
+    /// One point-to-plane similarity step on all template vertices (and landmarks), on the
+    /// pairs of the identity round that came before (the same user points, seen from the
+    /// updated face).
     fn similarity_step(
         &self,
         points: &[[f64; 3]],
         to_user: &Similarity,
-        reach_mm: f64,
-        pairs: Option<&[Pair]>,
+        pairs: &[Pair],
     ) -> Similarity {
-        let owned;
-        let pairs = match pairs {
-            Some(p) => p,
-            None => {
-                owned = self.pairs(points, to_user, reach_mm);
-                &owned
-            }
-        };
         let mut src: Vec<[f64; 3]> = points.to_vec();
         let mut dst: Vec<[f64; 3]> = pairs.iter().map(|p| p.target).collect();
         let mut w: Vec<f64> = pairs.iter().map(|p| f64::from(u8::from(p.kept))).collect();
+        let mut planes: Vec<[f64; 3]> = pairs.iter().map(|p| p.normal).collect();
         if let Some(marks) = &self.landmarks {
             for (&i, m) in self.model.landmarks.iter().zip(marks) {
-                src.push(points[i as usize]);
-                dst.push(to_user.invert(*m));
-                w.push(LANDMARK_WEIGHT);
+                // A landmark is a point pair: three planes through it, one per axis.
+                for axis in 0..3 {
+                    src.push(points[i as usize]);
+                    dst.push(to_user.invert(*m));
+                    w.push(LANDMARK_WEIGHT);
+                    planes.push(std::array::from_fn(|k| f64::from(u8::from(k == axis))));
+                }
             }
         }
-        match similarity::umeyama(&src, &dst, &w) {
+        match similarity::point_to_plane(&src, &dst, &planes, &w) {
             Some(a) => to_user.compose(&a),
             None => *to_user,
         }
@@ -574,7 +594,7 @@ impl Fitter<'_> {
                 coefficients = c;
                 face = modes.face(&coefficients);
             }
-            to_user = self.similarity_step(&face, &to_user, reach, None);
+            to_user = self.similarity_step(&face, &to_user, &pairs);
         }
         (to_user, coefficients, face)
     }

@@ -2,6 +2,7 @@
 //! one from point pairs; the automatic start of a fit without landmarks picks among candidates.
 
 use faer::Mat;
+use faer::linalg::solvers::Solve;
 
 /// `x_user = scale * rotation * x_model + translation`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -139,6 +140,101 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], weights: &[f64]) -> Option<Si
     })
 }
 
+/// One linearised point-to-plane step (Chen and Medioni 1991, with a scale): the similarity,
+/// close to the identity, that moves `src` toward the planes through `dst` with unit `normals`,
+/// minimising `sum w_i ((S(src_i) - dst_i) . n_i)^2` to first order. Unlike a point-to-point
+/// step it does not hold a point back from sliding along the surface to where its pair will be
+/// next, so it settles in a few steps where point-to-point creeps. `None` when degenerate.
+pub fn point_to_plane(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    normals: &[[f64; 3]],
+    weights: &[f64],
+) -> Option<Similarity> {
+    let total: f64 = weights.iter().sum();
+    if src.len() < 7 || total <= 0.0 {
+        return None;
+    }
+    let mut centre = [0.0; 3];
+    for (p, w) in src.iter().zip(weights) {
+        for k in 0..3 {
+            centre[k] += w * p[k] / total;
+        }
+    }
+    // Unknowns: rotation vector, translation, log scale (about the centre).
+    let mut a = Mat::<f64>::zeros(7, 7);
+    let mut b = Mat::<f64>::zeros(7, 1);
+    for (((p, q), n), &w) in src.iter().zip(dst).zip(normals).zip(weights) {
+        if w <= 0.0 {
+            continue;
+        }
+        let x: [f64; 3] = std::array::from_fn(|k| p[k] - centre[k]);
+        let c = [
+            x[1] * n[2] - x[2] * n[1],
+            x[2] * n[0] - x[0] * n[2],
+            x[0] * n[1] - x[1] * n[0],
+        ];
+        let j = [c[0], c[1], c[2], n[0], n[1], n[2], dot3(x, *n)];
+        let d = dot3(std::array::from_fn(|k| p[k] - q[k]), *n);
+        for r in 0..7 {
+            b[(r, 0)] -= w * d * j[r];
+            for s in 0..=r {
+                a[(r, s)] += w * j[r] * j[s];
+            }
+        }
+    }
+    let trace: f64 = (0..7).map(|r| a[(r, r)]).sum();
+    if !(trace.is_finite() && trace > 0.0) {
+        return None;
+    }
+    // A light damping leaves the directions the planes do not fix (a flat patch's slide) still.
+    for r in 0..7 {
+        a[(r, r)] += 1e-6 * trace / 7.0;
+        for s in 0..r {
+            a[(s, r)] = a[(r, s)];
+        }
+    }
+    let theta = a.llt(faer::Side::Lower).ok()?.solve(&b);
+    let t: [f64; 7] = std::array::from_fn(|r| theta[(r, 0)]);
+    if !t.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let scale = t[6].exp();
+    let rotation = rodrigues([t[0], t[1], t[2]]);
+    let turned = Similarity {
+        scale,
+        rotation,
+        translation: [0.0; 3],
+    }
+    .apply(centre);
+    Some(Similarity {
+        scale,
+        rotation,
+        translation: std::array::from_fn(|k| centre[k] + t[3 + k] - turned[k]),
+    })
+}
+
+fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// The rotation by the rotation vector `w` (axis times angle).
+fn rodrigues(w: [f64; 3]) -> [[f64; 3]; 3] {
+    let angle = dot3(w, w).sqrt();
+    if angle < 1e-12 {
+        return Similarity::identity().rotation;
+    }
+    let k = w.map(|x| x / angle);
+    let (s, c) = angle.sin_cos();
+    let kx = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
+    std::array::from_fn(|i| {
+        std::array::from_fn(|j| {
+            let kk: f64 = (0..3).map(|m| kx[i][m] * kx[m][j]).sum();
+            f64::from(u8::from(i == j)) + s * kx[i][j] + (1.0 - c) * kk
+        })
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,6 +265,53 @@ mod tests {
         assert!((back[0] - 0.3).abs() < 1e-12 && (back[2] - 0.1).abs() < 1e-12);
         assert!(umeyama(&src[..2], &dst[..2], &[1.0, 1.0]).is_none());
         assert!(umeyama(&[[1.0; 3]; 4], &[[2.0; 3]; 4], &[1.0; 4]).is_none());
+    }
+
+    /// Points on a curved patch, moved by a small similarity: a few point-to-plane steps with
+    /// the true pairs' planes recover it.
+    #[test]
+    fn point_to_plane_steps_recover_a_small_similarity() {
+        let truth = Similarity {
+            scale: 1.05,
+            translation: [0.05, -0.03, 0.02],
+            ..Similarity::yaw(0.08)
+        };
+        let src: Vec<[f64; 3]> = (0..15)
+            .flat_map(|i| (0..15).map(move |j| (i as f64 / 7.0 - 1.0, j as f64 / 7.0 - 1.0)))
+            .map(|(x, y)| [x, y, 0.5 * (x * x + 0.7 * y * y) + 0.2 * x * y * y])
+            .collect();
+        let normals: Vec<[f64; 3]> = src
+            .iter()
+            .map(|p| {
+                let (x, y) = (p[0], p[1]);
+                let n = [-(x + 0.2 * y * y), -(0.7 * y + 0.4 * x * y), 1.0];
+                let l = dot3(n, n).sqrt();
+                n.map(|v| v / l)
+            })
+            .collect();
+        let dst: Vec<[f64; 3]> = src.iter().map(|p| truth.apply(*p)).collect();
+        let dst_normals: Vec<[f64; 3]> = normals
+            .iter()
+            .map(|n| truth.apply_vector(*n).map(|v| v / truth.scale))
+            .collect();
+        let weights = vec![1.0; src.len()];
+        let mut got = Similarity::identity();
+        for _ in 0..6 {
+            let moved: Vec<[f64; 3]> = src.iter().map(|p| got.apply(*p)).collect();
+            let step = point_to_plane(&moved, &dst, &dst_normals, &weights).unwrap();
+            got = step.compose(&got);
+        }
+        assert!((got.scale - truth.scale).abs() < 1e-6, "{got:?}");
+        for i in 0..3 {
+            assert!(
+                (got.translation[i] - truth.translation[i]).abs() < 1e-6,
+                "{got:?}"
+            );
+            for j in 0..3 {
+                assert!((got.rotation[i][j] - truth.rotation[i][j]).abs() < 1e-6);
+            }
+        }
+        assert!(point_to_plane(&src[..3], &dst[..3], &normals[..3], &[1.0; 3]).is_none());
     }
 
     #[test]
