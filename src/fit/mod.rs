@@ -2,10 +2,10 @@
 //! animation back (`docs/fitting.md`).
 //!
 //! A fit is, in order: a similarity transform (Umeyama on 68 landmarks when given, else the best
-//! of several upright, forward-facing candidates after a few ICP steps: `similarity`), the ICT
-//! identity coefficients by regularised least squares on closest points (`identity`), and a
-//! non-rigid ICP with a falling stiffness (`nicp`). Pairs come from the user surface's triangle
-//! grid and are rejected by distance, normal angle and border (`closest`), so that the neck, the
+//! of several upright, forward-facing candidates after a few ICP steps, refined by point-to-plane
+//! steps: `similarity`), the ICT identity coefficients by regularised least squares on closest
+//! points (`identity`), and a non-rigid ICP with a falling stiffness (`nicp`). Pairs come from a
+//! bounding-volume hierarchy of the user surface's triangles and are rejected by distance, normal angle and border (`closest`), so that the neck, the
 //! back of the head, eyes and teeth do not pull the face. The result links each user vertex to
 //! the fitted template (`carry`). A mesh that fits no face is a [`FitError::PoorFit`].
 
