@@ -24,6 +24,7 @@ pub use similarity::Similarity;
 use crate::core::{Frame, OutputKind};
 use crate::face_model::FaceModel;
 use crate::mesh::Mesh;
+use crate::mesh::vec3::bounds;
 use closest::{Pair, Rejection, Surface, match_points, vertex_normals};
 use identity::IdentityModes;
 use nicp::{NicpSystem, Step};
@@ -692,16 +693,4 @@ impl Fitter<'_> {
             hint,
         })
     }
-}
-
-fn bounds(points: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    (lo, hi)
 }

@@ -1,6 +1,7 @@
 //! Similarity transforms (scale, rotation, translation) and Umeyama's closed-form estimate of
 //! one from point pairs; the automatic start of a fit without landmarks picks among candidates.
 
+use crate::mesh::vec3::{cross, dot, sub};
 use faer::Mat;
 use faer::linalg::solvers::Solve;
 
@@ -168,14 +169,10 @@ pub fn point_to_plane(
         if w <= 0.0 {
             continue;
         }
-        let x: [f64; 3] = std::array::from_fn(|k| p[k] - centre[k]);
-        let c = [
-            x[1] * n[2] - x[2] * n[1],
-            x[2] * n[0] - x[0] * n[2],
-            x[0] * n[1] - x[1] * n[0],
-        ];
-        let j = [c[0], c[1], c[2], n[0], n[1], n[2], dot3(x, *n)];
-        let d = dot3(std::array::from_fn(|k| p[k] - q[k]), *n);
+        let x = sub(*p, centre);
+        let c = cross(x, *n);
+        let j = [c[0], c[1], c[2], n[0], n[1], n[2], dot(x, *n)];
+        let d = dot(sub(*p, *q), *n);
         for r in 0..7 {
             b[(r, 0)] -= w * d * j[r];
             for s in 0..=r {
@@ -214,13 +211,9 @@ pub fn point_to_plane(
     })
 }
 
-fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
 /// The rotation by the rotation vector `w` (axis times angle).
 fn rodrigues(w: [f64; 3]) -> [[f64; 3]; 3] {
-    let angle = dot3(w, w).sqrt();
+    let angle = dot(w, w).sqrt();
     if angle < 1e-12 {
         return Similarity::identity().rotation;
     }
@@ -285,7 +278,7 @@ mod tests {
             .map(|p| {
                 let (x, y) = (p[0], p[1]);
                 let n = [-(x + 0.2 * y * y), -(0.7 * y + 0.4 * x * y), 1.0];
-                let l = dot3(n, n).sqrt();
+                let l = dot(n, n).sqrt();
                 n.map(|v| v / l)
             })
             .collect();

@@ -8,6 +8,7 @@
 
 use super::Mesh;
 use super::sampling::{SamplingError, closest_point_on_triangle};
+use super::vec3::bounds;
 
 /// Most triangles in a leaf.
 const LEAF_SIZE: usize = 4;
@@ -162,18 +163,6 @@ fn build(
     node.count = 0;
     node.second = second;
     at
-}
-
-fn bounds(points: impl Iterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    (lo, hi)
 }
 
 /// Squared distance from `p` to a node's box (0 inside).

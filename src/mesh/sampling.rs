@@ -7,7 +7,7 @@
 //! coarse triangles, searched in growing shells around the query point.
 
 use super::Mesh;
-use super::vec3::{dot, sub};
+use super::vec3::{bounds, dot, sub};
 
 /// Sampling failures.
 #[derive(Debug, thiserror::Error)]
@@ -156,11 +156,11 @@ impl TriangleGrid {
             .iter()
             .map(|f| f.map(|i| mesh.vertices[i as usize].map(f64::from)))
             .collect();
-        let (lo, hi) = bounds(tris.iter().flatten());
+        let (lo, hi) = bounds(tris.iter().flatten().copied());
         let mean_extent = tris
             .iter()
             .map(|t| {
-                let (a, b) = bounds(t.iter());
+                let (a, b) = bounds(t.iter().copied());
                 (0..3).map(|k| b[k] - a[k]).fold(0.0, f64::max)
             })
             .sum::<f64>()
@@ -188,7 +188,7 @@ impl TriangleGrid {
 
     fn fill(&mut self) {
         for (ti, t) in self.tris.iter().enumerate() {
-            let (a, b) = bounds(t.iter());
+            let (a, b) = bounds(t.iter().copied());
             let (ca, cb) = (self.cell_of(a), self.cell_of(b));
             for z in ca[2]..=cb[2] {
                 for y in ca[1]..=cb[1] {
@@ -301,18 +301,6 @@ impl TriangleGrid {
             }
         }
     }
-}
-
-fn bounds<'a>(pts: impl Iterator<Item = &'a [f64; 3]>) -> ([f64; 3], [f64; 3]) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in pts {
-        for k in 0..3 {
-            lo[k] = lo[k].min(p[k]);
-            hi[k] = hi[k].max(p[k]);
-        }
-    }
-    (lo, hi)
 }
 
 /// Squared distance from `p` to triangle `t` and the closest point's barycentric

@@ -1,5 +1,5 @@
-//! The f64 3-vector maths of the mesh geometry (decimation, sampling): difference, dot and
-//! cross products, length, scaling.
+//! The f64 3-vector maths of the mesh geometry (decimation, sampling, the closest-point indexes,
+//! the fit): difference, dot and cross products, length, scaling, bounding boxes.
 
 pub fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -23,6 +23,19 @@ pub fn norm(a: [f64; 3]) -> f64 {
 
 pub fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
     [a[0] * s, a[1] * s, a[2] * s]
+}
+
+/// The axis-aligned bounding box `(lo, hi)` of `points` (infinite and inverted when empty).
+pub fn bounds(points: impl IntoIterator<Item = [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (lo, hi)
 }
 
 #[cfg(test)]
