@@ -20,7 +20,7 @@ use serde::Serialize;
 
 use super::metrics::MeanStd;
 use crate::mesh::laplacian::{
-    UniformLaplacian, edge_neighbour_faces, flipped_share, tangled_share,
+    UniformLaplacian, edge_neighbour_faces, flipped_share, tangled_faces, tangled_share,
 };
 
 /// First and last landmark of the lips in the 68-point scheme (48..=67).
@@ -100,10 +100,11 @@ impl QualityContext {
                 .map(|m| flipped_share(&self.faces, neutral, m))
                 .fold(0f64, f64::max)
         };
+        let neutral_tangles = tangled_faces(&self.faces, &self.face_neighbours, neutral);
         let worst_tangled = |frames: &[Vec<[f32; 3]>]| {
             frames[1..n]
                 .iter()
-                .map(|m| tangled_share(&self.faces, &self.face_neighbours, neutral, m))
+                .map(|m| tangled_share(&neutral_tangles, &self.faces, &self.face_neighbours, m))
                 .fold(0f64, f64::max)
         };
         let (extra_flips_pp, extra_tangles_pp) = if n > 1 {

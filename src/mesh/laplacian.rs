@@ -146,53 +146,58 @@ pub fn edge_neighbour_faces(faces: &[[u32; 3]]) -> Vec<Vec<u32>> {
     out.into_iter().map(|s| s.into_iter().collect()).collect()
 }
 
-/// Whether face `f` of `points` is tangled: its normal points against the sum of its edge
-/// neighbours' unit normals (`None`: degenerate, or no neighbour to compare with).
-fn is_tangled(
-    points: &[[f32; 3]],
+/// Per face of `points`: whether it is tangled, its normal pointing against the sum of its edge
+/// neighbours' unit normals (`neighbours` from [`edge_neighbour_faces`]); `None` when it is
+/// degenerate or has no neighbour normal to compare with. Each face's normal is made once.
+pub fn tangled_faces(
     faces: &[[u32; 3]],
-    neighbours: &[u32],
-    f: &[u32; 3],
-) -> Option<bool> {
+    neighbours: &[Vec<u32>],
+    points: &[[f32; 3]],
+) -> Vec<Option<bool>> {
     let unit = |n: [f64; 3]| {
         let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
         (len > 0.0).then(|| n.map(|x| x / len))
     };
-    let own = unit(face_normal(points, f)?)?;
-    let mut around = [0f64; 3];
-    for &g in neighbours {
-        if let Some(n) = faces
-            .get(g as usize)
-            .and_then(|g| face_normal(points, g))
-            .and_then(unit)
-        {
-            (0..3).for_each(|k| around[k] += n[k]);
-        }
-    }
-    if around == [0.0; 3] {
-        return None;
-    }
-    Some(own[0] * around[0] + own[1] * around[1] + own[2] * around[2] < 0.0)
+    let normals: Vec<Option<[f64; 3]>> = faces
+        .iter()
+        .map(|f| face_normal(points, f).and_then(unit))
+        .collect();
+    normals
+        .iter()
+        .zip(neighbours)
+        .map(|(own, nb)| {
+            let own = (*own)?;
+            let mut around = [0f64; 3];
+            for n in nb
+                .iter()
+                .filter_map(|&g| normals.get(g as usize).copied().flatten())
+            {
+                (0..3).for_each(|k| around[k] += n[k]);
+            }
+            (around != [0.0; 3])
+                .then(|| own[0] * around[0] + own[1] * around[1] + own[2] * around[2] < 0.0)
+        })
+        .collect()
 }
 
-/// The share (0..1) of `faces` tangled in `mesh` but not in `neutral`. A face is tangled when
-/// its normal points against the surface around it (the sum of its edge neighbours' unit
-/// normals, `neighbours` from [`edge_neighbour_faces`]): a local fold. Unlike
-/// [`flipped_share`], a region that turns past 90 degrees as a whole (a crease rolling in)
-/// is not counted. Faces that are degenerate or tangled in the neutral are not counted.
+/// The share (0..1) of faces tangled in `mesh` (see [`tangled_faces`]) among those that are
+/// not in the neutral (`neutral_tangles`, [`tangled_faces`] of the neutral): a local fold.
+/// Unlike [`flipped_share`], a region that turns past 90 degrees as a whole (a crease rolling
+/// in) is not counted. Faces degenerate or tangled in the neutral are not counted.
 pub fn tangled_share(
+    neutral_tangles: &[Option<bool>],
     faces: &[[u32; 3]],
     neighbours: &[Vec<u32>],
-    neutral: &[[f32; 3]],
     mesh: &[[f32; 3]],
 ) -> f64 {
+    let now = tangled_faces(faces, neighbours, mesh);
     let (mut tangled, mut counted) = (0usize, 0usize);
-    for (f, nb) in faces.iter().zip(neighbours) {
-        if is_tangled(neutral, faces, nb, f) != Some(false) {
+    for (before, after) in neutral_tangles.iter().zip(&now) {
+        if *before != Some(false) {
             continue;
         }
         counted += 1;
-        if is_tangled(mesh, faces, nb, f) == Some(true) {
+        if *after == Some(true) {
             tangled += 1;
         }
     }
@@ -262,16 +267,18 @@ mod tests {
         // the first cell's two triangles share their diagonal; an interior face has 3 neighbours
         assert_eq!(nb[0], vec![1, 3]);
         assert_eq!(nb.iter().map(Vec::len).max(), Some(3));
-        assert_eq!(tangled_share(&f, &nb, &v, &v), 0.0);
+        let neutral = tangled_faces(&f, &nb, &v);
+        assert!(neutral.iter().all(|t| *t == Some(false)));
+        assert_eq!(tangled_share(&neutral, &f, &nb, &v), 0.0);
         // a mirror image turns every triangle over, together: flipped, not tangled
         let mirrored: Vec<[f32; 3]> = v.iter().map(|p| [-p[0], p[1], p[2]]).collect();
         assert_eq!(flipped_share(&f, &v, &mirrored), 1.0);
-        assert_eq!(tangled_share(&f, &nb, &v, &mirrored), 0.0);
+        assert_eq!(tangled_share(&neutral, &f, &nb, &mirrored), 0.0);
         // one corner vertex pushed across the opposite edge of its triangle folds that one
         // triangle against its neighbour
         let mut one = v.clone();
         one[0] = [1.5, 0.0, 0.0];
-        assert_eq!(tangled_share(&f, &nb, &v, &one), 1.0 / f.len() as f64);
+        assert_eq!(tangled_share(&neutral, &f, &nb, &one), 1.0 / f.len() as f64);
     }
 
     #[test]
