@@ -55,6 +55,8 @@ def main():
         if batch > delta.shape[0]:
             raise SystemExit(f"batch {batch} needs {batch} frames, the inputs have {delta.shape[0]}")
         feed = {n: encoded[n] for n in wanted if n in encoded}
+        # inputs the encoder graph cannot make (a transferred prior's directions) come with the inputs
+        feed.update({n: tensors[n].astype(np.float32) for n in wanted if n in tensors and n not in feed})
         feed["delta_lm"] = np.ascontiguousarray(delta[:batch])
         for _ in range(args.warmup):
             decoder.run(["displacement"], feed)

@@ -15,7 +15,7 @@ use fc4dfs::export::onnx::proto::{
 };
 use fc4dfs::export::onnx::{
     ALLOWED_OPS, CONTROLS_METADATA_KEY, DECODER_FILE, ENCODER_FILE, IR_VERSION, LSTM_STEP_FILE,
-    OPSET, export_bundle,
+    OPSET, PRIOR_MOVED_TEMPLATE_FILE, export_bundle,
 };
 use prost::Message;
 use std::collections::HashSet;
@@ -139,6 +139,14 @@ fn shipped_bundle_exports_three_plain_opset17_graphs() {
                 "identity_keys_2: f32[1,420,32]".into(),
                 "identity_keys_3: f32[1,105,64]".into(),
                 "identity_keys_4: f32[1,27,128]".into(),
+                format!(
+                    "prior_moved_basis: f32[100,{}]",
+                    3 * bundle.topology.template.vertices.len()
+                ),
+                format!(
+                    "prior_moved_mean: f32[1,{}]",
+                    3 * bundle.topology.template.vertices.len()
+                ),
             ],
             &[format!("displacement: f32[frames,{v},3]")],
         ),
@@ -223,6 +231,26 @@ fn shipped_bundle_exports_three_plain_opset17_graphs() {
         .to_vec1::<f32>()
         .unwrap();
     assert_eq!(floats(&basis.raw_data), want);
+
+    // the shipped prior's transferred share: its template directions beside the graphs, the
+    // same values Candle carries onto the template (blend included)
+    let moved = std::fs::read(dir.path().join(PRIOR_MOVED_TEMPLATE_FILE)).unwrap();
+    let fc4dfs::bundle::model::Decoder::Miad(miad) = &bundle.decoder else {
+        panic!("the shipped decoder is a MIADNet");
+    };
+    let template = &bundle.topology.template.vertices;
+    let neutral = candle_core::Tensor::from_vec(
+        bundle.normalizer.normalize_flat(template),
+        (1, template.len(), 3),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let want = miad.prior_only().unwrap().moved(&neutral).unwrap().unwrap();
+    assert_eq!(want.dims(), &[101, 3 * template.len()]);
+    assert_eq!(
+        floats(&moved),
+        want.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    );
 }
 
 #[test]
@@ -273,6 +301,57 @@ fn step_metadata_holds_the_control_statistics_an_engine_normalises_by() {
 }
 
 #[test]
+fn cli_writes_a_neutrals_transferred_prior_directions_and_refuses_a_wrong_mesh() {
+    let bundle = ModelBundle::load(Path::new(BUNDLE)).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut face = bundle.topology.template.clone();
+    for p in &mut face.vertices {
+        *p = [1.15 * p[0], 0.95 * p[1] + 0.1 * p[0], p[2]];
+    }
+    let obj = dir.path().join("wide.obj");
+    fc4dfs::mesh::io::write_mesh(&obj, &face).unwrap();
+    let run = |mesh: &Path, out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+            .args(["export", "onnx", "--bundle", BUNDLE, "--out"])
+            .arg(out)
+            .arg("--neutral")
+            .arg(mesh)
+            .env("FC4DFS_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let out = dir.path().join("onnx");
+    let output = run(&obj, &out);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let own = std::fs::read(out.join("prior_moved.f32")).unwrap();
+    let template = std::fs::read(out.join(PRIOR_MOVED_TEMPLATE_FILE)).unwrap();
+    assert_eq!(own.len(), template.len());
+    assert_eq!(own.len(), 4 * 101 * 3 * face.vertices.len());
+    // the wider face gets its own directions
+    let (a, b) = (floats(&own), floats(&template));
+    let moved = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(moved > 1e-3, "{moved}");
+    // a mesh of another vertex count is refused with a message
+    face.vertices.pop();
+    face.faces
+        .retain(|f| f.iter().all(|&i| (i as usize) < face.vertices.len()));
+    let short = dir.path().join("short.obj");
+    fc4dfs::mesh::io::write_mesh(&short, &face).unwrap();
+    let output = run(&short, &dir.path().join("onnx2"));
+    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("template vertex order"), "{err}");
+}
+
+#[test]
 fn cli_writes_the_graphs_and_the_reference() {
     let dir = tempfile::tempdir().unwrap();
     let output = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
@@ -311,6 +390,8 @@ fn cli_writes_the_graphs_and_the_reference() {
             "encoder.{c}.in.neutral",
             "encoder.{c}.out.identity_keys_4",
             "decoder.{c}.in.delta_lm",
+            "decoder.{c}.in.prior_moved_basis",
+            "decoder.{c}.in.prior_moved_mean",
             "decoder.{c}.out.displacement",
             "fc_lstm_step.{c}.in.label_weights",
             "fc_lstm_step.{c}.in.progress",

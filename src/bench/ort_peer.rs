@@ -201,6 +201,39 @@ fn measure(
     serde_json::from_slice(&out.stdout).map_err(|e| format!("{ORT_SCRIPT} printed no JSON: {e}"))
 }
 
+/// The decoder's `prior_moved_*` inputs for the template (a prior with a transferred share),
+/// which the exported graphs cannot compute.
+fn prior_moved_inputs(bundle: &ModelBundle) -> Result<Vec<NamedTensor>, String> {
+    let crate::bundle::model::Decoder::Miad(miad) = &bundle.decoder else {
+        return Ok(Vec::new());
+    };
+    let Some(prior) = miad.prior_only() else {
+        return Ok(Vec::new());
+    };
+    let template = &bundle.topology.template.vertices;
+    let flat = bundle.normalizer.normalize_flat(template);
+    let err = |e: crate::nn::decoders::DecoderError| e.to_string();
+    let neutral =
+        Tensor::from_vec(flat, (1, template.len(), 3), &Device::Cpu).map_err(|e| e.to_string())?;
+    let Some(moved) = prior.moved(&neutral).map_err(err)? else {
+        return Ok(Vec::new());
+    };
+    let (rows, cols) = moved.dims2().map_err(|e| e.to_string())?;
+    let values = moved
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| e.to_string())?;
+    let [basis, mean] = crate::export::onnx::miadnet::PRIOR_MOVED;
+    Ok(vec![
+        NamedTensor::f32(
+            basis,
+            vec![rows - 1, cols],
+            values[..(rows - 1) * cols].to_vec(),
+        ),
+        NamedTensor::f32(mean, vec![1, cols], values[(rows - 1) * cols..].to_vec()),
+    ])
+}
+
 /// The decode benchmark's inputs: the template (bundle units) and frames 1..=32 of the same
 /// rollout (`REQUEST_FPS`, the `return` profile, 33 frames) as landmark displacements.
 fn write_inputs(bundle: &ModelBundle, label: &str, dir: &Path) -> Result<PathBuf, String> {
@@ -234,10 +267,11 @@ fn write_inputs(bundle: &ModelBundle, label: &str, dir: &Path) -> Result<PathBuf
         .and_then(|d| d.flatten_all()?.to_vec1::<f32>())
         .map_err(err)?;
     let neutral: Vec<f32> = template.iter().flatten().copied().collect();
-    let tensors = [
+    let mut tensors = vec![
         NamedTensor::f32("neutral", vec![template.len(), 3], neutral),
         NamedTensor::f32("delta_lm", vec![longest, lms.len(), 3], delta),
     ];
+    tensors.extend(prior_moved_inputs(bundle)?);
     let bytes = serialize(&tensors, &BTreeMap::new())?;
     let path = dir.join("ort_inputs.safetensors");
     crate::files::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;

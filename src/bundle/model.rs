@@ -417,7 +417,7 @@ pub fn pack_with_dtype(
     for name in NETWORK_FILES {
         let path = dir.join(name);
         if path.exists() {
-            let c = convert_weights_file(&path, dtype, &|_| false)?;
+            let c = convert_weights_file(&path, dtype, &crate::nn::decoders::miadnet::keeps_f32)?;
             if c.tensors > 0 {
                 tracing::info!(
                     file = name,

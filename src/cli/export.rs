@@ -4,7 +4,7 @@
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use fc4dfs::bundle::model::ModelBundle;
-use fc4dfs::export::onnx::{export_bundle, reference};
+use fc4dfs::export::onnx::{export_bundle, reference, write_prior_moved};
 use std::path::PathBuf;
 
 #[derive(Debug, Args)]
@@ -30,6 +30,11 @@ pub struct OnnxArgs {
     /// Also write reference.safetensors: fixed inputs and Candle's outputs on them.
     #[arg(long)]
     pub with_reference: bool,
+    /// A neutral mesh in template vertex order (OBJ or PLY): also write its transferred
+    /// prior directions as `prior_moved.f32`, the decoder's `prior_moved_*` inputs for that face
+    /// (bundles whose prior has a transferred share; docs/onnx.md).
+    #[arg(long)]
+    pub neutral: Option<PathBuf>,
 }
 
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
@@ -44,6 +49,13 @@ fn onnx(args: OnnxArgs) -> anyhow::Result<()> {
     let graphs = export_bundle(&bundle, &args.out)?;
     if args.with_reference {
         reference::write_reference(&bundle, &args.out)?;
+    }
+    if let Some(path) = &args.neutral {
+        let mesh = fc4dfs::mesh::io::read_mesh(path)
+            .with_context(|| format!("cannot read the neutral {}", path.display()))?;
+        let out = args.out.join("prior_moved.f32");
+        let [rows, cols] = write_prior_moved(&bundle, &mesh.vertices, &out)?;
+        println!("{}: [{rows}, {cols}] f32", out.display());
     }
     for g in &graphs {
         let ops: Vec<&str> = g.ops.iter().map(String::as_str).collect();

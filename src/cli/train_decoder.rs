@@ -11,11 +11,16 @@ use rand::Rng;
 use fc4dfs::bundle::Topology;
 use fc4dfs::bundle::model::{self as bmodel, DecoderSection};
 use fc4dfs::data::{Dataset, Split};
+use fc4dfs::face_model::DeformationTransfer;
+use fc4dfs::mesh::Mesh;
 use fc4dfs::mesh::laplacian::UniformLaplacian;
 use fc4dfs::nn::classifier::{self, ClassifierBatch, ClassifierConfig, ClassifierTrainConfig};
 use fc4dfs::nn::decoders::MeshDecoder;
 use fc4dfs::nn::decoders::linear_map::{IdentityCode, LinearMapFit, identity_features};
-use fc4dfs::nn::decoders::miadnet::{LinearPrior, MiadConfig, MiadNet, Variant, install_prior};
+use fc4dfs::nn::decoders::miadnet::{
+    LinearPrior, MiadConfig, MiadNet, PriorTransferConfig, TransferredMap, Variant, install_prior,
+    install_prior_transfer,
+};
 use fc4dfs::nn::decoders::pca::PcaConfig;
 use fc4dfs::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use fc4dfs::train::decoder::{
@@ -143,6 +148,16 @@ pub struct TrainDecoderArgs {
     /// neutrals' principal directions its map is bilinear in; 0 = one map for every face).
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_PRIOR_IDENTITY_MODES")]
     pub prior_identity_modes: usize,
+    /// `miad-lp` with `--prior regression`: the weight `beta` of the prior's transferred share
+    /// (0 = none): a second map fitted on the training displacements carried back onto the
+    /// template by deformation transfer and carried onto each neutral the same way, blended
+    /// as `(1 - beta) prior + beta transferred` (`miadnet::TransferredMap`).
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        env = "FC4DFS_DECODER_PRIOR_TRANSFER_BLEND"
+    )]
+    pub prior_transfer_blend: f32,
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
     /// Output weights; default `<bundle>/miadnet.safetensors` for `miad-lp` on the train split,
@@ -221,6 +236,7 @@ fn pca_config(args: &TrainDecoderArgs) -> anyhow::Result<PcaConfig> {
 struct FittedPrior {
     parts: [candle_core::Tensor; 4],
     identity: Option<IdentityCode>,
+    transfer: Option<TransferredMap>,
 }
 
 /// The identity code of `--prior-identity-modes` modes over the training identities' neutrals
@@ -256,11 +272,14 @@ fn fit_prior(
     source: &mut dyn FrameBatchSource,
     topology: &Topology,
     identity: Option<IdentityCode>,
+    norm: &LandmarkNormalizer,
 ) -> anyhow::Result<FittedPrior> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let config = pca_config(args)?;
     let started = std::time::Instant::now();
     let (vertices, landmarks) = (topology.template.vertices.len(), topology.landmarks.len());
+    let carry_back = transfer_template(args, norm, topology, identity.as_ref())?;
+    let mut transfer = None;
     let parts = match args.prior {
         PriorArg::Pca => fit_pca(
             source,
@@ -275,15 +294,30 @@ fn fit_prior(
         PriorArg::Regression => {
             let groups = 1 + identity.as_ref().map_or(0, IdentityCode::modes);
             let mut fit = LinearMapFit::new(3 * landmarks * groups, 3 * vertices)?;
+            let mut back = carry_back
+                .as_ref()
+                .map(|_| LinearMapFit::new(3 * landmarks, 3 * vertices))
+                .transpose()?;
             for _ in 0..args.prior_batches {
                 let b = source.batch(&mut rng, args.frames_per_batch)?;
                 b.check(vertices, landmarks)?;
                 let delta = b.delta_lm.reshape((b.frames(), 3 * landmarks))?;
+                if let (Some(fit), Some((dt, template))) = (back.as_mut(), carry_back.as_ref()) {
+                    fit.push(&delta, &carried_back(dt, template, &b)?)?;
+                }
                 let x = match &identity {
                     Some(code) => identity_features(&delta, &code.code(&b.neutral)?)?,
                     None => delta,
                 };
                 fit.push(&x, &b.target_disp)?;
+            }
+            if let (Some(back), Some((_, template))) = (back, carry_back.as_ref()) {
+                let parts = back.fit(config.components, config.ridge)?;
+                transfer = Some(TransferredMap::from_parts(
+                    parts,
+                    template,
+                    args.prior_transfer_blend,
+                )?);
             }
             fit.fit(config.components, config.ridge)?
         }
@@ -295,7 +329,73 @@ fn fit_prior(
         seconds = started.elapsed().as_secs_f64(),
         "linear prior fitted"
     );
-    Ok(FittedPrior { parts, identity })
+    Ok(FittedPrior {
+        parts,
+        identity,
+        transfer,
+    })
+}
+
+/// With `--prior-transfer-blend`: the normalised template (the transferred map's generic face)
+/// and a deformation transfer over its triangles whose factorisation every batch reuses.
+fn transfer_template(
+    args: &TrainDecoderArgs,
+    norm: &LandmarkNormalizer,
+    topology: &Topology,
+    identity: Option<&IdentityCode>,
+) -> anyhow::Result<Option<(DeformationTransfer, Mesh)>> {
+    let blend = args.prior_transfer_blend;
+    if blend == 0.0 {
+        return Ok(None);
+    }
+    anyhow::ensure!(
+        blend > 0.0 && blend <= 1.0,
+        "--prior-transfer-blend must be in [0, 1], got {blend}"
+    );
+    anyhow::ensure!(
+        args.prior == PriorArg::Regression && identity.is_none(),
+        "--prior-transfer-blend needs --prior regression without identity modes"
+    );
+    let template = Mesh::new(
+        topology
+            .template
+            .vertices
+            .iter()
+            .map(|&p| norm.normalize(p))
+            .collect(),
+        topology.template.faces.clone(),
+    );
+    let dt = DeformationTransfer::new(&template, &[])?;
+    Ok(Some((dt, template)))
+}
+
+/// A batch's displacements carried back from its identity onto the template `[T, 3V]`.
+fn carried_back(
+    dt: &DeformationTransfer,
+    template: &Mesh,
+    b: &fc4dfs::train::decoder::FrameBatch,
+) -> anyhow::Result<candle_core::Tensor> {
+    let points = |t: &candle_core::Tensor| -> anyhow::Result<Vec<[f32; 3]>> {
+        Ok(t.flatten_all()?
+            .to_vec1::<f32>()?
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect())
+    };
+    let neutral = Mesh::new(points(&b.neutral)?, template.faces.clone());
+    let frames = b.frames();
+    let v = template.vertices.len();
+    let all = points(&b.target_disp)?;
+    let shapes: Vec<Vec<[f32; 3]>> = all.chunks_exact(v).map(<[_]>::to_vec).collect();
+    let back = dt
+        .rebased(&neutral, &shapes)?
+        .transfer_all(&template.vertices)?;
+    let data: Vec<f32> = back.into_iter().flatten().flatten().collect();
+    Ok(candle_core::Tensor::from_vec(
+        data,
+        (frames, 3 * v),
+        &candle_core::Device::Cpu,
+    )?)
 }
 
 fn decoder_output(args: &TrainDecoderArgs, variant: Variant) -> PathBuf {
@@ -358,7 +458,13 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         }
     } else {
         let prior = if variant.uses_linear_prior() {
-            Some(fit_prior(&args, &mut source, &topology, identity_code)?)
+            Some(fit_prior(
+                &args,
+                &mut source,
+                &topology,
+                identity_code,
+                &norm,
+            )?)
         } else {
             None
         };
@@ -366,7 +472,13 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
         // with a prior, the network's output scale is the RMS of the residual over it
         let baseline = prior
             .as_ref()
-            .map(|p| LinearPrior::from_parts(p.parts.clone(), p.identity.clone()))
+            .map(|p| {
+                let prior = LinearPrior::from_parts(p.parts.clone(), p.identity.clone())?;
+                match &p.transfer {
+                    Some(map) => prior.with_transfer(map.clone()),
+                    None => Ok(prior),
+                }
+            })
             .transpose()?;
         let mut scale_rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ SCALE_SEED);
         let (input_scale, output_scale) = displacement_scales(
@@ -391,6 +503,12 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
                 .as_ref()
                 .and_then(|p| p.identity.as_ref())
                 .map_or(0, IdentityCode::modes),
+            prior_transfer: prior.as_ref().and_then(|p| p.transfer.as_ref()).map(|_| {
+                PriorTransferConfig {
+                    blend: args.prior_transfer_blend,
+                    faces: topology.template.faces.len(),
+                }
+            }),
             ..MiadConfig::for_variant(variant)
         };
         let (model, mut varmap) = MiadNet::fresh(config.clone(), hierarchy)?;
@@ -399,8 +517,12 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             Some(FittedPrior {
                 parts: [a, b, c, d],
                 identity,
+                transfer,
             }) => {
                 install_prior(&varmap, [a, b, c, d], identity.as_ref())?;
+                if let Some(map) = transfer {
+                    install_prior_transfer(&varmap, map)?;
+                }
                 shrink_output_layer(&varmap, 0.0)?;
             }
             None => shrink_output_layer(&varmap, OUTPUT_INIT_SCALE)?,

@@ -72,6 +72,8 @@ pub enum TransferError {
         vertex: u32,
         count: usize,
     },
+    #[error("deformation transfer: the face's triangles are not this transfer's")]
+    Topology,
     #[error("deformation transfer: sparse factorisation failed: {message}")]
     Factorisation { message: String },
 }
@@ -91,7 +93,7 @@ pub struct DeformationTransfer {
     components: Vec<Vec<u32>>,
     /// Per shape, per component: the anchor vertices (may be empty).
     anchors: Vec<Vec<Vec<u32>>>,
-    solver: EdgeSolver,
+    solver: std::sync::Arc<EdgeSolver>,
     degenerate_faces: usize,
 }
 
@@ -110,8 +112,33 @@ impl std::fmt::Debug for DeformationTransfer {
 impl DeformationTransfer {
     /// Build the transfer for the generic `neutral` mesh and its shapes (offsets from it).
     pub fn new(neutral: &Mesh, shapes: &[Vec<[f32; 3]>]) -> Result<Self, TransferError> {
+        check_faces(&neutral.faces, neutral.vertices.len())?;
+        let solver = EdgeSolver::new(neutral.vertices.len(), &neutral.faces)?;
+        Self::with_solver(neutral, shapes, std::sync::Arc::new(solver))
+    }
+
+    /// The transfer of `shapes` (offsets from `neutral`, a face of this transfer's topology,
+    /// e.g. an identity whose expressions are to be carried back onto the generic face) that
+    /// reuses this transfer's factorisation: the system depends on the topology alone.
+    pub fn rebased(&self, neutral: &Mesh, shapes: &[Vec<[f32; 3]>]) -> Result<Self, TransferError> {
+        if neutral.vertices.len() != self.vertex_count {
+            return Err(TransferError::VertexCount {
+                count: neutral.vertices.len(),
+                expected: self.vertex_count,
+            });
+        }
+        if neutral.faces != self.faces {
+            return Err(TransferError::Topology);
+        }
+        Self::with_solver(neutral, shapes, std::sync::Arc::clone(&self.solver))
+    }
+
+    fn with_solver(
+        neutral: &Mesh,
+        shapes: &[Vec<[f32; 3]>],
+        solver: std::sync::Arc<EdgeSolver>,
+    ) -> Result<Self, TransferError> {
         let n = neutral.vertices.len();
-        check_faces(&neutral.faces, n)?;
         check_finite(&neutral.vertices, "the generic neutral")?;
         for (s, shape) in shapes.iter().enumerate() {
             if shape.len() != n {
@@ -140,7 +167,6 @@ impl DeformationTransfer {
             .iter()
             .map(|shape| shape_anchors(shape, &components))
             .collect();
-        let solver = EdgeSolver::new(n, &neutral.faces)?;
         Ok(Self {
             vertex_count: n,
             faces: neutral.faces.clone(),
@@ -720,6 +746,56 @@ mod tests {
                 assert!((a[k] - b[k]).abs() < 1e-5, "{a:?} vs {b:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_rebased_transfer_matches_a_fresh_one_and_carries_shapes_back() {
+        let mesh = grid(9, 9);
+        let shape = bump(&mesh);
+        let dt = DeformationTransfer::new(&mesh, std::slice::from_ref(&shape)).unwrap();
+        // an identity: the grid sheared and stretched
+        let identity = Mesh::new(
+            mesh.vertices
+                .iter()
+                .map(|v| {
+                    [
+                        1.3 * v[0] + 0.2 * v[1],
+                        0.9 * v[1],
+                        v[2] + 0.03 * v[0] * v[1],
+                    ]
+                })
+                .collect(),
+            mesh.faces.clone(),
+        );
+        let forward = dt.transfer(&identity.vertices, 0).unwrap();
+        // the identity's expression as a shape of its own, reusing the factorisation
+        let back = dt
+            .rebased(&identity, std::slice::from_ref(&forward))
+            .unwrap();
+        let fresh = DeformationTransfer::new(&identity, std::slice::from_ref(&forward)).unwrap();
+        let (a, b) = (
+            back.transfer(&mesh.vertices, 0).unwrap(),
+            fresh.transfer(&mesh.vertices, 0).unwrap(),
+        );
+        assert_eq!(a, b);
+        // carried back onto the generic face, the shape is close to the original bump
+        let (mut err, mut size) = (0f32, 0f32);
+        for (p, q) in a.iter().zip(&shape) {
+            err += (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f32>();
+            size += q.iter().map(|x| x * x).sum::<f32>();
+        }
+        assert!(err < 0.05 * size, "round trip error {err} of {size}");
+        // another topology is refused
+        let mut other = identity.clone();
+        other.faces.swap(0, 1);
+        assert!(matches!(
+            dt.rebased(&other, &[]),
+            Err(TransferError::Topology)
+        ));
+        assert!(matches!(
+            dt.rebased(&Mesh::new(vec![[0.0; 3]; 3], vec![[0, 1, 2]]), &[]),
+            Err(TransferError::VertexCount { .. })
+        ));
     }
 
     #[test]

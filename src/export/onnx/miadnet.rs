@@ -9,7 +9,9 @@ use super::OnnxExportError;
 use super::graph::{Attr, Dim, Elem, GraphBuilder};
 use super::weights::Weights;
 use crate::bundle::topology::Topology;
-use crate::nn::decoders::miadnet::{MiadConfig, PRIOR_IDENTITY_VARS, PRIOR_VARS};
+use crate::nn::decoders::miadnet::{
+    MiadConfig, PRIOR_IDENTITY_VARS, PRIOR_TRANSFER_VARS, PRIOR_VARS,
+};
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use std::ops::Range;
 
@@ -70,6 +72,12 @@ pub fn generator_level_name(level: usize) -> String {
 
 /// Name of the prior's identity-code output (prior identity modes only).
 pub const PRIOR_CODE: &str = "prior_code";
+/// Names of the decoder's inputs for a prior with a transferred share: its `K` output
+/// directions and its mean carried onto the neutral, blend included (`[K, 3V]`, `[1, 3V]`;
+/// `IdentityFeatures::prior_moved` split in two). A sparse least-squares solve per neutral makes
+/// them, which no plain-operator graph expresses: `fc4dfs export onnx` writes the template's (and
+/// with `--neutral`, another face's) beside the graphs.
+pub const PRIOR_MOVED: [&str; 2] = ["prior_moved_basis", "prior_moved_mean"];
 
 impl<'a> MiadGraphs<'a> {
     pub fn new(
@@ -353,11 +361,19 @@ impl<'a> MiadGraphs<'a> {
             let dims = [Dim::Fixed(1), Dim::Fixed(self.cfg.prior_identity_modes)];
             g.input(PRIOR_CODE, Elem::F32, &dims, "from the encoder")
         });
+        let moved = self.cfg.prior_transfer.map(|_| {
+            let (k, nv) = (self.cfg.prior_components, 3 * self.vertices(0));
+            let doc = "the prior's transferred directions on this neutral (fc4dfs writes them; docs/onnx.md)";
+            [
+                g.input(PRIOR_MOVED[0], Elem::F32, &[Dim::Fixed(k), Dim::Fixed(nv)], doc),
+                g.input(PRIOR_MOVED[1], Elem::F32, &[Dim::Fixed(1), Dim::Fixed(nv)], doc),
+            ]
+        });
         let delta = g.reshape(&delta, &[-1, lm_dim as i64]);
         let lm0 = g.reshape(&lm0, &[1, lm_dim as i64]);
         let prior = match self.cfg.prior_components {
             0 => None,
-            k => Some(self.prior(&mut g, &delta, code.as_deref(), k)?),
+            k => Some(self.prior(&mut g, &delta, code.as_deref(), k, moved.as_ref())?),
         };
         let scaled = {
             let s = g.scalar(
@@ -464,6 +480,7 @@ impl<'a> MiadGraphs<'a> {
         delta: &str,
         code: Option<&str>,
         k: usize,
+        moved: Option<&[String; 2]>,
     ) -> Result<String, OnnxExportError> {
         let lm_dim = 3 * self.landmarks();
         let nv = 3 * self.vertices(0);
@@ -491,6 +508,21 @@ impl<'a> MiadGraphs<'a> {
         let centred = g.op("Sub", &[&x, &parts[0]], &[]);
         let c = g.op("MatMul", &[&centred, &parts[1]], &[]);
         let d = g.op("MatMul", &[&c, &parts[2]], &[]);
-        Ok(g.op("Add", &[&d, &parts[3]], &[]))
+        let plain = g.op("Add", &[&d, &parts[3]], &[]);
+        let (Some(cfg), Some([basis, mean])) = (self.cfg.prior_transfer, moved) else {
+            return Ok(plain);
+        };
+        // (1 - beta) plain + ((x - mu_T) C_T) moved_basis + moved_mean (beta is in `moved`)
+        let keep = g.scalar("prior.plain_share", 1.0 - cfg.blend);
+        let plain = g.op("Mul", &[&plain, &keep], &[]);
+        let mean_t = self.w.get(PRIOR_TRANSFER_VARS[0], &[1, lm_dim])?;
+        let mean_t = g.f32s(PRIOR_TRANSFER_VARS[0], &[1, lm_dim], &mean_t);
+        let coef_t = self.w.get(PRIOR_TRANSFER_VARS[1], &[lm_dim, k])?;
+        let coef_t = g.f32s(PRIOR_TRANSFER_VARS[1], &[lm_dim, k], &coef_t);
+        let centred = g.op("Sub", &[delta, &mean_t], &[]);
+        let c = g.op("MatMul", &[&centred, &coef_t], &[]);
+        let t = g.op("MatMul", &[&c, basis], &[]);
+        let t = g.op("Add", &[&t, mean], &[]);
+        Ok(g.op("Add", &[&plain, &t], &[]))
     }
 }

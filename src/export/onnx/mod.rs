@@ -252,5 +252,63 @@ pub fn export_bundle(
             ops,
         });
     }
+    if config.prior_transfer.is_some() {
+        let path = out.join(PRIOR_MOVED_TEMPLATE_FILE);
+        let dims = write_prior_moved(bundle, &bundle.topology.template.vertices, &path)?;
+        tracing::info!(
+            file = PRIOR_MOVED_TEMPLATE_FILE,
+            ?dims,
+            "onnx: wrote the template's transferred prior directions"
+        );
+    }
     Ok(written)
+}
+
+/// The template's transferred prior directions, beside the graphs (a prior with a transferred
+/// share only): the decoder's [`miadnet::PRIOR_MOVED`] inputs for the template.
+pub const PRIOR_MOVED_TEMPLATE_FILE: &str = "prior_moved_template.f32";
+
+/// Writes the decoder's [`miadnet::PRIOR_MOVED`] inputs for the neutral `neutral` (bundle units,
+/// template vertex order) to `path` as raw little-endian f32, `[K + 1, 3V]` row-major: `K`
+/// rows `prior_moved_basis`, then the row `prior_moved_mean`. Returns `[K + 1, 3V]`; refused for
+/// a bundle whose prior has no transferred share.
+pub fn write_prior_moved(
+    bundle: &ModelBundle,
+    neutral: &[[f32; 3]],
+    path: &Path,
+) -> Result<[usize; 2], OnnxExportError> {
+    let fail = |m: String| OnnxExportError::Unsupported(m);
+    let crate::bundle::model::Decoder::Miad(miad) = &bundle.decoder else {
+        return Err(fail("the pca decoder has no prior".into()));
+    };
+    let prior = miad
+        .prior_only()
+        .ok_or_else(|| fail("the decoder has no linear prior".into()))?;
+    let v = bundle.topology.template.vertices.len();
+    if neutral.len() != v {
+        return Err(fail(format!(
+            "a neutral of {} vertices for the {v}-vertex template (template vertex order)",
+            neutral.len()
+        )));
+    }
+    let flat = bundle.normalizer.normalize_flat(neutral);
+    let tensor = candle_core::Tensor::from_vec(flat, (1, v, 3), &candle_core::Device::Cpu)
+        .map_err(|e| OnnxExportError::Reference(e.to_string()))?;
+    let moved = prior
+        .moved(&tensor)
+        .map_err(|e| OnnxExportError::Reference(e.to_string()))?
+        .ok_or_else(|| fail("the decoder's prior has no transferred share".into()))?;
+    let dims = moved
+        .dims2()
+        .map_err(|e| OnnxExportError::Reference(e.to_string()))?;
+    let values = moved
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| OnnxExportError::Reference(e.to_string()))?;
+    let bytes: Vec<u8> = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+    crate::files::write_atomic(path, &bytes).map_err(|e| OnnxExportError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    })?;
+    Ok([dims.0, dims.1])
 }

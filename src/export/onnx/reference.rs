@@ -19,7 +19,7 @@
 //! [`rollout_with`]: crate::nn::landmarks::LandmarkModel::rollout_with
 
 use super::OnnxExportError;
-use super::miadnet::{Join, generator_level_name, identity_output, join_of};
+use super::miadnet::{Join, PRIOR_MOVED, generator_level_name, identity_output, join_of};
 use crate::bundle::model::{Decoder, ModelBundle};
 use crate::data::Profile;
 use crate::data::controls::{Controls, N_CONTROLS, Timing};
@@ -220,6 +220,18 @@ fn decoder_case(
         .map_err(reference_err)?;
     let displacement =
         (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
+    if let Some(moved) = &features.prior_moved {
+        let k = moved.dim(0).map_err(reference_err)? - 1;
+        let [basis, mean] = PRIOR_MOVED;
+        tensors.push(named(
+            dec("in", basis),
+            &moved.narrow(0, 0, k).map_err(reference_err)?,
+        )?);
+        tensors.push(named(
+            dec("in", mean),
+            &moved.narrow(0, k, 1).map_err(reference_err)?,
+        )?);
+    }
     tensors.push(named(dec("in", "delta_lm"), delta)?);
     tensors.push(named(dec("in", "lm0"), &face.lm0)?);
     tensors.push(named(dec("out", "displacement"), &displacement)?);

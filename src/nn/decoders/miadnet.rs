@@ -37,6 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
+use crate::face_model::DeformationTransfer;
 use crate::nn::ops::cross_attention;
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
@@ -146,6 +147,18 @@ pub struct MiadConfig {
     /// Identity modes of the linear prior (`miad-lp` only; 0 = the same map for every face;
     /// see `linear_map::IdentityCode`).
     pub prior_identity_modes: usize,
+    /// The prior's transferred share (`miad-lp` only; `None`: the one map for every face).
+    pub prior_transfer: Option<PriorTransferConfig>,
+}
+
+/// The transferred share of a `miad-lp` prior: its blend weight and the size of the
+/// template it is carried from (see [`TransferredMap`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PriorTransferConfig {
+    /// `beta` in `D = (1 - beta) prior(x) + beta T(t)(x)`, in (0, 1].
+    pub blend: f32,
+    /// Triangles of the template (the generic face the map lives on).
+    pub faces: usize,
 }
 
 impl Default for MiadConfig {
@@ -162,6 +175,7 @@ impl Default for MiadConfig {
             output_scale: 1.0,
             prior_components: 0,
             prior_identity_modes: 0,
+            prior_transfer: None,
         }
     }
 }
@@ -208,6 +222,16 @@ impl MiadConfig {
                 ));
             }
             _ => {}
+        }
+        if let Some(t) = self.prior_transfer
+            && (self.prior_components == 0
+                || self.prior_identity_modes > 0
+                || !(t.blend > 0.0 && t.blend <= 1.0)
+                || t.faces == 0)
+        {
+            return bad(format!(
+                "prior_transfer {t:?} needs a prior without identity modes, a blend in (0, 1] and the template's triangles"
+            ));
         }
         if self.prior_identity_modes > 0 && self.prior_components == 0 {
             return bad(format!(
@@ -287,8 +311,191 @@ pub struct LinearPrior {
     basis: Tensor,
     mesh_mean: Tensor,
     identity: Option<IdentityCode>,
+    transfer: Option<TransferredMap>,
     landmarks: usize,
     vertices: usize,
+}
+
+/// The transferred share of a `miad-lp` prior. The one map of [`LinearPrior`] gives every
+/// face the training identities' average response, yet the data's expressions are bent to
+/// each identity's own triangles (ICT-4D makes them by deformation transfer; a studio's
+/// character differs from the average face more). This second map `t(x) = ((x - mu_T) C_T)
+/// B_T + mu_T,M` is fitted on the training displacements carried back onto the template by
+/// deformation transfer (`face_model::transfer`); `encode` carries its `K + 1` output
+/// directions onto the neutral the same way, once per neutral, and the prior becomes
+/// `D = (1 - beta) prior(x) + beta T_neutral(t)(x)`. Stored under `prior.t_*`, the template
+/// (normalised) and its triangles included, so the file alone defines the transfer.
+#[derive(Clone)]
+pub struct TransferredMap {
+    blend: f32,
+    lm_mean: Tensor,
+    coef: Tensor,
+    basis: Tensor,
+    mesh_mean: Tensor,
+    template: Tensor,
+    faces: Tensor,
+    /// Built from the tensors' values at the first use (after training installs them).
+    transfer: Arc<std::sync::OnceLock<std::result::Result<Arc<DeformationTransfer>, String>>>,
+}
+
+impl std::fmt::Debug for TransferredMap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TransferredMap")
+            .field("blend", &self.blend)
+            .field("components", &self.coef.dims().get(1))
+            .finish()
+    }
+}
+
+/// The variable names of a prior's transferred map ([`TransferredMap`]).
+pub const PRIOR_TRANSFER_VARS: [&str; 6] = [
+    "prior.t_lm_mean",
+    "prior.t_coef",
+    "prior.t_basis",
+    "prior.t_mesh_mean",
+    "prior.t_template",
+    "prior.t_faces",
+];
+
+/// Whether `name` is one of the transferred map's geometry tensors, which `bundle pack` keeps
+/// f32 (f16 would round the template by ~0.03 mm and the triangle ids above 2048).
+pub fn keeps_f32(name: &str) -> bool {
+    name == PRIOR_TRANSFER_VARS[4] || name == PRIOR_TRANSFER_VARS[5]
+}
+
+impl TransferredMap {
+    fn new(
+        vb: &VarBuilder,
+        landmarks: usize,
+        vertices: usize,
+        k: usize,
+        cfg: PriorTransferConfig,
+    ) -> Result<Self> {
+        let zero = candle_nn::Init::Const(0.0);
+        let (nl, nv) = (3 * landmarks, 3 * vertices);
+        let v = PRIOR_TRANSFER_VARS;
+        Ok(Self {
+            blend: cfg.blend,
+            lm_mean: vb.get_with_hints((1, nl), v[0], zero)?,
+            coef: vb.get_with_hints((nl, k), v[1], zero)?,
+            basis: vb.get_with_hints((k, nv), v[2], zero)?,
+            mesh_mean: vb.get_with_hints((1, nv), v[3], zero)?,
+            template: vb.get_with_hints((vertices, 3), v[4], zero)?,
+            faces: vb.get_with_hints((cfg.faces, 3), v[5], zero)?,
+            transfer: Default::default(),
+        })
+    }
+
+    /// A standalone map from fitted parts (`[mu_T [1, 3L], C_T [3L, K], B_T [K, 3V], mu_T,M
+    /// [1, 3V]]`), the normalised template it lives on and the blend.
+    pub fn from_parts(
+        parts: [Tensor; 4],
+        template: &crate::mesh::Mesh,
+        blend: f32,
+    ) -> Result<Self> {
+        let [lm_mean, coef, basis, mesh_mean] = parts;
+        let v = template.vertices.len();
+        let (nl, k) = coef.dims2()?;
+        if basis.dims() != [k, 3 * v]
+            || mesh_mean.dims() != [1, 3 * v]
+            || lm_mean.dims() != [1, nl]
+            || !(blend > 0.0 && blend <= 1.0)
+        {
+            return Err(DecoderError::Config(format!(
+                "transferred map parts {:?} {:?} {:?} {:?} and blend {blend} do not fit a {v}-vertex template",
+                lm_mean.dims(),
+                coef.dims(),
+                basis.dims(),
+                mesh_mean.dims()
+            )));
+        }
+        let dev = Device::Cpu;
+        let flat: Vec<f32> = template.vertices.iter().flatten().copied().collect();
+        let faces: Vec<f32> = template.faces.iter().flatten().map(|&i| i as f32).collect();
+        Ok(Self {
+            blend,
+            lm_mean,
+            coef,
+            basis,
+            mesh_mean,
+            template: Tensor::from_vec(flat, (v, 3), &dev)?,
+            faces: Tensor::from_vec(faces, (template.faces.len(), 3), &dev)?,
+            transfer: Default::default(),
+        })
+    }
+
+    fn deformation_transfer(&self) -> Result<Arc<DeformationTransfer>> {
+        self.transfer
+            .get_or_init(|| self.build_transfer().map_err(|e| e.to_string()))
+            .clone()
+            .map_err(|m| DecoderError::Config(format!("transferred prior: {m}")))
+    }
+
+    fn build_transfer(&self) -> Result<Arc<DeformationTransfer>> {
+        let points = |t: &Tensor| -> Result<Vec<[f32; 3]>> {
+            Ok(t.flatten_all()?
+                .to_vec1::<f32>()?
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect())
+        };
+        let vertices = points(&self.template)?;
+        let v = vertices.len();
+        let faces: Vec<[u32; 3]> = self
+            .faces
+            .to_vec2::<f32>()?
+            .iter()
+            .map(|f| {
+                let ok = f
+                    .iter()
+                    .all(|&i| i >= 0.0 && i.fract() == 0.0 && (i as usize) < v);
+                ok.then(|| [f[0] as u32, f[1] as u32, f[2] as u32])
+                    .ok_or_else(|| {
+                        DecoderError::Config(format!(
+                            "prior.t_faces holds a triangle {f:?} outside the {v}-vertex template"
+                        ))
+                    })
+            })
+            .collect::<Result<_>>()?;
+        let mut shapes: Vec<Vec<[f32; 3]>> = Vec::new();
+        for row in self.basis.to_vec2::<f32>()? {
+            shapes.push(row.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect());
+        }
+        shapes.push(points(&self.mesh_mean)?);
+        let mesh = crate::mesh::Mesh::new(vertices, faces);
+        let dt = DeformationTransfer::new(&mesh, &shapes)
+            .map_err(|e| DecoderError::Config(e.to_string()))?;
+        Ok(Arc::new(dt))
+    }
+
+    /// The map's `K + 1` output rows carried onto `neutral` (`[1, V, 3]`) and scaled by the
+    /// blend: `[K + 1, 3V]`, the directions then the mean.
+    pub fn moved(&self, neutral: &Tensor) -> Result<Tensor> {
+        let dt = self.deformation_transfer()?;
+        let flat: Vec<f32> = neutral.flatten_all()?.to_vec1()?;
+        let points: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let shapes = dt
+            .transfer_all(&points)
+            .map_err(|e| DecoderError::Input(format!("transferred prior: {e}")))?;
+        let rows = shapes.len();
+        let data: Vec<f32> = shapes
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|x| x * self.blend)
+            .collect();
+        Ok(Tensor::from_vec(data, (rows, flat.len()), &Device::Cpu)?)
+    }
+
+    /// `[T, 3L]` -> `beta T_neutral(t)(x)` `[T, 3V]` with `moved` from [`Self::moved`].
+    fn forward(&self, delta: &Tensor, moved: &Tensor) -> Result<Tensor> {
+        let k = self.coef.dim(1)?;
+        let c = delta
+            .broadcast_sub(&self.lm_mean.detach())?
+            .matmul(&self.coef.detach())?;
+        Ok(c.matmul(&moved.narrow(0, 0, k)?)?
+            .broadcast_add(&moved.narrow(0, k, 1)?)?)
+    }
 }
 
 /// The variable names of the prior in a decoder's weights file.
@@ -309,9 +516,13 @@ impl LinearPrior {
         vertices: usize,
         k: usize,
         modes: usize,
+        transfer: Option<PriorTransferConfig>,
     ) -> Result<Self> {
         let zero = candle_nn::Init::Const(0.0);
         let (nl, nv) = (3 * landmarks * (modes + 1), 3 * vertices);
+        let transfer = transfer
+            .map(|cfg| TransferredMap::new(vb, landmarks, vertices, k, cfg))
+            .transpose()?;
         let identity = match modes {
             0 => None,
             m => Some(IdentityCode {
@@ -325,6 +536,7 @@ impl LinearPrior {
             basis: vb.get_with_hints((k, nv), "prior.basis", zero)?,
             mesh_mean: vb.get_with_hints((1, nv), "prior.mesh_mean", zero)?,
             identity,
+            transfer,
             landmarks,
             vertices,
         })
@@ -363,9 +575,33 @@ impl LinearPrior {
             basis,
             mesh_mean,
             identity,
+            transfer: None,
             landmarks: nl / (3 * groups),
             vertices: nv / 3,
         })
+    }
+
+    /// This prior blended with a transferred map of the same landmarks and vertices.
+    pub fn with_transfer(self, map: TransferredMap) -> Result<Self> {
+        let fits = map.lm_mean.dims() == [1, 3 * self.landmarks]
+            && map.mesh_mean.dims() == [1, 3 * self.vertices]
+            && self.identity.is_none();
+        if !fits {
+            return Err(DecoderError::Config(
+                "the transferred map does not fit this prior (or the prior has identity modes)"
+                    .into(),
+            ));
+        }
+        Ok(Self {
+            transfer: Some(map),
+            ..self
+        })
+    }
+
+    /// The transferred share's output directions carried onto `neutral` (`[1, V, 3]`), for
+    /// [`IdentityFeatures::prior_moved`]; `None` without one.
+    pub fn moved(&self, neutral: &Tensor) -> Result<Option<Tensor>> {
+        self.transfer.as_ref().map(|t| t.moved(neutral)).transpose()
     }
 
     /// Identity modes of the prior's input (0: the same map for every face).
@@ -376,15 +612,25 @@ impl LinearPrior {
     /// `[T, 3L]` landmark displacements of the face `neutral` (`[1, V, 3]`, normalised units)
     /// -> `[T, 3V]` vertex displacements. The prior is frozen: its tensors are detached, so no
     /// gradient reaches them.
-    fn forward(&self, delta: &Tensor, neutral: &Tensor) -> Result<Tensor> {
+    fn forward(&self, delta: &Tensor, features: &IdentityFeatures) -> Result<Tensor> {
+        let neutral = &features.neutral;
         let x = match &self.identity {
             None => delta.clone(),
             Some(code) => identity_features(delta, &code.code(neutral).map_err(prior_err)?)?,
         };
-        Ok(x.broadcast_sub(&self.lm_mean.detach())?
+        let plain = x
+            .broadcast_sub(&self.lm_mean.detach())?
             .matmul(&self.coef.detach())?
             .matmul(&self.basis.detach())?
-            .broadcast_add(&self.mesh_mean.detach())?)
+            .broadcast_add(&self.mesh_mean.detach())?;
+        let Some(map) = &self.transfer else {
+            return Ok(plain);
+        };
+        let moved = match &features.prior_moved {
+            Some(m) => m.clone(),
+            None => map.moved(neutral)?,
+        };
+        Ok(((plain * f64::from(1.0 - map.blend))? + map.forward(delta, &moved)?)?)
     }
 }
 
@@ -468,6 +714,7 @@ impl MiadNet {
                 hierarchy.level(0).vertex_count(),
                 k,
                 config.prior_identity_modes,
+                config.prior_transfer,
             )?)),
         };
         Ok(Self {
@@ -600,7 +847,9 @@ impl MiadNet {
                 Join::None | Join::Skip => 0,
             })
             .sum();
-        let prior = self.config.prior_components
+        let shares = 1 + usize::from(self.config.prior_transfer.is_some());
+        let prior = shares
+            * self.config.prior_components
             * 2
             * (self.landmark_dim() * (self.config.prior_identity_modes + 1)
                 + 3 * self.hierarchy.level(0).vertex_count());
@@ -680,7 +929,7 @@ impl MiadNet {
         }
         let frames = delta.dim(0)?;
         let prior = match &self.prior {
-            Some(p) => Some(p.forward(&delta, &features.neutral)?),
+            Some(p) => Some(p.forward(&delta, features)?),
             None => None,
         };
         let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
@@ -843,11 +1092,16 @@ impl MeshDecoder for MiadNet {
             }
         }
         let skip_parts = self.skip_parts(&levels)?;
+        let prior_moved = match &self.prior {
+            Some(p) => p.moved(&neutral)?,
+            None => None,
+        };
         Ok(IdentityFeatures {
             neutral,
             levels,
             skip_parts,
             landmark_part: None,
+            prior_moved,
         })
     }
 
@@ -884,7 +1138,9 @@ impl MeshDecoder for LinearPrior {
     }
 
     fn encode(&self, neutral: &Tensor) -> Result<IdentityFeatures> {
-        IdentityFeatures::neutral_only(neutral, self.vertices)
+        let mut features = IdentityFeatures::neutral_only(neutral, self.vertices)?;
+        features.prior_moved = self.moved(&features.neutral)?;
+        Ok(features)
     }
 
     fn decode(
@@ -905,7 +1161,7 @@ impl MeshDecoder for LinearPrior {
         }
         let delta = delta_lm.reshape((frames, nl))?;
         Ok(self
-            .forward(&delta, &features.neutral)?
+            .forward(&delta, features)?
             .reshape((frames, self.vertices, 3))?)
     }
 }
@@ -938,6 +1194,38 @@ pub fn install_prior(
         if var.dims() != value.dims() {
             return Err(DecoderError::Config(format!(
                 "{name} is {:?}, the fitted prior gives {:?}",
+                var.dims(),
+                value.dims()
+            )));
+        }
+        var.set(&value.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
+}
+
+/// Writes a fitted transferred map into a `miad-lp` model's `prior.t_*` variables (the model
+/// made with the same [`PriorTransferConfig`]; install before its first `encode`, which builds
+/// the transfer from these values).
+pub fn install_prior_transfer(varmap: &VarMap, map: &TransferredMap) -> Result<()> {
+    let vars = varmap
+        .data()
+        .lock()
+        .map_err(|_| DecoderError::Config("decoder variables are poisoned".into()))?;
+    let values = [
+        &map.lm_mean,
+        &map.coef,
+        &map.basis,
+        &map.mesh_mean,
+        &map.template,
+        &map.faces,
+    ];
+    for (name, value) in PRIOR_TRANSFER_VARS.iter().zip(values) {
+        let var = vars.get(*name).ok_or_else(|| {
+            DecoderError::Config(format!("the decoder has no {name} (no prior_transfer?)"))
+        })?;
+        if var.dims() != value.dims() {
+            return Err(DecoderError::Config(format!(
+                "{name} is {:?}, the fitted map gives {:?}",
                 var.dims(),
                 value.dims()
             )));
@@ -1246,6 +1534,161 @@ mod tests {
         assert!(max_abs_diff(&a, &c) > 1e-5);
     }
 
+    /// The 14 x 12 grid of [`hierarchy`] as triangles (vertex `y * 14 + x`).
+    fn grid_faces() -> Vec<[u32; 3]> {
+        let mut faces = Vec::new();
+        for y in 0..11u32 {
+            for x in 0..13u32 {
+                let i = y * 14 + x;
+                faces.push([i, i + 1, i + 15]);
+                faces.push([i, i + 15, i + 14]);
+            }
+        }
+        faces
+    }
+
+    #[test]
+    fn a_transferred_prior_blends_its_map_carried_onto_the_neutral_and_reloads() {
+        let (h, pos) = hierarchy();
+        let faces = grid_faces();
+        let cfg = MiadConfig {
+            prior_components: 2,
+            prior_transfer: Some(PriorTransferConfig {
+                blend: 0.5,
+                faces: faces.len(),
+            }),
+            ..small_config(Variant::MiadLp)
+        };
+        let (model, vars) = MiadNet::fresh(cfg.clone(), h.clone()).unwrap();
+        let dev = Device::Cpu;
+        let (nl, nv) = (15, 168 * 3);
+        let rand = |shape: (usize, usize), s: f32| Tensor::randn(0f32, s, shape, &dev).unwrap();
+        let plain = [
+            rand((1, nl), 0.1),
+            rand((nl, 2), 1.0),
+            rand((2, nv), 0.01),
+            rand((1, nv), 0.01),
+        ];
+        let [a, b, c, d] = &plain;
+        install_prior(&vars, [a, b, c, d], None).unwrap();
+        let (neutral, lm0, delta) = inputs(3, &pos);
+        let template = crate::mesh::Mesh::new(
+            neutral
+                .to_vec2::<f32>()
+                .unwrap()
+                .iter()
+                .map(|r| [r[0], r[1], r[2]])
+                .collect(),
+            faces.clone(),
+        );
+        let t_parts = [
+            rand((1, nl), 0.1),
+            rand((nl, 2), 1.0),
+            rand((2, nv), 0.01),
+            rand((1, nv), 0.01),
+        ];
+        let map = TransferredMap::from_parts(t_parts.clone(), &template, 0.5).unwrap();
+        install_prior_transfer(&vars, &map).unwrap();
+        let linear = |p: &[Tensor; 4]| {
+            delta
+                .reshape((3, nl))
+                .unwrap()
+                .broadcast_sub(&p[0])
+                .unwrap()
+                .matmul(&p[1])
+                .unwrap()
+                .matmul(&p[2])
+                .unwrap()
+                .broadcast_add(&p[3])
+                .unwrap()
+                .reshape((3, 168, 3))
+                .unwrap()
+        };
+        let prior = model.prior_only().unwrap();
+        let on = |n: &Tensor| {
+            prior
+                .decode(&prior.encode(n).unwrap(), &delta, &lm0)
+                .unwrap()
+        };
+        // on the template itself the transfer is exact: the plain average of the two maps
+        let want = ((linear(&plain) * 0.5).unwrap() + (linear(&t_parts) * 0.5).unwrap()).unwrap();
+        let got = on(&neutral);
+        assert!(
+            max_abs_diff(&got, &want) < 1e-4,
+            "{}",
+            max_abs_diff(&got, &want)
+        );
+        // a translated face gets the same displacements; a sheared one gets its own
+        let shift = Tensor::new(&[[3f32, -2.0, 1.0]], &dev).unwrap();
+        assert!(max_abs_diff(&on(&neutral.broadcast_add(&shift).unwrap()), &got) < 1e-4);
+        let shear = Tensor::new(
+            &[[1.3f32, 0.0, 0.0], [0.4, 0.9, 0.0], [0.0, 0.0, 1.0]],
+            &dev,
+        )
+        .unwrap();
+        let sheared = neutral.matmul(&shear).unwrap();
+        let bent = on(&sheared);
+        assert!(max_abs_diff(&bent, &got) > 1e-3);
+        // the blend is exact: the plain share is untouched by the face
+        let moved = prior
+            .moved(&sheared.unsqueeze(0).unwrap())
+            .unwrap()
+            .unwrap();
+        assert_eq!(moved.dims(), &[3, nv]);
+        let share = map
+            .forward(&delta.reshape((3, nl)).unwrap(), &moved)
+            .unwrap();
+        let split =
+            ((linear(&plain) * 0.5).unwrap() + share.reshape((3, 168, 3)).unwrap()).unwrap();
+        assert!(max_abs_diff(&bent, &split) < 1e-5);
+        // encode's carried directions equal carrying them in decode
+        let feats = model.encode(&sheared).unwrap();
+        assert!(feats.prior_moved.is_some());
+        let full = model.decode(&feats, &delta, &lm0).unwrap();
+        let lazy = IdentityFeatures {
+            prior_moved: None,
+            ..feats.clone()
+        };
+        assert!(max_abs_diff(&full, &model.decode(&lazy, &delta, &lm0).unwrap()) < 1e-6);
+        // no gradient reaches the transferred map either
+        let grads = full.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+        {
+            let data = vars.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                let frozen = name.starts_with("prior.");
+                assert_eq!(grads.get(var).is_none(), frozen, "{name}");
+            }
+        }
+        // saved and reloaded, the same outputs; the geometry tensors stay f32 in a packed bundle
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("miadnet.safetensors");
+        MiadNet::save(&vars, &path).unwrap();
+        let (loaded, _) = MiadNet::load(cfg.clone(), h.clone(), &path).unwrap();
+        let again = loaded
+            .decode(&loaded.encode(&sheared).unwrap(), &delta, &lm0)
+            .unwrap();
+        assert_eq!(max_abs_diff(&full, &again), 0.0);
+        assert!(keeps_f32("prior.t_template") && keeps_f32("prior.t_faces"));
+        assert!(!keeps_f32("prior.t_basis") && !keeps_f32("prior.basis"));
+        // a blend outside (0, 1], or a transfer beside identity modes, is refused
+        for bad in [
+            MiadConfig {
+                prior_transfer: Some(PriorTransferConfig {
+                    blend: 0.0,
+                    faces: 3,
+                }),
+                ..cfg.clone()
+            },
+            MiadConfig {
+                prior_identity_modes: 1,
+                ..cfg.clone()
+            },
+        ] {
+            assert!(MiadNet::fresh(bad, h.clone()).is_err());
+        }
+        assert!(TransferredMap::from_parts(t_parts, &template, 1.5).is_err());
+    }
+
     #[test]
     fn miad_lp_adds_a_frozen_linear_prior() {
         let (h, pos) = hierarchy();
@@ -1514,6 +1957,7 @@ mod tests {
             levels: vec![],
             skip_parts: vec![],
             landmark_part: None,
+            prior_moved: None,
         };
         assert!(matches!(
             model.decode(&empty, &delta, &lm0),

@@ -41,6 +41,10 @@ pub struct IdentityFeatures {
     /// `lambda * MLP_n(lm0)`), with the `lm0` `[1, 3L]` it was computed for: set by
     /// [`MeshDecoder::bind_landmarks`], used by `decode` only for that same `lm0`.
     pub landmark_part: Option<(Tensor, Tensor)>,
+    /// A transferred prior's output directions carried onto this neutral (`[K + 1, 3V]`,
+    /// scaled by its blend; `miadnet::TransferredMap`), made by `encode`; `None` without such
+    /// a prior, or "carry them in decode".
+    pub prior_moved: Option<Tensor>,
 }
 
 impl IdentityFeatures {
@@ -58,6 +62,7 @@ impl IdentityFeatures {
             levels: Vec::new(),
             skip_parts: Vec::new(),
             landmark_part: None,
+            prior_moved: None,
         })
     }
 }
