@@ -48,6 +48,20 @@ fn main() -> anyhow::Result<()> {
         None,
     )?;
     let norm = bundle.normalizer;
+    // the cost of a new face: carrying the map's directions onto it (what encode adds)
+    let mut ms = Vec::new();
+    for id in 0..5 {
+        let n = ds.neutral(id)?;
+        let t = Tensor::from_vec(norm.normalize_flat(&n), (1, n.len(), 3), &Device::Cpu)?;
+        let started = std::time::Instant::now();
+        prior.moved(&t)?;
+        ms.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "carrying the transferred map onto a new face: {:.0} ms (median of 5 faces)",
+        ms[2]
+    );
     let (mut num, mut den) = (0f64, 0f64);
     let mut last = None;
     for s in ds.split(Split::Train) {
