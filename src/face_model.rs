@@ -10,7 +10,7 @@ mod transfer;
 
 pub use transfer::{DeformationTransfer, TransferError};
 
-use crate::mesh::Mesh;
+use crate::mesh::{Mesh, rows3};
 use crate::tensors::{TensorFile, TensorFileError};
 use rand::Rng;
 use rand::SeedableRng;
@@ -131,7 +131,7 @@ impl FaceModel {
                 ))
                 .into());
         }
-        let vertices = to_vec3(&neutral_flat.1[..v_keep * 3]);
+        let vertices = rows3(&neutral_flat.1[..v_keep * 3]);
         let faces: Vec<[u32; 3]> = faces_flat.1[..f_keep * 3]
             .chunks_exact(3)
             .map(|c| [c[0], c[1], c[2]])
@@ -154,7 +154,7 @@ impl FaceModel {
         }
         let crop_basis = |flat: &[f32], k: usize| -> Vec<Vec<[f32; 3]>> {
             (0..k)
-                .map(|i| to_vec3(&flat[i * v_full * 3..i * v_full * 3 + v_keep * 3]))
+                .map(|i| rows3(&flat[i * v_full * 3..i * v_full * 3 + v_keep * 3]))
                 .collect()
         };
         let model = FaceModel {
@@ -280,10 +280,6 @@ pub fn sample_identity_coefficients<R: Rng + ?Sized>(
             }
         })
         .collect()
-}
-
-fn to_vec3(flat: &[f32]) -> Vec<[f32; 3]> {
-    flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
 }
 
 fn meta_usize(

@@ -3,6 +3,7 @@
 //! the ICT-FaceKit MIT notice. `template build` writes it; the bundle loader reads it.
 
 use crate::face_model::FaceModel;
+use crate::mesh::rows3;
 use crate::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -133,11 +134,10 @@ impl ArkitBasisFile {
         let (_, neutral) = file.f32s("neutral", &[Some(vertex_count), Some(3)])?;
         let (shape, data) =
             file.f32s("shapes", &[Some(names.len()), Some(vertex_count), Some(3)])?;
-        let to_vec3 = |d: &[f32]| d.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         Ok(Self {
-            neutral: to_vec3(&neutral),
+            neutral: rows3(&neutral),
             names,
-            shapes: data.chunks_exact(shape[1] * 3).map(to_vec3).collect(),
+            shapes: data.chunks_exact(shape[1] * 3).map(rows3).collect(),
         })
     }
 }

@@ -9,10 +9,10 @@
 //! `format`, `format_version`, `spiral_lengths`, `spiral_dilations`,
 //! `level_vertex_counts`, `level_reference_vertices` (JSON lists).
 
-use crate::mesh::Mesh;
 use crate::mesh::decimate::{DecimateError, DecimateOptions, Decimation, decimate_levels, quarter};
 use crate::mesh::sampling::{SamplingError, down_sample, up_sampling};
 use crate::mesh::spiral::{SpiralError, spirals};
+use crate::mesh::{Mesh, rows3};
 use crate::tensors::{NamedTensor, TensorFile, TensorFileError, serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -614,10 +614,6 @@ fn meta_list(file: &TensorFile<'_>, key: &str) -> Result<Vec<usize>, TopologyErr
         file.format_err(format!("metadata `{key}` is not a list of counts: {e}"))
             .into()
     })
-}
-
-fn rows3<T: Copy>(flat: &[T]) -> Vec<[T; 3]> {
-    flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
 }
 
 fn read_topology(file: &TensorFile<'_>) -> Result<Topology, TopologyError> {

@@ -376,11 +376,7 @@ fn carried_back(
     b: &fc4dfs::train::decoder::FrameBatch,
 ) -> anyhow::Result<candle_core::Tensor> {
     let points = |t: &candle_core::Tensor| -> anyhow::Result<Vec<[f32; 3]>> {
-        Ok(t.flatten_all()?
-            .to_vec1::<f32>()?
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect())
+        Ok(fc4dfs::mesh::rows3(&t.flatten_all()?.to_vec1::<f32>()?))
     };
     let neutral = Mesh::new(points(&b.neutral)?, template.faces.clone());
     let frames = b.frames();

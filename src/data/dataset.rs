@@ -17,7 +17,7 @@ use super::store::{
     SynthSequence, SyntheticStore,
 };
 use crate::face_model::{DeformationTransfer, FaceModel, FaceModelError, TransferError};
-use crate::mesh::Mesh;
+use crate::mesh::{Mesh, rows3};
 use crate::tensors::{TensorFile, TensorFileError};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -295,10 +295,7 @@ impl Dataset {
                 "a face or landmark refers to a missing vertex".into(),
             ));
         }
-        let template = Mesh::new(
-            to_vec3(&tverts),
-            tfaces.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        );
+        let template = Mesh::new(rows3(&tverts), rows3(&tfaces));
         let neutrals_path = dir.join(&m.neutrals);
         let nbytes = read_file(&neutrals_path)?;
         let nst = parse_safetensors(&neutrals_path, &nbytes)?;
@@ -309,7 +306,7 @@ impl Dataset {
                 format!("neutrals has shape {nshape:?}"),
             ));
         }
-        let neutrals: Vec<Vec<[f32; 3]>> = nvals.chunks_exact(v * 3).map(to_vec3).collect();
+        let neutrals: Vec<Vec<[f32; 3]>> = nvals.chunks_exact(v * 3).map(rows3).collect();
         let lm_path = dir.join(&m.landmarks);
         let lbytes = read_file(&lm_path)?;
         let lst = parse_safetensors(&lm_path, &lbytes)?;
@@ -336,7 +333,7 @@ impl Dataset {
             if shape != [seq.frames, l, 3] {
                 return Err(bad(&lm_path, format!("seq{index} has shape {shape:?}")));
             }
-            landmark_tracks.push(vals.chunks_exact(l * 3).map(to_vec3).collect());
+            landmark_tracks.push(vals.chunks_exact(l * 3).map(rows3).collect());
             sequences.push(SequenceInfo {
                 index,
                 identity: seq.identity,
@@ -694,7 +691,7 @@ impl Meshes {
                 ),
             });
         }
-        Ok(vals.chunks_exact(v * 3).map(to_vec3).collect())
+        Ok(vals.chunks_exact(v * 3).map(rows3).collect())
     }
 }
 
@@ -903,10 +900,6 @@ fn tensor_f32(st: &TensorFile<'_>, name: &str) -> Result<(Vec<usize>, Vec<f32>),
 
 fn tensor_u32(st: &TensorFile<'_>, name: &str) -> Result<(Vec<usize>, Vec<u32>), DataError> {
     Ok(st.u32s_any_shape(name)?)
-}
-
-pub(crate) fn to_vec3(flat: &[f32]) -> Vec<[f32; 3]> {
-    flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
 }
 
 pub(crate) fn norm(d: [f32; 3]) -> f32 {

@@ -46,6 +46,11 @@ pub(crate) fn test_surface(n: usize, point: impl Fn(usize, usize) -> [f32; 3]) -
     Mesh::new(vertices, faces)
 }
 
+/// A flat `x, y, z, x, y, z, ...` slice as triples (a trailing partial triple is dropped).
+pub fn rows3<T: Copy>(flat: &[T]) -> Vec<[T; 3]> {
+    flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
 /// The points of `points` at `ids` (landmark positions of a mesh, say); ids must be in range.
 pub fn gather_points(points: &[[f32; 3]], ids: &[u32]) -> Vec<[f32; 3]> {
     ids.iter().map(|&i| points[i as usize]).collect()

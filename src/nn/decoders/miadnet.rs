@@ -38,6 +38,7 @@ use serde::{Deserialize, Serialize};
 use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::face_model::DeformationTransfer;
+use crate::mesh::rows3;
 use crate::nn::ops::cross_attention;
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
@@ -433,11 +434,7 @@ impl TransferredMap {
 
     fn build_transfer(&self) -> Result<Arc<DeformationTransfer>> {
         let points = |t: &Tensor| -> Result<Vec<[f32; 3]>> {
-            Ok(t.flatten_all()?
-                .to_vec1::<f32>()?
-                .chunks_exact(3)
-                .map(|c| [c[0], c[1], c[2]])
-                .collect())
+            Ok(rows3(&t.flatten_all()?.to_vec1::<f32>()?))
         };
         let vertices = points(&self.template)?;
         let v = vertices.len();
@@ -457,10 +454,12 @@ impl TransferredMap {
                     })
             })
             .collect::<Result<_>>()?;
-        let mut shapes: Vec<Vec<[f32; 3]>> = Vec::new();
-        for row in self.basis.to_vec2::<f32>()? {
-            shapes.push(row.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect());
-        }
+        let mut shapes: Vec<Vec<[f32; 3]>> = self
+            .basis
+            .to_vec2::<f32>()?
+            .iter()
+            .map(|r| rows3(r))
+            .collect();
         shapes.push(points(&self.mesh_mean)?);
         let mesh = crate::mesh::Mesh::new(vertices, faces);
         let dt = DeformationTransfer::new(&mesh, &shapes)
@@ -473,9 +472,8 @@ impl TransferredMap {
     pub fn moved(&self, neutral: &Tensor) -> Result<Tensor> {
         let dt = self.deformation_transfer()?;
         let flat: Vec<f32> = neutral.flatten_all()?.to_vec1()?;
-        let points: Vec<[f32; 3]> = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let shapes = dt
-            .transfer_all(&points)
+            .transfer_all(&rows3(&flat))
             .map_err(|e| DecoderError::Input(format!("transferred prior: {e}")))?;
         let rows = shapes.len();
         let data: Vec<f32> = shapes
@@ -1187,13 +1185,24 @@ pub fn install_prior(
             "the decoder's prior has identity modes, none were fitted".into(),
         ));
     }
+    set_vars(&vars, named, "not miad-lp?", "prior")
+}
+
+/// Sets each named variable to its value (as f32), checking that it exists and has the value's
+/// shape; `hint` says why one may be missing, `what` names the fitted thing in the messages.
+fn set_vars<'a>(
+    vars: &std::collections::HashMap<String, candle_core::Var>,
+    named: impl IntoIterator<Item = (&'a &'a str, &'a Tensor)>,
+    hint: &str,
+    what: &str,
+) -> Result<()> {
     for (name, value) in named {
-        let var = vars.get(*name).ok_or_else(|| {
-            DecoderError::Config(format!("the decoder has no {name} (not miad-lp?)"))
-        })?;
+        let var = vars
+            .get(*name)
+            .ok_or_else(|| DecoderError::Config(format!("the decoder has no {name} ({hint})")))?;
         if var.dims() != value.dims() {
             return Err(DecoderError::Config(format!(
-                "{name} is {:?}, the fitted prior gives {:?}",
+                "{name} is {:?}, the fitted {what} gives {:?}",
                 var.dims(),
                 value.dims()
             )));
@@ -1219,20 +1228,12 @@ pub fn install_prior_transfer(varmap: &VarMap, map: &TransferredMap) -> Result<(
         &map.template,
         &map.faces,
     ];
-    for (name, value) in PRIOR_TRANSFER_VARS.iter().zip(values) {
-        let var = vars.get(*name).ok_or_else(|| {
-            DecoderError::Config(format!("the decoder has no {name} (no prior_transfer?)"))
-        })?;
-        if var.dims() != value.dims() {
-            return Err(DecoderError::Config(format!(
-                "{name} is {:?}, the fitted map gives {:?}",
-                var.dims(),
-                value.dims()
-            )));
-        }
-        var.set(&value.to_dtype(DType::F32)?)?;
-    }
-    Ok(())
+    set_vars(
+        &vars,
+        PRIOR_TRANSFER_VARS.iter().zip(values),
+        "no prior_transfer?",
+        "map",
+    )
 }
 
 /// `x * factor`, skipping the op when the factor is 1 (old bundles, tests).
