@@ -308,6 +308,11 @@ pub struct DecodeBatch {
     pub gflops: Option<f64>,
     /// `gflops` over the matmul roofline.
     pub fraction_of_matmul: Option<f64>,
+    /// The layers' maths as written (`dense_decode_flops_per_frame`) per second: the effective
+    /// rate, what a decoder without the slot-first rewrite would need to reach the same time.
+    pub dense_gflops: Option<f64>,
+    /// `dense_gflops` over the matmul roofline (issue #17's measure of batch 8).
+    pub dense_fraction_of_matmul: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -852,6 +857,7 @@ impl<'a> Components<'a> {
             let ms_per_call = median_ms(runs, || self.decode(&features, &rolled, 1, batch))?;
             let ms_per_frame = ms_per_call / batch as f64;
             let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
+            let dense_gflops = dense_flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             batches.push(DecodeBatch {
                 batch,
                 ms_per_call,
@@ -859,6 +865,8 @@ impl<'a> Components<'a> {
                 frames_per_s: 1e3 / ms_per_frame,
                 gflops,
                 fraction_of_matmul: gflops.map(|g| g / matmul_gflops),
+                dense_gflops,
+                dense_fraction_of_matmul: dense_gflops.map(|g| g / matmul_gflops),
             });
             tracing::info!(batch, ms_per_frame, "bench: decode");
         }
@@ -1492,11 +1500,13 @@ pub fn render_table(report: &BenchReport) -> String {
     for b in &d.batches {
         let _ = writeln!(
             out,
-            "decode batch {:>2}: {:8.3} ms/frame {:9.2} ms/call {:>8} GFLOP/s",
+            "decode batch {:>2}: {:8.3} ms/frame {:9.2} ms/call {:>8} GFLOP/s ({} of the maths as written)",
             b.batch,
             b.ms_per_frame,
             b.ms_per_call,
-            b.gflops.map_or_else(|| "n/a".into(), |g| format!("{g:.1}"))
+            b.gflops.map_or_else(|| "n/a".into(), |g| format!("{g:.1}")),
+            b.dense_gflops
+                .map_or_else(|| "n/a".into(), |g| format!("{g:.1}"))
         );
     }
     let _ = writeln!(

@@ -160,6 +160,16 @@ impl SpiralConv {
         self.fused(x, 0..self.in_channels, &self.bias, self.activation())
     }
 
+    /// [`Self::forward`] for inference, slot first (the weights applied to the input rows, then
+    /// a weighted gather of the `C_out`-wide products): the same outputs up to float rounding,
+    /// cheaper for few output channels; no gradient flows through it.
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.check_input(x, &(0..self.in_channels))?;
+        self.index
+            .linear
+            .apply_slot_first(x, &self.weight, &self.bias, self.activation())
+    }
+
     /// The conv over the concatenation `[x, identity]` given `identity_part =
     /// self.linear_part(identity, c_x..C_in)` (`[1, V, C_out]`, e.g. per sequence): one fused
     /// op for `act(linear_part(x, 0..c_x) + identity_part + bias)`.
@@ -202,6 +212,12 @@ impl SpiralConv {
     ) -> Result<Tensor> {
         let (weight, bias) = self.up_operands(coarse, up_spiral, identity_part)?;
         up_spiral.apply_slot_first(coarse, &weight, &bias, self.activation())
+    }
+
+    /// FLOPs per frame of [`Self::forward_frozen`]: the product on the input rows plus the
+    /// weighted gather of the products.
+    pub fn flops_frozen(&self) -> usize {
+        self.flops_per_frame() + 2 * self.index.linear.composed_entries() * self.out_channels
     }
 
     /// FLOPs per frame of [`Self::forward_up_frozen`] over `channels` input channels: the GEMM

@@ -39,7 +39,7 @@ use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
-use crate::nn::ops::cross_attention;
+use crate::nn::ops::{Term, cross_attention, wide_matmul};
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
@@ -269,6 +269,13 @@ impl Mlp {
     fn forward(&self, x: &Tensor) -> CandleResult<Tensor> {
         self.second.forward(&self.first.forward(x)?.elu(1.0)?)
     }
+
+    /// [`Self::forward`] with the wide output layer split across the threads; no gradient.
+    fn forward_frozen(&self, x: &Tensor) -> CandleResult<Tensor> {
+        let h = self.first.forward(x)?.elu(1.0)?;
+        let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
+        wide_matmul(&[Term::linear(&h, self.second.weight())], &bias)
+    }
 }
 
 /// How a generator level joins identity features.
@@ -485,14 +492,11 @@ impl TransferredMap {
         Ok(Tensor::from_vec(data, (rows, flat.len()), &Device::Cpu)?)
     }
 
-    /// `[T, 3L]` -> `beta T_neutral(t)(x)` `[T, 3V]` with `moved` from [`Self::moved`].
-    fn forward(&self, delta: &Tensor, moved: &Tensor) -> Result<Tensor> {
-        let k = self.coef.dim(1)?;
-        let c = delta
+    /// The coefficients `(x - mu_T) C_T` of `delta`, `[T, K]`.
+    fn coefficients(&self, delta: &Tensor) -> Result<Tensor> {
+        Ok(delta
             .broadcast_sub(&self.lm_mean.detach())?
-            .matmul(&self.coef.detach())?;
-        Ok(c.matmul(&moved.narrow(0, 0, k)?)?
-            .broadcast_add(&moved.narrow(0, k, 1)?)?)
+            .matmul(&self.coef.detach())?)
     }
 }
 
@@ -616,19 +620,30 @@ impl LinearPrior {
             None => delta.clone(),
             Some(code) => identity_features(delta, &code.code(neutral).map_err(prior_err)?)?,
         };
-        let plain = x
+        let c = x
             .broadcast_sub(&self.lm_mean.detach())?
-            .matmul(&self.coef.detach())?
-            .matmul(&self.basis.detach())?
-            .broadcast_add(&self.mesh_mean.detach())?;
+            .matmul(&self.coef.detach())?;
         let Some(map) = &self.transfer else {
-            return Ok(plain);
+            return Ok(wide_matmul(
+                &[Term::rows(&c, &self.basis)],
+                &[(1.0, &self.mesh_mean)],
+            )?);
         };
         let moved = match &features.prior_moved {
             Some(m) => m.clone(),
             None => map.moved(neutral)?,
         };
-        Ok(((plain * f64::from(1.0 - map.blend))? + map.forward(delta, &moved)?)?)
+        // (1 - b) (c B + mu_M) + (c_T [b B_T'] + [b mu_T']) in one pass over both direction
+        // matrices (`moved` carries the blend b)
+        let k = map.coef.dim(1)?;
+        let keep = 1.0 - map.blend;
+        let c = (c * f64::from(keep))?;
+        let c_t = map.coefficients(delta)?;
+        let (moved_basis, moved_mean) = (moved.narrow(0, 0, k)?, moved.narrow(0, k, 1)?);
+        Ok(wide_matmul(
+            &[Term::rows(&c, &self.basis), Term::rows(&c_t, &moved_basis)],
+            &[(keep, &self.mesh_mean), (1.0, &moved_mean)],
+        )?)
     }
 }
 
@@ -831,7 +846,10 @@ impl MiadNet {
                 }
             })
             .sum::<usize>()
-            + self.output.flops_per_frame();
+            + match slot_first {
+                true => self.output.flops_frozen(),
+                false => self.output.flops_per_frame(),
+            };
         let attention: usize = self
             .joins
             .iter()
@@ -931,7 +949,10 @@ impl MiadNet {
             None => None,
         };
         let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
-        let mut z = self.mlp_m.forward(&delta)?;
+        let mut z = match self.frozen {
+            true => self.mlp_m.forward_frozen(&delta)?,
+            false => self.mlp_m.forward(&delta)?,
+        };
         if let Some(part) = self.landmark_part(features, &lm0)? {
             z = z.broadcast_add(&part)?;
         }
@@ -942,10 +963,11 @@ impl MiadNet {
             x = self.generator_level(level, &x, level < top, features)?;
             trace[level] = Some(x.clone());
         }
-        let mut out = scaled(
-            self.output.forward(&x)?,
-            f64::from(self.config.output_scale),
-        )?;
+        let output = match self.frozen {
+            true => self.output.forward_frozen(&x)?,
+            false => self.output.forward(&x)?,
+        };
+        let mut out = scaled(output, f64::from(self.config.output_scale))?;
         if let Some(prior) = prior {
             let v = self.hierarchy.level(0).vertex_count();
             out = (out + prior.reshape((frames, v, 3))?)?;
@@ -1636,11 +1658,16 @@ mod tests {
             .unwrap()
             .unwrap();
         assert_eq!(moved.dims(), &[3, nv]);
+        let k = moved.dim(0).unwrap() - 1;
         let share = map
-            .forward(&delta.reshape((3, nl)).unwrap(), &moved)
+            .coefficients(&delta.reshape((3, nl)).unwrap())
+            .unwrap()
+            .matmul(&moved.narrow(0, 0, k).unwrap())
+            .unwrap()
+            .broadcast_add(&moved.narrow(0, k, 1).unwrap())
             .unwrap();
         let split =
-            ((linear(&plain) * 0.5).unwrap() + share.reshape((3, 168, 3)).unwrap()).unwrap();
+            (((linear(&plain) * 0.5).unwrap()) + share.reshape((3, 168, 3)).unwrap()).unwrap();
         assert!(max_abs_diff(&bent, &split) < 1e-5);
         // encode's carried directions equal carrying them in decode
         let feats = model.encode(&sheared).unwrap();

@@ -105,11 +105,15 @@ pub enum Activation {
 }
 
 impl Activation {
-    #[inline]
-    pub(super) fn apply(self, v: f32) -> f32 {
+    /// The activation of every value, in place: one loop per activation, so that it
+    /// vectorises (a per-value `match` inside a row loop left the ELU's `exp` scalar).
+    #[inline(always)]
+    pub(super) fn apply_all(self, values: &mut [f32]) {
         match self {
-            Activation::None => v,
-            Activation::Elu => super::fast_math::elu(v),
+            Activation::None => {}
+            Activation::Elu => values
+                .iter_mut()
+                .for_each(|v| *v = super::fast_math::elu(*v)),
         }
     }
 }
@@ -267,9 +271,10 @@ impl CustomOp3 for GatherLinearOp {
                     bias
                 };
                 for (v, bv) in row.iter_mut().zip(b) {
-                    *v = activation.apply(*v + bv);
+                    *v += bv;
                 }
             }
+            activation.apply_all(dst);
         };
         let y = gather_matmul_with(
             map,

@@ -13,6 +13,8 @@
 //! - `tiles`: the two drivers the fused kernels share (a parallel pass over output tiles, a
 //!   deterministic grouped sum over tiles): `GatherLinear` and `cross_attention` are one kernel
 //!   family whose variants are the closures they pass.
+//! - [`wide`]: [`wide_matmul`], sums of few-row, many-column products (the linear prior's
+//!   directions, the MLP's output layer) split by column blocks across the threads.
 //! - [`softmax`]: [`softmax_last_dim`] with a backward pass, and the row softmax the attention
 //!   uses.
 //! - [`fast_math`]: the branch-free `exp` and ELU of the activations and the softmax, which
@@ -30,11 +32,13 @@ pub mod gemm;
 pub mod slot_first;
 pub mod softmax;
 mod tiles;
+pub mod wide;
 
 pub use attention::cross_attention;
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
 pub use gather_linear::{Activation, GatherLinear};
 pub use softmax::softmax_last_dim;
+pub use wide::{Term, wide_matmul};
 
 /// Target number of f32 values written per rayon task (keeps tasks a few tens of µs).
 const FLOATS_PER_TASK: usize = 32 * 1024;

@@ -1,6 +1,6 @@
-//! The up-sampling spiral conv for inference, slot first: `y = act(S(U(x)) @ W^T + bias)`
-//! computed as `P = x @ W_r` on the coarse rows, then `y[r] = act(bias[r] + sum over the
-//! composed map's entries of w * P[coarse row, slot])`.
+//! The spiral conv for inference, slot first: `y = act(S(U(x)) @ W^T + bias)` computed as
+//! `P = x @ W_r` on the input rows, then `y[r] = act(bias[r] + sum over the composed map's
+//! entries of w * P[input row, slot])`.
 //!
 //! [`GatherLinear::apply`] up-samples `x` (`U`), gathers each fine row's spiral (`S`) and
 //! multiplies the `[rows, L*C]` tile with `W^T`: `2 * V_fine * L * C * N` FLOPs. Both maps are
@@ -9,6 +9,10 @@
 //! `2 * V_coarse * C * L * N` FLOPs in one well-shaped GEMM plus `2 * V_fine * L * 3 * N` in the
 //! weighted gather. The result is the same up to float rounding. It has no backward (training
 //! keeps [`GatherLinear::apply`], whose backward is fused); the decoder uses it once frozen.
+//!
+//! Without up-sampling (`U` the identity) the FLOPs are the same either way, but a conv with few
+//! output channels (the output conv's 3) then writes and multiplies an `N`-wide product per
+//! slot instead of a gathered `L*C`-wide tile that a 3-column GEMM uses poorly.
 
 use std::sync::Arc;
 
@@ -24,10 +28,10 @@ use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs};
 const GEMM_ROWS: usize = 64;
 
 impl GatherLinear {
-    /// Whether [`Self::apply_slot_first`] applies: a pre-map (up-sampling) under a gather of
-    /// whole rows.
+    /// Whether [`Self::apply_slot_first`] applies: a gather of whole rows (with or without a
+    /// pre-map).
     pub fn has_slot_first(&self) -> bool {
-        self.pre.is_some() && self.map.slots_in() == 1
+        self.map.slots_in() == 1
     }
 
     /// Entries of the gather composed with its pre-map (the weighted gather's multiply-adds per
@@ -44,7 +48,7 @@ impl GatherLinear {
             .sum()
     }
 
-    /// What [`Self::apply`] computes, for a gather with a pre-map, slot first (see the module);
+    /// What [`Self::apply`] computes, slot first (see the module), for a gather of whole rows;
     /// no gradient flows through the result.
     pub fn apply_slot_first(
         &self,
@@ -53,16 +57,17 @@ impl GatherLinear {
         bias: &Tensor,
         activation: Activation,
     ) -> Result<Tensor> {
-        let Some((pre, _)) = &self.pre else {
-            candle_core::bail!("slot-first gather-linear: the gather has no pre-map");
-        };
+        if !self.has_slot_first() {
+            candle_core::bail!("slot-first gather-linear: the gather takes slots, not whole rows");
+        }
+        let pre = self.pre.as_ref().map(|(pre, _)| pre.clone());
         let composed = self
             .composed
-            .get_or_init(|| Arc::new(Composed::new(&self.map, pre)))
+            .get_or_init(|| Arc::new(Composed::new(&self.map, pre.as_deref())))
             .clone();
         let op = SlotFirstOp {
             map: self.map.clone(),
-            pre: pre.clone(),
+            pre,
             composed,
             activation,
         };
@@ -73,13 +78,13 @@ impl GatherLinear {
 
 struct SlotFirstOp {
     map: Arc<RowMap>,
-    pre: Arc<RowMap>,
+    pre: Option<Arc<RowMap>>,
     composed: Arc<Composed>,
     activation: Activation,
 }
 
-/// A gather composed with its one-slot pre-map, flattened: per output row, the (coarse row,
-/// slot, weight) of every product the row sums.
+/// A gather composed with its one-slot pre-map (if any), flattened: per output row, the
+/// (input row, slot, weight) of every product the row sums.
 #[derive(Debug)]
 pub struct Composed {
     offsets: Vec<usize>,
@@ -87,14 +92,31 @@ pub struct Composed {
 }
 
 impl Composed {
-    fn new(map: &RowMap, pre: &RowMap) -> Self {
+    fn new(map: &RowMap, pre: Option<&RowMap>) -> Self {
         let mut offsets = Vec::with_capacity(map.rows_out() + 1);
         let mut entries = Vec::new();
         offsets.push(0);
+        let mut row = Vec::new();
         for r in 0..map.rows_out() {
+            row.clear();
             for e in map.row(r) {
-                for p in pre.row(e.src_row as usize) {
-                    entries.push((p.src_row, e.dst_slot, e.weight * p.weight));
+                match pre {
+                    Some(pre) => row.extend(
+                        pre.row(e.src_row as usize)
+                            .iter()
+                            .map(|p| (p.src_row, e.dst_slot, e.weight * p.weight)),
+                    ),
+                    None => row.push((e.src_row, e.dst_slot, e.weight)),
+                }
+            }
+            // in product order: a row's reads walk each input row's slots in memory order
+            // (a few cache lines per input row), and repeats (padded spirals) merge
+            row.sort_by_key(|&(c, l, _)| (c, l));
+            for &(c, l, w) in &row {
+                let start = offsets[r];
+                match entries[start..].last_mut() {
+                    Some((pc, pl, pw)) if (*pc, *pl) == (c, l) => *pw += w,
+                    _ => entries.push((c, l, w)),
                 }
             }
             offsets.push(entries.len());
@@ -124,21 +146,25 @@ impl CustomOp3 for SlotFirstOp {
         let [x, w, bias] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
         let (batch, rows, channels) = batch_rows_width(self.name(), l1)?;
         let (n, width) = l2.shape().dims2()?;
-        let (map, pre) = (&*self.map, &*self.pre);
+        let map = &*self.map;
+        let rows_in = self.pre.as_ref().map_or(map.rows_in(), |pre| pre.rows_in());
         let slots = map.slots_out();
         let per_row_bias = bias.len() == map.rows_out() * n && l3.dims().len() == 2;
-        if rows != pre.rows_in()
-            || pre.rows_out() != map.rows_in()
+        if rows != rows_in
+            || self
+                .pre
+                .as_ref()
+                .is_some_and(|pre| pre.rows_out() != map.rows_in())
             || map.slots_in() != 1
             || width != slots * channels
             || !(per_row_bias || bias.len() == n)
         {
             candle_core::bail!(
-                "slot-first gather-linear: x {:?}, weight {:?}, bias {:?} do not fit a map of {} coarse rows, {} slots",
+                "slot-first gather-linear: x {:?}, weight {:?}, bias {:?} do not fit a map of {} input rows, {} slots",
                 l1.dims(),
                 l2.dims(),
                 l3.dims(),
-                pre.rows_in(),
+                rows_in,
                 slots
             );
         }
@@ -146,7 +172,7 @@ impl CustomOp3 for SlotFirstOp {
         let y = slot_gather(
             &self.composed,
             map.rows_out(),
-            pre.rows_in(),
+            rows_in,
             slots,
             &products,
             batch,
@@ -268,6 +294,7 @@ impl<'b, B: Fn(usize) -> &'b [f32]> pulp::WithSimd for GatherTile<'_, 'b, B> {
         // fixed widths unroll into whole vector registers; LLVM leaves a runtime-length loop of
         // 16 in its scalar remainder
         match self.n {
+            3 => self.rows::<3>(),
             16 => self.rows::<16>(),
             32 => self.rows::<32>(),
             _ => self.rows_any(),
@@ -302,10 +329,9 @@ impl<'a, 'b, B: Fn(usize) -> &'b [f32]> GatherTile<'a, 'b, B> {
                     acc[k] += w * src[k];
                 }
             }
-            for (o, a) in self.dst[j * N..(j + 1) * N].iter_mut().zip(acc) {
-                *o = self.activation.apply(a);
-            }
+            self.dst[j * N..(j + 1) * N].copy_from_slice(&acc);
         }
+        self.activation.apply_all(self.dst);
     }
 
     #[inline(always)]
@@ -321,10 +347,8 @@ impl<'a, 'b, B: Fn(usize) -> &'b [f32]> GatherTile<'a, 'b, B> {
                     *o += w * v;
                 }
             }
-            for o in out.iter_mut() {
-                *o = self.activation.apply(*o);
-            }
         }
+        self.activation.apply_all(self.dst);
     }
 }
 
@@ -397,13 +421,37 @@ mod tests {
             up.apply_slot_first(&wrong_channels, &w, &bias, Activation::None)
                 .is_err()
         );
+        // without its pre-map the gather reads fine rows: coarse ones no longer fit
         let plain = GatherLinear::new(up.map().clone()).unwrap();
-        assert!(!plain.has_slot_first());
+        assert!(plain.has_slot_first());
         let x = Tensor::zeros((1, coarse, 3), candle_core::DType::F32, &dev).unwrap();
         assert!(
             plain
                 .apply_slot_first(&x, &w, &bias, Activation::None)
                 .is_err()
         );
+    }
+
+    #[test]
+    fn a_plain_spiral_gather_matches_the_fused_gather() {
+        let (h, _) = MeshHierarchy::grid(14, 12, &[9, 7]).unwrap();
+        let dev = Device::Cpu;
+        let level = h.level(0);
+        let map =
+            RowMap::spiral_gather(level.spirals(), level.vertex_count(), level.len()).unwrap();
+        let conv = GatherLinear::new(map).unwrap();
+        assert!(conv.has_slot_first());
+        let (rows, slots) = (conv.map().rows_in(), conv.map().slots_out());
+        for (c, n) in [(5, 3), (4, 16), (6, 7)] {
+            let x = Tensor::randn(0f32, 1.0, (2, rows, c), &dev).unwrap();
+            let w = Tensor::randn(0f32, 0.3, (n, slots * c), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            for act in [Activation::None, Activation::Elu] {
+                let fused = conv.apply(&x, &w, &bias, act).unwrap();
+                let first = conv.apply_slot_first(&x, &w, &bias, act).unwrap();
+                assert_eq!(fused.dims(), first.dims());
+                assert!(max_abs_diff(&fused, &first) <= 1e-4, "{c} -> {n}");
+            }
+        }
     }
 }
