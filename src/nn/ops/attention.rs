@@ -2,10 +2,10 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::f32_inputs;
 use super::gemm::{MatView, sgemm};
 use super::softmax::softmax_rows;
 use super::tiles::{Tile, for_each_tile, grouped_sum};
+use super::{f32_inputs, forward_tile_rows};
 
 /// Query rows per attention block.
 const ATTENTION_BLOCK: usize = 64;
@@ -75,11 +75,12 @@ impl CustomOp2 for CrossAttention {
         let (n, d, v) = attention_dims(l1, l2)?;
         let scale = 1.0 / (d as f32).sqrt();
         let mut out = vec![0f32; n * d];
+        let block = forward_tile_rows(ATTENTION_BLOCK, n);
         for_each_tile(
             &mut out,
             d,
-            ATTENTION_BLOCK,
-            || vec![0f32; ATTENTION_BLOCK * v],
+            block,
+            || vec![0f32; block * v],
             |p, tile, o| {
                 let p = &mut p[..tile.rows * v];
                 attention_probs(block_rows(q, tile, d), k, v, d, scale, p)?;

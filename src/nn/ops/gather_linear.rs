@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
 use super::tiles::{for_each_tile, grouped_sum};
-use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice};
+use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows};
 
 /// Target size (f32 values) of one gathered tile: a few hundred KiB, inside L2.
 const TILE_FLOATS: usize = 48 * 1024;
@@ -50,7 +50,7 @@ fn gather_matmul_with(
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
     let mut y = vec![0f32; total * n];
-    let rows_per_tile = tile_rows(width, total);
+    let rows_per_tile = forward_tile_rows(tile_rows(width, total), total);
     for_each_tile(
         &mut y,
         n,

@@ -46,6 +46,15 @@ const FLOATS_PER_TASK: usize = 32 * 1024;
 /// Number of independent partial sums of a weight gradient (fixed, for determinism).
 const GRAD_GROUPS: usize = 16;
 
+/// Rows per tile of a forward pass over `total` rows: `preferred`, but no more than a share of
+/// the rows per thread (at least 8), so that a level of a few dozen rows (a coarse level at
+/// batch 1) still runs on every thread. Only forward passes use it: the gradients' grouped sums
+/// keep tiles that do not depend on the thread count.
+fn forward_tile_rows(preferred: usize, total: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    preferred.min(total.div_ceil(threads).max(8)).max(1)
+}
+
 /// Contiguous f32 data of a CPU storage, or an error naming the op.
 fn f32_slice<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
     match (storage, layout.contiguous_offsets()) {

@@ -318,20 +318,46 @@ impl<'a, 'b, B: Fn(usize) -> &'b [f32]> GatherTile<'a, 'b, B> {
     fn rows<const N: usize>(self) {
         for j in 0..self.dst.len() / N {
             let (item, r) = self.locate(j);
-            let mut acc = [0f32; N];
-            acc.copy_from_slice((self.bias)(r));
-            for &(c, l, w) in self.composed.row(r) {
-                let at = c as usize * self.width + l as usize * N;
-                let Ok(src) = <&[f32; N]>::try_from(&item[at..at + N]) else {
-                    continue;
-                };
-                for k in 0..N {
-                    acc[k] += w * src[k];
+            // two independent sums (even and odd entries): one chain of dependent adds per
+            // row would bound the loop by the add's latency
+            let mut acc = [[0f32; N]; 2];
+            acc[0].copy_from_slice((self.bias)(r));
+            let entries = self.composed.row(r);
+            let mut pairs = entries.chunks_exact(2);
+            for pair in &mut pairs {
+                for (a, &(c, l, w)) in acc.iter_mut().zip(pair) {
+                    self.add_product::<N>(a, item, c, l, w);
                 }
             }
-            self.dst[j * N..(j + 1) * N].copy_from_slice(&acc);
+            for &(c, l, w) in pairs.remainder() {
+                self.add_product::<N>(&mut acc[0], item, c, l, w);
+            }
+            for (o, (a, b)) in self.dst[j * N..(j + 1) * N]
+                .iter_mut()
+                .zip(acc[0].iter().zip(&acc[1]))
+            {
+                *o = a + b;
+            }
         }
         self.activation.apply_all(self.dst);
+    }
+
+    /// `acc += w * P[c, l]` of one item's products.
+    #[inline(always)]
+    fn add_product<const N: usize>(
+        &self,
+        acc: &mut [f32; N],
+        item: &[f32],
+        c: u32,
+        l: u32,
+        w: f32,
+    ) {
+        let at = c as usize * self.width + l as usize * N;
+        if let Ok(src) = <&[f32; N]>::try_from(&item[at..at + N]) {
+            for k in 0..N {
+                acc[k] += w * src[k];
+            }
+        }
     }
 
     #[inline(always)]
