@@ -934,7 +934,6 @@ impl MiadNet {
         lm0: &Tensor,
     ) -> Result<(Tensor, Vec<Tensor>)> {
         let levels = self.hierarchy.level_count();
-        let top = levels - 1;
         let (delta, lm0) = self.flatten_landmarks(delta_lm, lm0)?;
         if self.config.variant.uses_identity() && features.levels.len() != levels {
             return Err(DecoderError::Input(format!(
@@ -944,16 +943,44 @@ impl MiadNet {
             )));
         }
         let frames = delta.dim(0)?;
-        let prior = match &self.prior {
-            Some(p) => Some(p.forward(&delta, features)?),
-            None => None,
+        let prior = || match &self.prior {
+            Some(p) => p.forward(&delta, features).map(Some),
+            None => Ok(None),
         };
-        let delta = scaled(delta, 1.0 / f64::from(self.config.input_scale))?;
+        let network = || self.network(features, &delta, &lm0);
+        // frozen, a single frame's prior (a memory-bound pass over its 16 MB of direction
+        // matrices) runs beside the network's compute-bound levels instead of before them:
+        // about a fifth off a batch-1 decode here, but slower from 4 frames on (measured with
+        // examples/decode_profile), where the two passes contend for the caches
+        let (prior, network) = match (self.frozen, self.prior.is_some(), frames) {
+            (true, true, 1) => rayon::join(prior, network),
+            _ => (prior(), network()),
+        };
+        let (mut out, trace) = network?;
+        if let Some(prior) = prior? {
+            let v = self.hierarchy.level(0).vertex_count();
+            out = (out + prior.reshape((frames, v, 3))?)?;
+        }
+        Ok((out, trace))
+    }
+
+    /// The network's share of a decode (everything but the linear prior): `[T, V, 3]` and the
+    /// generator's feature map at every level.
+    fn network(
+        &self,
+        features: &IdentityFeatures,
+        delta: &Tensor,
+        lm0: &Tensor,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let levels = self.hierarchy.level_count();
+        let top = levels - 1;
+        let frames = delta.dim(0)?;
+        let delta = scaled(delta.clone(), 1.0 / f64::from(self.config.input_scale))?;
         let mut z = match self.frozen {
             true => self.mlp_m.forward_frozen(&delta)?,
             false => self.mlp_m.forward(&delta)?,
         };
-        if let Some(part) = self.landmark_part(features, &lm0)? {
+        if let Some(part) = self.landmark_part(features, lm0)? {
             z = z.broadcast_add(&part)?;
         }
         let v_top = self.hierarchy.level(top).vertex_count();
@@ -967,11 +994,7 @@ impl MiadNet {
             true => self.output.forward_frozen(&x)?,
             false => self.output.forward(&x)?,
         };
-        let mut out = scaled(output, f64::from(self.config.output_scale))?;
-        if let Some(prior) = prior {
-            let v = self.hierarchy.level(0).vertex_count();
-            out = (out + prior.reshape((frames, v, 3))?)?;
-        }
+        let out = scaled(output, f64::from(self.config.output_scale))?;
         Ok((out, trace.into_iter().flatten().collect()))
     }
 
@@ -1759,6 +1782,15 @@ mod tests {
             "{}",
             max_abs_diff(&lin, &want)
         );
+        // frozen, one frame (the prior beside the network) and three (after it) decode the same
+        let frozen = model.clone().frozen();
+        for frames in [1, 3] {
+            let d = delta.narrow(0, 0, frames).unwrap();
+            let thawed = model.decode(&feats, &d, &lm0).unwrap();
+            let fast = frozen.decode(&feats, &d, &lm0).unwrap();
+            assert!(max_abs_diff(&thawed, &fast) < 1e-4, "{frames} frames");
+            assert!(max_abs_diff(&fast, &full.narrow(0, 0, frames).unwrap()) < 1e-4);
+        }
         // the same parts as a standalone prior decode the same; parts that do not fit are refused
         let standalone = LinearPrior::from_parts(
             [mu_l.clone(), coef.clone(), basis.clone(), mu_m.clone()],
