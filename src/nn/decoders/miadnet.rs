@@ -494,10 +494,13 @@ impl TransferredMap {
 
     /// The coefficients `(x - mu_T) C_T` of `delta`, `[T, K]`.
     fn coefficients(&self, delta: &Tensor) -> Result<Tensor> {
-        Ok(delta
-            .broadcast_sub(&self.lm_mean.detach())?
-            .matmul(&self.coef.detach())?)
+        map_coefficients(delta, &self.lm_mean, &self.coef)
     }
+}
+
+/// A factored map's coefficients `(x - mu) C`, `[T, K]`, with no gradient to `mu` or `C`.
+fn map_coefficients(x: &Tensor, mean: &Tensor, coef: &Tensor) -> Result<Tensor> {
+    Ok(x.broadcast_sub(&mean.detach())?.matmul(&coef.detach())?)
 }
 
 /// The variable names of the prior in a decoder's weights file.
@@ -620,9 +623,7 @@ impl LinearPrior {
             None => delta.clone(),
             Some(code) => identity_features(delta, &code.code(neutral).map_err(prior_err)?)?,
         };
-        let c = x
-            .broadcast_sub(&self.lm_mean.detach())?
-            .matmul(&self.coef.detach())?;
+        let c = map_coefficients(&x, &self.lm_mean, &self.coef)?;
         let Some(map) = &self.transfer else {
             return Ok(wide_matmul(
                 &[Term::rows(&c, &self.basis)],
