@@ -4,6 +4,8 @@
 //! recipes' two-sided shapes that ARKit has one shape for (`browInnerUp`, `cheekPuff`) are named,
 //! and their residual is bounded by the fit at the mean of the two sides.
 
+mod common;
+
 use fc4dfs::arkit::{ARKIT_NAMES, ArkitBasis, DEFAULT_CACHE_CAPACITY};
 use fc4dfs::bundle::arkit_basis::ArkitBasisFile;
 use fc4dfs::data::dataset::{Dataset, Split};
@@ -11,26 +13,11 @@ use fc4dfs::data::synth::{SynthOptions, synthesize};
 use fc4dfs::face_model::{FaceModel, Region};
 use std::collections::BTreeMap;
 
-fn model_path() -> Option<std::path::PathBuf> {
-    let p = fc4dfs::face_model_path();
-    if p.exists() {
-        return Some(p);
-    }
-    assert!(
-        std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
-        "face model required but missing at {}",
-        p.display()
-    );
-    eprintln!(
-        "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
-        p.display()
-    );
-    None
-}
-
 #[test]
 fn ground_truth_weights_come_back() {
-    let Some(path) = model_path() else { return };
+    let Some(path) = common::face_model_or_skip() else {
+        return;
+    };
     let dir = tempfile::tempdir().unwrap();
     let mut opts = SynthOptions::new(path.clone(), dir.path().join("ict4d"));
     opts.identities = 4;

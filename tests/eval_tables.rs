@@ -3,6 +3,8 @@
 //! the label-mean baseline and the trained models each get their rows. Needs the face model
 //! (skipped with a message without it; a failure when `FC4DFS_REQUIRE_FACE_MODEL=1`).
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -32,19 +34,9 @@ fn read_json(path: &Path) -> Value {
 
 #[test]
 fn eval_writes_the_lstm_and_decoder_tables() {
-    let face_model = fc4dfs::face_model_path();
-    if !face_model.exists() {
-        assert!(
-            std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
-            "face model required but missing at {}",
-            face_model.display()
-        );
-        eprintln!(
-            "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
-            face_model.display()
-        );
+    let Some(face_model) = common::face_model_or_skip() else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let (data, bundle, reports) = (
         dir.path().join("data"),

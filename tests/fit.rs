@@ -3,6 +3,8 @@
 //! against the original, the carried-back animation against the template-topology animation of
 //! the same identity, with landmarks and without, and the refusals (sphere, cube, upside down).
 
+mod common;
+
 use fc4dfs::core::{GenerateParams, OutputKind, Profile};
 use fc4dfs::face_model::{FaceModel, Region};
 use fc4dfs::fit::synthetic::{Recipe, SyntheticFace, make};
@@ -21,19 +23,7 @@ struct Models {
 fn models() -> Option<&'static Models> {
     static CELL: OnceLock<Option<Models>> = OnceLock::new();
     CELL.get_or_init(|| {
-        let path = fc4dfs::face_model_path();
-        if !path.exists() {
-            assert!(
-                std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
-                "face model required but missing at {}",
-                path.display()
-            );
-            eprintln!(
-                "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
-                path.display()
-            );
-            return None;
-        }
+        let path = common::face_model_or_skip()?;
         let full = FaceModel::load(&path, Region::Full).unwrap();
         let narrow = FaceModel::load(&path, Region::Narrow).unwrap();
         let fit = FitModel::from_face_model(&narrow).unwrap();

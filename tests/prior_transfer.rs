@@ -4,6 +4,8 @@
 //! blend outside [0, 1] or beside a PCA prior is refused. Needs the face model (skipped with a
 //! message without it; a failure when `FC4DFS_REQUIRE_FACE_MODEL=1`).
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -35,19 +37,9 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
 
 #[test]
 fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_face() {
-    let face_model = fc4dfs::face_model_path();
-    if !face_model.exists() {
-        assert!(
-            std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
-            "face model required but missing at {}",
-            face_model.display()
-        );
-        eprintln!(
-            "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
-            face_model.display()
-        );
+    let Some(face_model) = common::face_model_or_skip() else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let (data, bundle_dir) = (dir.path().join("data"), dir.path().join("bundle"));
     let s = |p: &Path| p.to_str().unwrap().to_string();

@@ -3,6 +3,8 @@
 //! again (even as PLY) costs no fit; a sphere is a 422 naming the residual, the coverage and the
 //! landmarks, for streamed formats too; landmarks without a mesh are refused.
 
+mod common;
+
 use base64::Engine as _;
 use fc4dfs::core::{GenerateParams, OutputKind, Profile};
 use fc4dfs::face_model::{FaceModel, Region};
@@ -25,16 +27,7 @@ struct Server {
 }
 
 async fn start() -> Option<Server> {
-    let path = fc4dfs::face_model_path();
-    if !path.exists() {
-        assert!(
-            std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
-            "face model required but missing at {}",
-            path.display()
-        );
-        eprintln!("skipping: face model not found at {}", path.display());
-        return None;
-    }
+    let path = common::face_model_or_skip()?;
     let narrow = FaceModel::load(&path, Region::Narrow).unwrap();
     let model = Arc::new(FitModel::from_face_model(&narrow).unwrap());
     let generator =

@@ -1,7 +1,7 @@
 //! Shared test support: a deterministic test generator over a tiny grid mesh, a helper that
 //! runs the real router on 127.0.0.1:0, the one request helper ([`TestServer::send`] with a
-//! [`Req`]), the one error assertion ([`assert_error`]) and the Khronos check of a GLB
-//! ([`khronos_validate`]).
+//! [`Req`]), the one error assertion ([`assert_error`]), the Khronos check of a GLB
+//! ([`khronos_validate`]) and the face model or a skip ([`face_model_or_skip`]).
 #![allow(dead_code)]
 
 use fc4dfs::core::{
@@ -505,4 +505,23 @@ pub fn khronos_validate(bytes: &[u8]) {
         String::from_utf8_lossy(&output.stderr)
     );
     assert!(report.contains(": 0 errors"), "{report}");
+}
+
+/// The face model's path (`FC4DFS_FACE_MODEL`, else the default), or `None` after a message
+/// saying the test is skipped; a failure instead when `FC4DFS_REQUIRE_FACE_MODEL=1` (CI).
+pub fn face_model_or_skip() -> Option<std::path::PathBuf> {
+    let path = fc4dfs::face_model_path();
+    if path.exists() {
+        return Some(path);
+    }
+    assert!(
+        std::env::var("FC4DFS_REQUIRE_FACE_MODEL").as_deref() != Ok("1"),
+        "face model required but missing at {}",
+        path.display()
+    );
+    eprintln!(
+        "skipping: face model not found at {} (set FC4DFS_FACE_MODEL)",
+        path.display()
+    );
+    None
 }
