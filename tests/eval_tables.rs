@@ -44,23 +44,7 @@ fn eval_writes_the_lstm_and_decoder_tables() {
         dir.path().join("reports"),
     );
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    fc4dfs(&[
-        "data",
-        "synth",
-        "--face-model",
-        &s(&face_model),
-        "--out",
-        &s(&data),
-        "--identities",
-        "8",
-        "--no-stats",
-    ]);
-    let labels: Vec<String> = read_json(&data.join("dataset.json"))["labels"]
-        .as_array()
-        .expect("dataset.json lists its labels")
-        .iter()
-        .map(|l| l.as_str().unwrap().to_string())
-        .collect();
+    let labels = common::synth_tiny_ict4d(&face_model, &data);
     write_random_bundle(&bundle, Path::new(TOPOLOGY), &labels, 1).unwrap();
     // the shipped ARKit basis, so that Table 1 reports the ARKit fit residual
     std::fs::copy(

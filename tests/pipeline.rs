@@ -1,6 +1,8 @@
 //! The generation pipeline over a real bundle layout (shipped topology, untrained networks):
 //! frame counts, determinism, intensity, every rejection, corrupt bundles, and `generate`'s formats.
 
+mod common;
+
 use fc4dfs::bundle::model::{BundleError, ModelBundle, write_random_bundle};
 use fc4dfs::core::{GenerateError, GenerateParams, Generator, OutputKind, Profile};
 use fc4dfs::pipeline::BundleGenerator;
@@ -158,15 +160,7 @@ fn identity_features_are_cached_per_neutral() {
     let cached = g.identity_features(&neutral).unwrap();
     assert_eq!(cached.levels.len(), fresh.levels.len());
     for (a, b) in cached.levels.iter().zip(&fresh.levels) {
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert_eq!(d, 0.0);
+        assert_eq!(common::max_abs_diff(a, b), 0.0);
     }
     // a different neutral is a new entry
     p.neutral = Some(neutral.iter().map(|v| [v[0], v[1], v[2] + 0.02]).collect());

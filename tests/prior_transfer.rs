@@ -24,17 +24,6 @@ fn fc4dfs(args: &[&str]) -> Output {
         .unwrap()
 }
 
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 #[test]
 fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_face() {
     let Some(face_model) = common::face_model_or_skip() else {
@@ -42,31 +31,7 @@ fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_fac
     };
     let dir = tempfile::tempdir().unwrap();
     let (data, bundle_dir) = (dir.path().join("data"), dir.path().join("bundle"));
-    let s = |p: &Path| p.to_str().unwrap().to_string();
-    let out = fc4dfs(&[
-        "data",
-        "synth",
-        "--face-model",
-        &s(&face_model),
-        "--out",
-        &s(&data),
-        "--identities",
-        "8",
-        "--no-stats",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let dataset: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(data.join("dataset.json")).unwrap()).unwrap();
-    let labels: Vec<String> = dataset["labels"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|l| l.as_str().unwrap().to_string())
-        .collect();
+    let labels = common::synth_tiny_ict4d(&face_model, &data);
     write_random_bundle(&bundle_dir, Path::new(TOPOLOGY), &labels, 1).unwrap();
     pack(&bundle_dir, labels, Limits::default()).unwrap();
     let weights = dir.path().join("dec_transfer.safetensors");
@@ -141,15 +106,15 @@ fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_fac
         .to_scalar::<f32>()
         .unwrap();
     assert!(scale > 0.0, "a fitted map is not zero");
-    let err = max_abs(&moved, &(stored * 0.5).unwrap());
+    let err = common::max_abs_diff(&moved, &(stored * 0.5).unwrap());
     assert!(err < 1e-4 * scale, "{err} of {scale}");
     // the stored template is the bundle's, normalised
     let stored_template = f32s("prior.t_template");
-    assert!(max_abs(&stored_template, &face(template).squeeze(0).unwrap()) < 1e-6);
+    assert!(common::max_abs_diff(&stored_template, &face(template).squeeze(0).unwrap()) < 1e-6);
     // a wider face bends the map
     let wide: Vec<[f32; 3]> = template.iter().map(|p| [1.2 * p[0], p[1], p[2]]).collect();
     let bent = prior.moved(&face(&wide)).unwrap().unwrap();
-    assert!(max_abs(&bent, &moved) > 1e-3 * scale);
+    assert!(common::max_abs_diff(&bent, &moved) > 1e-3 * scale);
 
     // refused: a blend beyond 1, a transfer beside a PCA prior
     for extra in [

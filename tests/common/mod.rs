@@ -1,7 +1,8 @@
 //! Shared test support: a deterministic test generator over a tiny grid mesh, a helper that
 //! runs the real router on 127.0.0.1:0, the one request helper ([`TestServer::send`] with a
 //! [`Req`]), the one error assertion ([`assert_error`]), the Khronos check of a GLB
-//! ([`khronos_validate`]) and the face model or a skip ([`face_model_or_skip`]).
+//! ([`khronos_validate`]), the face model or a skip ([`face_model_or_skip`]), a tiny ICT-4D
+//! made by the CLI ([`synth_tiny_ict4d`]) and [`max_abs_diff`] of two tensors.
 #![allow(dead_code)]
 
 use fc4dfs::core::{
@@ -524,4 +525,51 @@ pub fn face_model_or_skip() -> Option<std::path::PathBuf> {
         path.display()
     );
     None
+}
+
+/// `fc4dfs data synth` of a tiny ICT-4D (8 identities, no statistics) into `out` from the face
+/// model at `face_model`, asserting it succeeds; returns the dataset's labels.
+pub fn synth_tiny_ict4d(face_model: &std::path::Path, out: &std::path::Path) -> Vec<String> {
+    let (model, dir) = (face_model.to_string_lossy(), out.to_string_lossy());
+    let args = [
+        "data",
+        "synth",
+        "--face-model",
+        &model,
+        "--out",
+        &dir,
+        "--identities",
+        "8",
+        "--no-stats",
+    ];
+    let done = std::process::Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+        .args(args)
+        .env("FC4DFS_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "fc4dfs {args:?} failed: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let dataset: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dataset.json")).unwrap()).unwrap();
+    dataset["labels"]
+        .as_array()
+        .expect("dataset.json lists its labels")
+        .iter()
+        .map(|l| l.as_str().unwrap().to_string())
+        .collect()
+}
+
+/// The largest absolute difference between two tensors of one shape.
+pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
 }
