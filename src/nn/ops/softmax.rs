@@ -17,18 +17,37 @@ struct SoftmaxLastDim;
 /// `softmax(scale * row)` in place for every row of `width` values of `data` (the max is
 /// subtracted first, so large scores do not overflow).
 pub(super) fn softmax_rows(data: &mut [f32], width: usize, scale: f32) {
-    for row in data.chunks_exact_mut(width) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x)) * scale;
-        for x in row.iter_mut() {
-            *x = super::fast_math::exp(*x * scale - max);
+    pulp::Arch::new().dispatch(SoftmaxRows { data, width, scale });
+}
+
+/// [`softmax_rows`], compiled once per instruction set (`pulp` dispatch): the `exp` loop is
+/// 8 lanes wide with fused multiply-adds under AVX2 where the x86-64 baseline gives 4.
+struct SoftmaxRows<'a> {
+    data: &'a mut [f32],
+    width: usize,
+    scale: f32,
+}
+
+impl pulp::WithSimd for SoftmaxRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let scale = self.scale;
+        for row in self.data.chunks_exact_mut(self.width.max(1)) {
+            let max = lane_max(row) * scale;
+            for x in row.iter_mut() {
+                *x = super::fast_math::exp(*x * scale - max);
+            }
+            let inv = 1.0 / lane_sum(row);
+            row.iter_mut().for_each(|x| *x *= inv);
         }
-        let inv = 1.0 / lane_sum(row);
-        row.iter_mut().for_each(|x| *x *= inv);
     }
 }
 
 /// The sum of `row` in 8 interleaved partial sums (a loop the compiler vectorises; a single
 /// running sum is a serial chain of adds).
+#[inline(always)]
 fn lane_sum(row: &[f32]) -> f32 {
     let mut lanes = [0f32; 8];
     let mut chunks = row.chunks_exact(8);
@@ -38,6 +57,24 @@ fn lane_sum(row: &[f32]) -> f32 {
         }
     }
     lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+}
+
+/// The max of `row` (NaNs ignored, as `f32::max` does) in 8 interleaved lanes, for the same
+/// reason as [`lane_sum`].
+#[inline(always)]
+fn lane_max(row: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l = l.max(v);
+        }
+    }
+    let tail = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+    lanes.iter().fold(tail, |m, &x| m.max(x))
 }
 
 impl CustomOp1 for SoftmaxLastDim {
@@ -89,5 +126,29 @@ mod tests {
         let b = gb.get(&x).unwrap();
         let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
         assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+    }
+
+    #[test]
+    fn row_softmax_matches_the_plain_formula_with_a_scale_and_a_ragged_width() {
+        // 13 columns: one 8-lane chunk and a remainder; the max sits in either part
+        let width = 13;
+        let mut data: Vec<f32> = (0..3 * width)
+            .map(|i| ((i * 7919) % 23) as f32 * 0.37 - 4.0)
+            .collect();
+        data[2 * width + 11] = 40.0;
+        let want: Vec<f32> = data
+            .chunks(width)
+            .flat_map(|row| {
+                let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max) * 0.5;
+                let e: Vec<f64> = row.iter().map(|&x| f64::from(x * 0.5 - m).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                e.into_iter().map(move |v| (v / sum) as f32)
+            })
+            .collect();
+        softmax_rows(&mut data, width, 0.5);
+        for (got, want) in data.iter().zip(&want) {
+            assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        assert!(lane_max(&[1.0, f32::NAN, 3.0]) == 3.0);
     }
 }
