@@ -214,18 +214,18 @@ impl SpiralConv {
         up_spiral.apply_slot_first(coarse, &weight, &bias, self.activation())
     }
 
-    /// FLOPs per frame of [`Self::forward_frozen`]: the product on the input rows plus the
-    /// weighted gather of the products.
+    /// FLOPs per frame of [`Self::forward_frozen`]
+    /// ([`GatherLinear::slot_first_flops`] of its gather).
     pub fn flops_frozen(&self) -> usize {
-        self.flops_per_frame() + 2 * self.index.linear.composed_entries() * self.out_channels
+        self.index
+            .linear
+            .slot_first_flops(self.in_channels, self.out_channels)
     }
 
     /// FLOPs per frame of [`Self::forward_up_frozen`] over `channels` input channels: the GEMM
     /// on the coarse rows and the weighted gather (its multiply-adds counted too).
     pub fn flops_up_frozen(&self, up_spiral: &GatherLinear, channels: usize) -> usize {
-        let coarse = up_spiral.input_rows();
-        2 * coarse * channels * self.index.len() * self.out_channels
-            + 2 * up_spiral.composed_entries() * self.out_channels
+        up_spiral.slot_first_flops(channels, self.out_channels)
     }
 
     /// The weight columns of `coarse`'s channels and the (joined) bias of an up-sampling conv,

@@ -10,22 +10,62 @@
 //! weighted gather. The result is the same up to float rounding. It has no backward (training
 //! keeps [`GatherLinear::apply`], whose backward is fused); the decoder uses it once frozen.
 //!
-//! Without up-sampling (`U` the identity) the FLOPs are the same either way, but a conv with few
-//! output channels (the output conv's 3) then writes and multiplies an `N`-wide product per
-//! slot instead of a gathered `L*C`-wide tile that a 3-column GEMM uses poorly.
+//! Without up-sampling (`U` the identity) the FLOPs are the same either way; for the output
+//! conv (16 channels to 3) neither a gathered `L*C`-wide tile for a 3-column GEMM nor 3-wide
+//! products per slot use the vector units well, so it applies each entry's `3 x 16` block `W_l`
+//! to the input row in registers ([`direct_conv`]) and writes no products.
 
+use std::cell::RefCell;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 use super::gather::RowMap;
 use super::gather_linear::{Activation, GatherLinear};
 use super::gemm::{MatView, sgemm};
 use super::tiles::for_each_tile;
-use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs};
+use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, forward_tile_rows};
 
 /// Coarse rows per GEMM tile of `P`.
 const GEMM_ROWS: usize = 64;
+
+/// The largest products buffer a thread keeps between calls (floats: 64 MB); a larger one (a
+/// long batch) is freed after its call.
+const MAX_KEPT_PRODUCTS: usize = 16 << 20;
+
+thread_local! {
+    /// This thread's products buffer `P`, kept between calls: a fresh `[rows, slots * n]`
+    /// buffer per call was zeroed (or page-faulted in) each time, about a thirtieth of a
+    /// batch-8 decode.
+    static PRODUCTS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a `len`-float scratch buffer starting on a 64-byte boundary (so that a 16-wide
+/// slot of `P` is one cache line, not two), whose contents are unspecified: this thread's kept
+/// buffer, or a fresh one when that is in use (a nested call on the same thread).
+fn with_products_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    PRODUCTS.with(|kept| match kept.try_borrow_mut() {
+        Ok(mut buffer) => {
+            let out = f(aligned_prefix(&mut buffer, len));
+            if buffer.capacity() > MAX_KEPT_PRODUCTS {
+                *buffer = Vec::new();
+            }
+            out
+        }
+        Err(_) => f(aligned_prefix(&mut Vec::new(), len)),
+    })
+}
+
+/// `len` floats of `buffer` from its first 64-byte boundary, grown as needed.
+fn aligned_prefix(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    const LINE_FLOATS: usize = 64 / std::mem::size_of::<f32>();
+    if buffer.len() < len + LINE_FLOATS {
+        buffer.resize(len + LINE_FLOATS, 0.0);
+    }
+    let start = buffer.as_ptr().align_offset(64).min(LINE_FLOATS);
+    &mut buffer[start..start + len]
+}
 
 impl GatherLinear {
     /// Whether [`Self::apply_slot_first`] applies: a gather of whole rows (with or without a
@@ -46,6 +86,17 @@ impl GatherLinear {
                     .map_or(1, |(pre, _)| pre.row(e.src_row as usize).len())
             })
             .sum()
+    }
+
+    /// FLOPs per item of [`Self::apply_slot_first`] from `channels` input channels to `n`
+    /// outputs, multiply-adds counted as two: the direct path's per-entry block products and
+    /// weight scaling, or the products' GEMM on the input rows and their weighted gather.
+    pub fn slot_first_flops(&self, channels: usize, n: usize) -> usize {
+        let entries = self.composed_entries();
+        match direct_applies(self.pre.is_some(), channels, n) {
+            true => entries * channels * (2 * n + 1),
+            false => 2 * self.input_rows() * channels * self.map.slots_out() * n + 2 * entries * n,
+        }
     }
 
     /// What [`Self::apply`] computes, slot first (see the module), for a gather of whole rows;
@@ -168,21 +219,37 @@ impl CustomOp3 for SlotFirstOp {
                 slots
             );
         }
-        let products = coarse_products(x, batch * rows, channels, w, n, slots)?;
-        let y = slot_gather(
-            &self.composed,
-            map.rows_out(),
-            rows_in,
-            slots,
-            &products,
-            batch,
-            n,
-            |r| match per_row_bias {
-                true => &bias[r * n..(r + 1) * n],
-                false => bias,
-            },
-            self.activation,
-        )?;
+        let bias_of = |r: usize| match per_row_bias {
+            true => &bias[r * n..(r + 1) * n],
+            false => bias,
+        };
+        let y = match direct_applies(self.pre.is_some(), channels, n) {
+            true => direct_conv::<3, 16>(
+                &self.composed,
+                map.rows_out(),
+                x,
+                rows_in,
+                w,
+                slots,
+                batch,
+                bias_of,
+                self.activation,
+            )?,
+            false => with_products_buffer(batch * rows * slots * n, |products| {
+                coarse_products(products, x, batch * rows, channels, w, n, slots)?;
+                slot_gather(
+                    &self.composed,
+                    map.rows_out(),
+                    rows_in,
+                    slots,
+                    products,
+                    batch,
+                    n,
+                    bias_of,
+                    self.activation,
+                )
+            })?,
+        };
         let shape: Shape = if l1.dims().len() == 2 {
             (map.rows_out(), n).into()
         } else {
@@ -192,16 +259,23 @@ impl CustomOp3 for SlotFirstOp {
     }
 }
 
-/// `P = x @ W_r`, `[rows, slots * n]`: `W_r[c, l*n + o] = W[o, l*channels + c]`, so row `r`
-/// holds `W_l x[r]` for every slot `l`.
+/// Whether a conv takes the direct path ([`direct_conv`]): no pre-map and the output conv's
+/// 16 channels to 3 (the one shape the decoder has; others keep the products' path).
+fn direct_applies(has_pre: bool, channels: usize, n: usize) -> bool {
+    !has_pre && (channels, n) == (16, 3)
+}
+
+/// `P = x @ W_r`, `[rows, slots * n]`, into `p` (whatever it held): `W_r[c, l*n + o] =
+/// W[o, l*channels + c]`, so row `r` holds `W_l x[r]` for every slot `l`.
 fn coarse_products(
+    p: &mut [f32],
     x: &[f32],
     rows: usize,
     channels: usize,
     w: &[f32],
     n: usize,
     slots: usize,
-) -> Result<Vec<f32>> {
+) -> Result<()> {
     let width = slots * n;
     let mut w_r = vec![0f32; channels * width];
     for o in 0..n {
@@ -211,9 +285,9 @@ fn coarse_products(
             }
         }
     }
-    let mut p = vec![0f32; rows * width];
+    // the GEMM overwrites P (beta 0), so a reused buffer's old values never reach it
     for_each_tile(
-        &mut p,
+        &mut p[..rows * width],
         width,
         GEMM_ROWS,
         || (),
@@ -227,11 +301,15 @@ fn coarse_products(
                 MatView::contiguous(&w_r, channels, width),
             )
         },
-    )?;
-    Ok(p)
+    )
 }
 
 /// `y[b, r] = act(bias(r) + sum over the composed entries (c, l, w) of row r of w * P[b, c, l])`.
+///
+/// A task takes a tile of output rows in every item of the batch: each row's entries are read
+/// once per group of items (a batch-8 level-0 decode read 2 MB of entries once per item before),
+/// and every item's sums run in the same order whatever the batch, so a frame's output does not
+/// depend on the frames decoded beside it.
 #[allow(clippy::too_many_arguments)]
 fn slot_gather<'b>(
     composed: &Composed,
@@ -246,20 +324,66 @@ fn slot_gather<'b>(
 ) -> Result<Vec<f32>> {
     let width = slots * n;
     let mut y = vec![0f32; batch * rows_out * n];
-    let rows_per_tile = (FLOATS_PER_TASK / n.max(1)).max(1);
+    if y.is_empty() {
+        return Ok(y);
+    }
+    let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / (n * batch), rows_out);
+    let mut tiles: Vec<Vec<&mut [f32]>> = (0..rows_out.div_ceil(rows_per_tile))
+        .map(|_| Vec::with_capacity(batch))
+        .collect();
+    for item in y.chunks_mut(rows_out * n) {
+        for (tile, rows) in tiles.iter_mut().zip(item.chunks_mut(rows_per_tile * n)) {
+            tile.push(rows);
+        }
+    }
+    tiles.into_par_iter().enumerate().for_each(|(t, mut dsts)| {
+        pulp::Arch::new().dispatch(GatherTile {
+            composed,
+            item_len: coarse * width,
+            width,
+            n,
+            products,
+            first_row: t * rows_per_tile,
+            dsts: &mut dsts,
+            bias: &bias,
+            activation,
+        });
+    });
+    Ok(y)
+}
+
+/// `y[b, r] = act(bias(r) + sum over the composed entries (c, l, w) of row r of
+/// w * W_l x[b, c])` straight from the input rows, for a conv of `N` outputs from `C` channels
+/// without a pre-map (the output conv, 16 to 3): each entry's `N x C` block `W_l` is applied in
+/// registers, where the slot-first path wrote and re-read an `slots * N`-wide product per input
+/// row whose `N`-wide reads fill vectors poorly.
+#[allow(clippy::too_many_arguments)]
+fn direct_conv<'b, const N: usize, const C: usize>(
+    composed: &Composed,
+    rows_out: usize,
+    x: &[f32],
+    rows_in: usize,
+    w: &[f32],
+    slots: usize,
+    batch: usize,
+    bias: impl Fn(usize) -> &'b [f32] + Sync + Send,
+    activation: Activation,
+) -> Result<Vec<f32>> {
+    let blocks = slot_blocks::<N, C>(w, slots);
+    let mut y = vec![0f32; batch * rows_out * N];
+    let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / N, batch * rows_out);
     for_each_tile(
         &mut y,
-        n,
+        N,
         rows_per_tile,
         || (),
         |_, tile, dst| {
-            pulp::Arch::new().dispatch(GatherTile {
+            pulp::Arch::new().dispatch(DirectTile::<N, C, _> {
                 composed,
                 rows_out,
-                item_len: coarse * width,
-                width,
-                n,
-                products,
+                item_len: rows_in * C,
+                x,
+                blocks: &blocks,
                 first: tile.first,
                 dst,
                 bias: &bias,
@@ -271,110 +395,222 @@ fn slot_gather<'b>(
     Ok(y)
 }
 
-/// One tile of [`slot_gather`], compiled once per instruction set (`pulp` dispatch) so that the
-/// `n`-wide sums vectorise with the widest one the CPU has.
-struct GatherTile<'a, 'b, B: Fn(usize) -> &'b [f32]> {
+/// `W` (`[N, slots * C]`) as its per-slot blocks: `blocks[l][o][c] = W[o, l * C + c]`.
+fn slot_blocks<const N: usize, const C: usize>(w: &[f32], slots: usize) -> Vec<[[f32; C]; N]> {
+    (0..slots)
+        .map(|l| {
+            std::array::from_fn(|o| {
+                std::array::from_fn(|c| w.get(o * slots * C + l * C + c).copied().unwrap_or(0.0))
+            })
+        })
+        .collect()
+}
+
+/// How many vectors of `lanes` floats make `width`; 0 when they do not divide it.
+fn whole_vectors(width: usize, lanes: usize) -> usize {
+    match width.is_multiple_of(lanes) {
+        true => width / lanes,
+        false => 0,
+    }
+}
+
+/// One tile of [`direct_conv`], compiled once per instruction set (`pulp` dispatch).
+struct DirectTile<'a, 'b, const N: usize, const C: usize, B: Fn(usize) -> &'b [f32]> {
     composed: &'a Composed,
     rows_out: usize,
     item_len: usize,
-    width: usize,
-    n: usize,
-    products: &'a [f32],
+    x: &'a [f32],
+    blocks: &'a [[[f32; C]; N]],
     first: usize,
     dst: &'a mut [f32],
     bias: &'a B,
     activation: Activation,
 }
 
-impl<'b, B: Fn(usize) -> &'b [f32]> pulp::WithSimd for GatherTile<'_, 'b, B> {
+impl<'b, const N: usize, const C: usize, B: Fn(usize) -> &'b [f32]> pulp::WithSimd
+    for DirectTile<'_, 'b, N, C, B>
+{
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        // fixed widths unroll into whole vector registers; LLVM leaves a runtime-length loop of
-        // 16 in its scalar remainder
-        match self.n {
-            3 => self.rows::<3>(),
-            16 => self.rows::<16>(),
-            32 => self.rows::<32>(),
-            _ => self.rows_any(),
+    fn with_simd<S: pulp::Simd>(self, simd: S) {
+        // LLVM does not vectorise the row loop over arrays of partial sums (it spilled them as
+        // scalars), so it is written in the instruction set's vectors: C / lanes per input row
+        match whole_vectors(C, S::F32_LANES) {
+            1 => self.rows::<S, 1>(simd),
+            2 => self.rows::<S, 2>(simd),
+            4 => self.rows::<S, 4>(simd),
+            _ => self.rows_scalar(),
         }
     }
 }
 
-impl<'a, 'b, B: Fn(usize) -> &'b [f32]> GatherTile<'a, 'b, B> {
-    /// Output row `j` of the tile: its item's products and its row in the map.
+impl<'a, 'b, const N: usize, const C: usize, B: Fn(usize) -> &'b [f32]>
+    DirectTile<'a, 'b, N, C, B>
+{
+    /// Output row `j`'s item (its input rows) and its row in the map.
     #[inline(always)]
     fn locate(&self, j: usize) -> (&'a [f32], usize) {
         let global = self.first + j;
         let (b, r) = (global / self.rows_out, global % self.rows_out);
-        (
-            &self.products[b * self.item_len..(b + 1) * self.item_len],
-            r,
-        )
+        (&self.x[b * self.item_len..(b + 1) * self.item_len], r)
     }
 
+    /// Input row `c` of an item and the slot's block, if both exist.
     #[inline(always)]
-    fn rows<const N: usize>(self) {
+    fn operands(&self, item: &'a [f32], c: u32, l: u32) -> Option<(&'a [f32], &'a [[f32; C]; N])> {
+        let at = c as usize * C;
+        Some((item.get(at..at + C)?, self.blocks.get(l as usize)?))
+    }
+
+    /// The tile with `V` vectors per input row (`C = V * lanes`).
+    #[inline(always)]
+    fn rows<S: pulp::Simd, const V: usize>(self, simd: S) {
         for j in 0..self.dst.len() / N {
             let (item, r) = self.locate(j);
-            // two independent sums (even and odd entries): one chain of dependent adds per
-            // row would bound the loop by the add's latency
-            let mut acc = [[0f32; N]; 2];
-            acc[0].copy_from_slice((self.bias)(r));
-            let entries = self.composed.row(r);
-            let mut pairs = entries.chunks_exact(2);
-            for pair in &mut pairs {
-                for (a, &(c, l, w)) in acc.iter_mut().zip(pair) {
-                    self.add_product::<N>(a, item, c, l, w);
+            let mut acc = [[simd.splat_f32s(0.0); V]; N];
+            for &(c, l, w) in self.composed.row(r) {
+                let Some((row, block)) = self.operands(item, c, l) else {
+                    continue;
+                };
+                let (xs, _) = S::as_simd_f32s(row);
+                let weight = simd.splat_f32s(w);
+                for v in 0..V {
+                    let scaled = simd.mul_f32s(xs[v], weight);
+                    for (a, wo) in acc.iter_mut().zip(block) {
+                        let (ws, _) = S::as_simd_f32s(wo);
+                        a[v] = simd.mul_add_f32s(ws[v], scaled, a[v]);
+                    }
                 }
             }
-            for &(c, l, w) in pairs.remainder() {
-                self.add_product::<N>(&mut acc[0], item, c, l, w);
-            }
-            for (o, (a, b)) in self.dst[j * N..(j + 1) * N]
-                .iter_mut()
-                .zip(acc[0].iter().zip(&acc[1]))
-            {
-                *o = a + b;
+            let bias = (self.bias)(r);
+            for (o, (a, b)) in acc.iter().zip(bias).enumerate() {
+                let sum = a[1..].iter().fold(a[0], |s, &x| simd.add_f32s(s, x));
+                self.dst[j * N + o] = b + simd.reduce_sum_f32s(sum);
             }
         }
         self.activation.apply_all(self.dst);
     }
 
-    /// `acc += w * P[c, l]` of one item's products.
+    /// The tile in scalars, for lane counts that do not divide `C`.
     #[inline(always)]
-    fn add_product<const N: usize>(
-        &self,
-        acc: &mut [f32; N],
-        item: &[f32],
-        c: u32,
-        l: u32,
-        w: f32,
-    ) {
-        let at = c as usize * self.width + l as usize * N;
-        if let Ok(src) = <&[f32; N]>::try_from(&item[at..at + N]) {
-            for k in 0..N {
-                acc[k] += w * src[k];
+    fn rows_scalar(self) {
+        for j in 0..self.dst.len() / N {
+            let (item, r) = self.locate(j);
+            let mut acc = [0f32; N];
+            for &(c, l, w) in self.composed.row(r) {
+                let Some((row, block)) = self.operands(item, c, l) else {
+                    continue;
+                };
+                for (a, wo) in acc.iter_mut().zip(block) {
+                    *a += w * wo.iter().zip(row).map(|(p, q)| p * q).sum::<f32>();
+                }
             }
+            for ((o, a), b) in self.dst[j * N..].iter_mut().zip(acc).zip((self.bias)(r)) {
+                *o = b + a;
+            }
+        }
+        self.activation.apply_all(self.dst);
+    }
+}
+
+/// One tile of [`slot_gather`] (its rows `first_row..` in every item), compiled once per
+/// instruction set (`pulp` dispatch) and written in its vectors: `n / lanes` per product slot.
+struct GatherTile<'a, 'b, 'd, B: Fn(usize) -> &'b [f32]> {
+    composed: &'a Composed,
+    item_len: usize,
+    width: usize,
+    n: usize,
+    products: &'a [f32],
+    first_row: usize,
+    dsts: &'a mut [&'d mut [f32]],
+    bias: &'a B,
+    activation: Activation,
+}
+
+impl<'b, B: Fn(usize) -> &'b [f32]> pulp::WithSimd for GatherTile<'_, 'b, '_, B> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(mut self, simd: S) {
+        // items per group: eight vectors of sums in registers
+        match whole_vectors(self.n, S::F32_LANES) {
+            1 => self.groups::<S, 1, 8>(simd),
+            2 => self.groups::<S, 2, 4>(simd),
+            4 => self.groups::<S, 4, 2>(simd),
+            _ => self.rows_any(),
+        }
+        for dst in self.dsts.iter_mut() {
+            self.activation.apply_all(dst);
+        }
+    }
+}
+
+impl<'b, B: Fn(usize) -> &'b [f32]> GatherTile<'_, 'b, '_, B> {
+    /// Every item, `G` at a time (the last few one by one).
+    #[inline(always)]
+    fn groups<S: pulp::Simd, const V: usize, const G: usize>(&mut self, simd: S) {
+        let items = self.dsts.len();
+        let whole = items / G * G;
+        for first in (0..whole).step_by(G) {
+            self.group::<S, V, G>(simd, first);
+        }
+        for item in whole..items {
+            self.group::<S, V, 1>(simd, item);
         }
     }
 
+    /// The tile's rows of items `first..first + G`: per row, `bias + sum of w * P[b, c, l]`
+    /// in entry order, `V` vectors per item.
     #[inline(always)]
-    fn rows_any(self) {
+    fn group<S: pulp::Simd, const V: usize, const G: usize>(&mut self, simd: S, first: usize) {
         let n = self.n;
-        for j in 0..self.dst.len() / n {
-            let (item, r) = self.locate(j);
-            let out = &mut self.dst[j * n..(j + 1) * n];
-            out.copy_from_slice((self.bias)(r));
+        let rows = self.dsts[first].len() / n;
+        for j in 0..rows {
+            let r = self.first_row + j;
+            let (bias, _) = S::as_simd_f32s((self.bias)(r));
+            let mut acc = [[simd.splat_f32s(0.0); V]; G];
+            for a in acc.iter_mut() {
+                a.copy_from_slice(&bias[..V]);
+            }
             for &(c, l, w) in self.composed.row(r) {
                 let at = c as usize * self.width + l as usize * n;
-                for (o, v) in out.iter_mut().zip(&item[at..at + n]) {
-                    *o += w * v;
+                let weight = simd.splat_f32s(w);
+                for (g, a) in acc.iter_mut().enumerate() {
+                    let start = (first + g) * self.item_len + at;
+                    let Some(src) = self.products.get(start..start + n) else {
+                        continue;
+                    };
+                    let (src, _) = S::as_simd_f32s(src);
+                    for v in 0..V {
+                        a[v] = simd.mul_add_f32s(weight, src[v], a[v]);
+                    }
+                }
+            }
+            for (g, a) in acc.iter().enumerate() {
+                let (out, _) = S::as_mut_simd_f32s(&mut self.dsts[first + g][j * n..(j + 1) * n]);
+                out[..V].copy_from_slice(a);
+            }
+        }
+    }
+
+    /// Any width, in scalars, in the same order as [`Self::group`].
+    #[inline(always)]
+    fn rows_any(&mut self) {
+        let n = self.n;
+        for (b, dst) in self.dsts.iter_mut().enumerate() {
+            let item = &self.products[b * self.item_len..(b + 1) * self.item_len];
+            for (j, out) in dst.chunks_exact_mut(n).enumerate() {
+                let r = self.first_row + j;
+                out.copy_from_slice((self.bias)(r));
+                for &(c, l, w) in self.composed.row(r) {
+                    let at = c as usize * self.width + l as usize * n;
+                    for (o, v) in out.iter_mut().zip(&item[at..at + n]) {
+                        *o = w.mul_add(*v, *o);
+                    }
                 }
             }
         }
-        self.activation.apply_all(self.dst);
     }
 }
 
@@ -468,16 +704,149 @@ mod tests {
         let conv = GatherLinear::new(map).unwrap();
         assert!(conv.has_slot_first());
         let (rows, slots) = (conv.map().rows_in(), conv.map().slots_out());
-        for (c, n) in [(5, 3), (4, 16), (6, 7)] {
+        // 16 -> 3 is the output conv's direct path, the others the products' path
+        for (c, n) in [(5, 3), (4, 16), (6, 7), (16, 3)] {
             let x = Tensor::randn(0f32, 1.0, (2, rows, c), &dev).unwrap();
             let w = Tensor::randn(0f32, 0.3, (n, slots * c), &dev).unwrap();
-            let bias = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
-            for act in [Activation::None, Activation::Elu] {
-                let fused = conv.apply(&x, &w, &bias, act).unwrap();
-                let first = conv.apply_slot_first(&x, &w, &bias, act).unwrap();
+            let shared = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let per_row = Tensor::randn(0f32, 1.0, (rows, n), &dev).unwrap();
+            for (bias, act) in [
+                (&shared, Activation::None),
+                (&shared, Activation::Elu),
+                (&per_row, Activation::Elu),
+            ] {
+                let fused = conv.apply(&x, &w, bias, act).unwrap();
+                let first = conv.apply_slot_first(&x, &w, bias, act).unwrap();
                 assert_eq!(fused.dims(), first.dims());
                 assert!(max_abs_diff(&fused, &first) <= 1e-4, "{c} -> {n}");
             }
+            // each item of the batch is its own: the second alone is the batch's second
+            let one = conv
+                .apply_slot_first(&x.narrow(0, 1, 1).unwrap(), &w, &shared, Activation::Elu)
+                .unwrap();
+            let all = conv
+                .apply_slot_first(&x, &w, &shared, Activation::Elu)
+                .unwrap();
+            assert!(max_abs_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
         }
+    }
+
+    /// A random spiral conv's composed map (no pre-map), input rows and weights.
+    fn random_plain_conv(
+        c: usize,
+        n: usize,
+        batch: usize,
+    ) -> (Composed, usize, usize, Vec<f32>, Vec<f32>) {
+        let (h, _) = MeshHierarchy::grid(10, 9, &[9, 7]).unwrap();
+        let level = h.level(0);
+        let map =
+            RowMap::spiral_gather(level.spirals(), level.vertex_count(), level.len()).unwrap();
+        let (rows, slots) = (map.rows_in(), map.slots_out());
+        let dev = Device::Cpu;
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let x = flat(Tensor::randn(0f32, 1.0, (batch, rows, c), &dev).unwrap());
+        let w = flat(Tensor::randn(0f32, 0.3, (n, slots * c), &dev).unwrap());
+        (Composed::new(&map, None), rows, slots, x, w)
+    }
+
+    #[test]
+    fn the_scalar_fallbacks_match_the_vector_kernels() {
+        // what a CPU without the wide vector units runs (pulp's scalar "instruction set")
+        let batch = 3;
+        let bias = [0.5f32; 16];
+        let (composed, rows, slots, x, w) = random_plain_conv(16, 3, batch);
+        let blocks = slot_blocks::<3, 16>(&w, slots);
+        let direct = |dst: &mut [f32], scalar: bool| {
+            let tile = DirectTile::<3, 16, _> {
+                composed: &composed,
+                rows_out: rows,
+                item_len: rows * 16,
+                x: &x,
+                blocks: &blocks,
+                first: 0,
+                dst,
+                bias: &|_| &bias[..3],
+                activation: Activation::Elu,
+            };
+            match scalar {
+                true => pulp::Simd::vectorize(pulp::Scalar::new(), tile),
+                false => pulp::Arch::new().dispatch(tile),
+            }
+        };
+        let (mut vector, mut scalar) = (vec![0f32; batch * rows * 3], vec![0f32; batch * rows * 3]);
+        direct(&mut vector, false);
+        direct(&mut scalar, true);
+        let worst = vector
+            .iter()
+            .zip(&scalar)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-4, "direct: {worst}");
+
+        // the products' gather, 16 wide: groups of items in vectors, or one row at a time
+        let (composed, rows, slots, products, _) = random_plain_conv(slots_width(16), 1, batch);
+        let gather = |scalar: bool| {
+            let mut y = vec![0f32; batch * rows * 16];
+            let mut dsts: Vec<&mut [f32]> = y.chunks_mut(rows * 16).collect();
+            let tile = GatherTile {
+                composed: &composed,
+                item_len: rows * slots * 16,
+                width: slots * 16,
+                n: 16,
+                products: &products,
+                first_row: 0,
+                dsts: &mut dsts,
+                bias: &|_| &bias[..],
+                activation: Activation::Elu,
+            };
+            match scalar {
+                true => pulp::Simd::vectorize(pulp::Scalar::new(), tile),
+                false => pulp::Arch::new().dispatch(tile),
+            }
+            y
+        };
+        // the same order of sums on both paths: equal to the bit
+        assert_eq!(gather(false), gather(true));
+    }
+
+    /// Channels of `random_plain_conv`'s rows that make them products of `n`-wide slots.
+    fn slots_width(n: usize) -> usize {
+        let (h, _) = MeshHierarchy::grid(10, 9, &[9, 7]).unwrap();
+        h.level(0).len() * n
+    }
+
+    #[test]
+    fn a_reused_products_buffer_never_leaks_into_the_result() {
+        let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9]).unwrap();
+        let up = h.up_spiral(0);
+        let dev = Device::Cpu;
+        let (coarse, slots) = (up.input_rows(), up.map().slots_out());
+        let x = Tensor::randn(0f32, 1.0, (2, coarse, 4), &dev).unwrap();
+        let w = Tensor::randn(0f32, 0.3, (8, slots * 4), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, 8, &dev).unwrap();
+        let clean = up.apply_slot_first(&x, &w, &bias, Activation::Elu).unwrap();
+        // this thread's kept buffer, poisoned: the GEMM must overwrite every value it reads
+        PRODUCTS.with(|kept| kept.borrow_mut().fill(f32::NAN));
+        assert!(PRODUCTS.with(|kept| !kept.borrow().is_empty()));
+        let again = up.apply_slot_first(&x, &w, &bias, Activation::Elu).unwrap();
+        assert!(max_abs_diff(&clean, &again) == 0.0);
+    }
+
+    #[test]
+    fn products_buffers_are_line_aligned_and_nest() {
+        with_products_buffer(1000, |outer| {
+            assert_eq!(outer.len(), 1000);
+            assert_eq!(outer.as_ptr().align_offset(64), 0);
+            outer.fill(1.0);
+            // the kept buffer is in use: a nested call gets its own
+            with_products_buffer(77, |inner| {
+                assert_eq!((inner.len(), inner.as_ptr().align_offset(64)), (77, 0));
+                inner.fill(2.0);
+            });
+            assert!(outer.iter().all(|&v| v == 1.0));
+        });
+        // a buffer over the kept size is let go after its call
+        with_products_buffer(MAX_KEPT_PRODUCTS + 1, |big| big[0] = 0.0);
+        assert!(PRODUCTS.with(|kept| kept.borrow().capacity() <= MAX_KEPT_PRODUCTS));
     }
 }
