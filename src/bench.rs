@@ -313,6 +313,24 @@ pub struct DecodeBatch {
     pub dense_gflops: Option<f64>,
     /// `dense_gflops` over the matmul roofline (issue #17's measure of batch 8).
     pub dense_fraction_of_matmul: Option<f64>,
+    /// The roofline taken beside this batch's decode: each timed decode call followed by one
+    /// matmul of the same product as `matmul`, so that both see the machine at the same moment
+    /// (on a shared VM the matmul alone moved between 81 and 176 GFLOP/s within minutes).
+    pub interleaved: Option<InterleavedRoofline>,
+}
+
+/// A decode batch against matmuls run between its calls.
+#[derive(Debug, Clone, Serialize)]
+pub struct InterleavedRoofline {
+    /// Decode-call and matmul pairs.
+    pub pairs: usize,
+    /// Median GFLOP/s of the interleaved matmuls.
+    pub matmul_gflops: f64,
+    /// Median over the pairs of (decode GFLOP/s as run) / (that pair's matmul GFLOP/s).
+    pub fraction_of_matmul: f64,
+    /// The same with the maths as written (`dense_decode_flops_per_frame`): issue #17's goal
+    /// of batch 8, measured against the matmul of the same moment.
+    pub dense_fraction_of_matmul: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -391,8 +409,8 @@ pub struct HttpCell {
 pub struct Breakdown {
     /// HTTP latency p50 at 1 client.
     pub http_total_ms: f64,
-    /// rollout, identity_encode, decode: isolated medians; frame_assembly: pipeline total minus
-    /// those three; response_encoding: the encoder alone; server_job_overhead: server job total
+    /// rollout, decode: isolated medians (no identity encode: the template's features are
+    /// cached at load, so the request does none); frame_assembly: pipeline total minus those two; response_encoding: the encoder alone; server_job_overhead: server job total
     /// minus pipeline total minus encoding (pool queue, channel); network: HTTP total minus
     /// server job total. Residuals can come out slightly negative from noise.
     pub components_ms: BTreeMap<String, f64>,
@@ -420,12 +438,13 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
     let label = pick_label(generator.info().labels.as_slice())?;
     tracing::info!(bundle = %config.bundle.display(), quick = config.quick, "bench: starting");
 
-    let matmul = bench_matmul(plan.matmul_reps)?;
+    let probe = MatmulProbe::new()?;
+    let matmul = bench_matmul(&probe, plan.matmul_reps)?;
     tracing::info!(gflops = matmul.gflops, "bench: matmul roofline");
     let components = Components::new(&generator, &label)?;
     let rollout = components.bench_rollout(plan.reps)?;
     tracing::info!(ms_per_frame = rollout.ms_per_frame, "bench: rollout");
-    let decoder = components.bench_decoder(plan.reps, matmul.gflops)?;
+    let decoder = components.bench_decoder(plan.reps, &probe, matmul.gflops)?;
     tracing::info!(encode_ms = decoder.encode_ms, "bench: decoder");
     let pipeline = bench_pipeline(&generator, &label, plan.request_reps)?;
     tracing::info!(total_ms = pipeline.total_ms, "bench: in-process pipeline");
@@ -700,21 +719,87 @@ fn median_ms(
     Ok(median(&times))
 }
 
-fn bench_matmul(runs: usize) -> Result<Matmul, BenchError> {
-    let n = MATMUL_N;
-    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).map_err(model_err("matmul"))?;
-    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).map_err(model_err("matmul"))?;
-    let ms = median_ms(runs, || {
-        let c = a.matmul(&b).map_err(model_err("matmul"))?;
+/// The roofline's operands, `MATMUL_N x MATMUL_N` each, made once.
+struct MatmulProbe {
+    a: Tensor,
+    b: Tensor,
+}
+
+impl MatmulProbe {
+    fn new() -> Result<Self, BenchError> {
+        let n = MATMUL_N;
+        let random = || Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).map_err(model_err("matmul"));
+        Ok(Self {
+            a: random()?,
+            b: random()?,
+        })
+    }
+
+    fn run(&self) -> Result<(), BenchError> {
+        let c = self.a.matmul(&self.b).map_err(model_err("matmul"))?;
         std::hint::black_box(c);
         Ok(())
-    })?;
+    }
+
+    /// GFLOP/s of a run taking `ms`.
+    fn gflops(ms: f64) -> f64 {
+        2.0 * (MATMUL_N as f64).powi(3) / (ms * 1e6)
+    }
+}
+
+fn bench_matmul(probe: &MatmulProbe, runs: usize) -> Result<Matmul, BenchError> {
+    let ms = median_ms(runs, || probe.run())?;
     Ok(Matmul {
-        n,
+        n: MATMUL_N,
         runs: runs.max(1),
         ms,
-        gflops: 2.0 * (n as f64).powi(3) / (ms * 1e6),
+        gflops: MatmulProbe::gflops(ms),
     })
+}
+
+/// `runs` timed calls of `f`, each followed by a timed matmul: the per-call times and each
+/// pair's matmul GFLOP/s (after one untimed warm-up of each).
+fn interleaved_with_matmul(
+    probe: &MatmulProbe,
+    runs: usize,
+    mut f: impl FnMut() -> Result<(), BenchError>,
+) -> Result<(Vec<f64>, Vec<f64>), BenchError> {
+    f()?;
+    probe.run()?;
+    let (mut calls, mut matmuls) = (Vec::new(), Vec::new());
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        f()?;
+        calls.push(ms(t.elapsed()));
+        let t = Instant::now();
+        probe.run()?;
+        matmuls.push(MatmulProbe::gflops(ms(t.elapsed())));
+    }
+    Ok((calls, matmuls))
+}
+
+/// The interleaved roofline of a batch's calls (`calls` ms, `matmuls` GFLOP/s, pairwise) for
+/// per-call FLOP counts `flops` (as run) and `dense` (as written).
+fn interleaved_roofline(
+    calls: &[f64],
+    matmuls: &[f64],
+    flops: f64,
+    dense: f64,
+) -> InterleavedRoofline {
+    let fraction = |count: f64| {
+        let ratios: Vec<f64> = calls
+            .iter()
+            .zip(matmuls)
+            .map(|(ms, g)| count / (ms * 1e6) / g)
+            .collect();
+        median(&ratios)
+    };
+    InterleavedRoofline {
+        pairs: calls.len().min(matmuls.len()),
+        matmul_gflops: median(matmuls),
+        fraction_of_matmul: fraction(flops),
+        dense_fraction_of_matmul: fraction(dense),
+    }
 }
 
 /// The networks' inputs for one request on the template, prepared once.
@@ -834,7 +919,12 @@ impl<'a> Components<'a> {
         Ok(())
     }
 
-    fn bench_decoder(&self, runs: usize, matmul_gflops: f64) -> Result<DecoderReport, BenchError> {
+    fn bench_decoder(
+        &self,
+        runs: usize,
+        probe: &MatmulProbe,
+        matmul_gflops: f64,
+    ) -> Result<DecoderReport, BenchError> {
         let bundle = self.generator.bundle();
         let decoder = bundle.decoder.as_dyn();
         let encode_ms = median_ms(runs, || {
@@ -854,7 +944,13 @@ impl<'a> Components<'a> {
         };
         let mut batches = Vec::new();
         for batch in DECODE_BATCHES {
-            let ms_per_call = median_ms(runs, || self.decode(&features, &rolled, 1, batch))?;
+            let (calls, matmuls) =
+                interleaved_with_matmul(probe, runs, || self.decode(&features, &rolled, 1, batch))?;
+            let ms_per_call = median(&calls);
+            let interleaved = flops.zip(dense_flops).map(|(f, d)| {
+                let per_call = |count: u64| count as f64 * batch as f64;
+                interleaved_roofline(&calls, &matmuls, per_call(f), per_call(d))
+            });
             let ms_per_frame = ms_per_call / batch as f64;
             let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             let dense_gflops = dense_flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
@@ -867,6 +963,7 @@ impl<'a> Components<'a> {
                 fraction_of_matmul: gflops.map(|g| g / matmul_gflops),
                 dense_gflops,
                 dense_fraction_of_matmul: dense_gflops.map(|g| g / matmul_gflops),
+                interleaved,
             });
             tracing::info!(batch, ms_per_frame, "bench: decode");
         }
@@ -1373,10 +1470,12 @@ fn breakdown_of(
         .iter()
         .find(|c| c.frames == REQUEST_FRAMES)
         .map_or(f64::NAN, |c| c.ms_per_call);
-    let model = rollout_ms + decoder.encode_ms + decoder.pipeline_decode_ms;
+    // no identity encode: the template's features are computed at load and cached, so a
+    // request on the template never waits for one (`decoder.encode_ms` is what a new neutral
+    // adds once)
+    let model = rollout_ms + decoder.pipeline_decode_ms;
     let components: BTreeMap<String, f64> = [
         ("rollout", rollout_ms),
-        ("identity_encode", decoder.encode_ms),
         ("decode", decoder.pipeline_decode_ms),
         ("frame_assembly", pipeline.total_ms - model),
         ("response_encoding", encoding.ms),
@@ -1508,6 +1607,16 @@ pub fn render_table(report: &BenchReport) -> String {
             b.dense_gflops
                 .map_or_else(|| "n/a".into(), |g| format!("{g:.1}"))
         );
+        if let Some(i) = &b.interleaved {
+            let _ = writeln!(
+                out,
+                "  against {} interleaved matmuls ({:.1} GFLOP/s): {:.0}% as written, {:.0}% as run",
+                i.pairs,
+                i.matmul_gflops,
+                100.0 * i.dense_fraction_of_matmul,
+                100.0 * i.fraction_of_matmul
+            );
+        }
     }
     let _ = writeln!(
         out,
@@ -1603,6 +1712,19 @@ pub fn render_table(report: &BenchReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_interleaved_roofline_pairs_each_call_with_its_own_matmul() {
+        // 1 GFLOP per call: 100, 25 and 40 GFLOP/s against matmuls of 200, 50 and 40
+        let calls = [10.0, 40.0, 25.0];
+        let matmuls = [200.0, 50.0, 40.0];
+        let r = interleaved_roofline(&calls, &matmuls, 1e9, 2e9);
+        assert_eq!(r.pairs, 3);
+        assert_eq!(r.matmul_gflops, 50.0);
+        // pairwise 0.5, 0.5, 1.0 (the medians apart would give 40 / 50 = 0.8)
+        assert!((r.fraction_of_matmul - 0.5).abs() < 1e-12);
+        assert!((r.dense_fraction_of_matmul - 1.0).abs() < 1e-12);
+    }
 
     #[test]
     fn median_and_percentile() {

@@ -127,7 +127,7 @@ fn quick_bench_reports_every_figure() {
         .map(|b| b["batch"].as_u64().unwrap())
         .collect();
     assert_eq!(sizes, [1, 8, 32]);
-    for i in 0..batches.len() {
+    for (i, batch) in batches.iter().enumerate() {
         for key in [
             "ms_per_call",
             "ms_per_frame",
@@ -137,6 +137,21 @@ fn quick_bench_reports_every_figure() {
         ] {
             positive(&report, &format!("/decoder/batches/{i}/{key}"));
         }
+        // the roofline beside the batch: one matmul after each timed call
+        for key in [
+            "pairs",
+            "matmul_gflops",
+            "fraction_of_matmul",
+            "dense_fraction_of_matmul",
+        ] {
+            positive(&report, &format!("/decoder/batches/{i}/interleaved/{key}"));
+        }
+        let interleaved = &batch["interleaved"];
+        assert!(
+            interleaved["dense_fraction_of_matmul"].as_f64()
+                > interleaved["fraction_of_matmul"].as_f64(),
+            "the maths as written count more FLOPs than the frozen decoder runs"
+        );
     }
 
     for format in ["ndjson", "fc4d"] {
@@ -153,7 +168,6 @@ fn quick_bench_reports_every_figure() {
             .unwrap();
         for key in [
             "rollout",
-            "identity_encode",
             "decode",
             "frame_assembly",
             "response_encoding",
@@ -166,6 +180,8 @@ fn quick_bench_reports_every_figure() {
             );
             finite(&report, &format!("/breakdown/{format}/components_ms/{key}"));
         }
+        // a request on the template waits for no identity encode (its features are cached)
+        assert!(!components.contains_key("identity_encode"));
         let dominant = report["breakdown"][format]["dominant"].as_str().unwrap();
         assert!(components.contains_key(dominant), "dominant {dominant}");
     }
