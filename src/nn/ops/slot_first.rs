@@ -622,6 +622,16 @@ mod tests {
 
     use super::*;
 
+    /// Each item of a batch is its own, to the bit: the second alone is the batch's second
+    /// (the same sums in the same order whatever the frames beside it).
+    fn assert_items_are_independent(conv: &GatherLinear, x: &Tensor, w: &Tensor, bias: &Tensor) {
+        let one = conv
+            .apply_slot_first(&x.narrow(0, 1, 1).unwrap(), w, bias, Activation::Elu)
+            .unwrap();
+        let all = conv.apply_slot_first(x, w, bias, Activation::Elu).unwrap();
+        assert!(max_abs_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
+    }
+
     #[test]
     fn matches_the_fused_gather_on_every_level_bias_and_activation() {
         let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9, 7, 5]).unwrap();
@@ -654,14 +664,7 @@ mod tests {
                     );
                 }
             }
-            // one item alone gives that item's rows of the batch
-            let one = up
-                .apply_slot_first(&x.narrow(0, 1, 1).unwrap(), &w, &shared, Activation::Elu)
-                .unwrap();
-            let all = up
-                .apply_slot_first(&x, &w, &shared, Activation::Elu)
-                .unwrap();
-            assert!(max_abs_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
+            assert_items_are_independent(up, &x, &w, &shared);
         }
     }
 
@@ -706,7 +709,8 @@ mod tests {
         let (rows, slots) = (conv.map().rows_in(), conv.map().slots_out());
         // 16 -> 3 is the output conv's direct path, the others the products' path
         for (c, n) in [(5, 3), (4, 16), (6, 7), (16, 3)] {
-            let x = Tensor::randn(0f32, 1.0, (2, rows, c), &dev).unwrap();
+            // 5 items: at 16 channels the gather sums four in one group and the fifth alone
+            let x = Tensor::randn(0f32, 1.0, (5, rows, c), &dev).unwrap();
             let w = Tensor::randn(0f32, 0.3, (n, slots * c), &dev).unwrap();
             let shared = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
             let per_row = Tensor::randn(0f32, 1.0, (rows, n), &dev).unwrap();
@@ -720,14 +724,7 @@ mod tests {
                 assert_eq!(fused.dims(), first.dims());
                 assert!(max_abs_diff(&fused, &first) <= 1e-4, "{c} -> {n}");
             }
-            // each item of the batch is its own: the second alone is the batch's second
-            let one = conv
-                .apply_slot_first(&x.narrow(0, 1, 1).unwrap(), &w, &shared, Activation::Elu)
-                .unwrap();
-            let all = conv
-                .apply_slot_first(&x, &w, &shared, Activation::Elu)
-                .unwrap();
-            assert!(max_abs_diff(&one, &all.narrow(0, 1, 1).unwrap()) == 0.0);
+            assert_items_are_independent(&conv, &x, &w, &shared);
         }
     }
 
