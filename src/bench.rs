@@ -214,7 +214,11 @@ pub struct Meta {
     pub build_profile: String,
     pub quick: bool,
     pub version: String,
+    /// The commit of the checkout the bench ran in (its working directory).
     pub git_commit: Option<String>,
+    /// The commit the binary was built from (`build.rs`); a warning says when it is not
+    /// `git_commit`.
+    pub binary_git_commit: Option<String>,
     /// Uncommitted changes to tracked files when the bench ran.
     pub git_dirty: Option<bool>,
     /// UTC start time, RFC 3339.
@@ -520,6 +524,14 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
             "the machine was busy when the bench started (1-minute load {load:.2} on {cpus} CPUs)"
         ));
     }
+    let binary_git_commit = Some(env!("FC4DFS_BUILD_COMMIT").to_string()).filter(|c| !c.is_empty());
+    if let (Some(binary), Some(checkout)) = (&binary_git_commit, &git_commit)
+        && binary != checkout
+    {
+        warnings.push(format!(
+            "the binary was built from {binary}, the checkout it ran in is at {checkout}"
+        ));
+    }
     let errors: usize = http.cells.iter().map(|c| c.errors).sum();
     if errors > 0 {
         warnings.push(format!("{errors} HTTP requests failed"));
@@ -543,6 +555,7 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         quick: config.quick,
         version: env!("CARGO_PKG_VERSION").to_string(),
         git_commit,
+        binary_git_commit,
         git_dirty,
         timestamp: rfc3339(unix_time_s),
         unix_time_s,

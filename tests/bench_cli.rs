@@ -65,6 +65,10 @@ fn quick_bench_reports_every_figure() {
         "build_profile"
     );
     assert!(report["meta"]["timestamp"].as_str().unwrap().ends_with('Z'));
+    // in a checkout, the binary under test was built from its commit (build.rs), and says so
+    if let Some(checkout) = report["meta"]["git_commit"].as_str() {
+        assert_eq!(report["meta"]["binary_git_commit"].as_str(), Some(checkout));
+    }
     for p in [
         "/meta/cpus",
         "/meta/threads/rayon",
