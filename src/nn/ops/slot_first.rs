@@ -237,7 +237,7 @@ impl CustomOp3 for SlotFirstOp {
             )?,
             false => with_products_buffer(batch * rows * slots * n, |products| {
                 coarse_products(products, x, batch * rows, channels, w, n, slots)?;
-                slot_gather(
+                Result::Ok(slot_gather(
                     &self.composed,
                     map.rows_out(),
                     rows_in,
@@ -247,7 +247,7 @@ impl CustomOp3 for SlotFirstOp {
                     n,
                     bias_of,
                     self.activation,
-                )
+                ))
             })?,
         };
         let shape: Shape = if l1.dims().len() == 2 {
@@ -321,11 +321,11 @@ fn slot_gather<'b>(
     n: usize,
     bias: impl Fn(usize) -> &'b [f32] + Sync + Send,
     activation: Activation,
-) -> Result<Vec<f32>> {
+) -> Vec<f32> {
     let width = slots * n;
     let mut y = vec![0f32; batch * rows_out * n];
     if y.is_empty() {
-        return Ok(y);
+        return y;
     }
     let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / (n * batch), rows_out);
     let mut tiles: Vec<Vec<&mut [f32]>> = (0..rows_out.div_ceil(rows_per_tile))
@@ -349,7 +349,7 @@ fn slot_gather<'b>(
             activation,
         });
     });
-    Ok(y)
+    y
 }
 
 /// `y[b, r] = act(bias(r) + sum over the composed entries (c, l, w) of row r of
