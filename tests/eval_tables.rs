@@ -6,27 +6,12 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
 
 use fc4dfs::bundle::arkit_basis::ARKIT_BASIS_FILE;
 use fc4dfs::bundle::model::{Limits, pack, write_random_bundle};
 use serde_json::Value;
 
 const TOPOLOGY: &str = "models/default/topology.safetensors";
-
-fn fc4dfs(args: &[&str]) -> Output {
-    let out = Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
-        .args(args)
-        .env("FC4DFS_LOG", "warn")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "fc4dfs {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
 
 fn read_json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
@@ -53,7 +38,7 @@ fn eval_writes_the_lstm_and_decoder_tables() {
     )
     .unwrap();
     pack(&bundle, labels.clone(), Limits::default()).unwrap();
-    fc4dfs(&[
+    common::fc4dfs_ok(&[
         "train",
         "lstm",
         "--data",
@@ -67,7 +52,7 @@ fn eval_writes_the_lstm_and_decoder_tables() {
         "--epochs",
         "1",
     ]);
-    fc4dfs(&[
+    common::fc4dfs_ok(&[
         "train",
         "decoder",
         "--data",
@@ -89,7 +74,7 @@ fn eval_writes_the_lstm_and_decoder_tables() {
                      {"variant": "pca", "fold": 0, "mean": 9.0, "std": 0.1, "sequences": 3, "frames": 9}]}"#,
     )
     .unwrap();
-    fc4dfs(&[
+    common::fc4dfs_ok(&[
         "eval",
         "--data",
         &s(&data),

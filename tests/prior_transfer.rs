@@ -7,7 +7,6 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
 
 use candle_core::{DType, Device, Tensor};
 use fc4dfs::bundle::model::{
@@ -15,14 +14,6 @@ use fc4dfs::bundle::model::{
 };
 
 const TOPOLOGY: &str = "models/default/topology.safetensors";
-
-fn fc4dfs(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
-        .args(args)
-        .env("FC4DFS_LOG", "warn")
-        .output()
-        .unwrap()
-}
 
 #[test]
 fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_face() {
@@ -61,7 +52,7 @@ fn a_transferred_prior_is_fitted_stored_on_the_template_and_bends_to_another_fac
             weights.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
-        fc4dfs(&args)
+        common::fc4dfs_output(&args)
     };
     let out = train(&["--prior-transfer-blend", "0.5"]);
     assert!(

@@ -2,7 +2,8 @@
 //! runs the real router on 127.0.0.1:0, the one request helper ([`TestServer::send`] with a
 //! [`Req`]), the one error assertion ([`assert_error`]), the Khronos check of a GLB
 //! ([`khronos_validate`]), the face model or a skip ([`face_model_or_skip`]), a tiny ICT-4D
-//! made by the CLI ([`synth_tiny_ict4d`]) and [`max_abs_diff`] of two tensors.
+//! made by the CLI ([`synth_tiny_ict4d`]), the CLI run quietly ([`fc4dfs_output`],
+//! [`fc4dfs_ok`]) and [`max_abs_diff`] of two tensors.
 #![allow(dead_code)]
 
 use fc4dfs::core::{
@@ -527,6 +528,26 @@ pub fn face_model_or_skip() -> Option<std::path::PathBuf> {
     None
 }
 
+/// The `fc4dfs` binary run with `args` (logs at `warn`): its output, whatever its exit status.
+pub fn fc4dfs_output(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
+        .args(args)
+        .env("FC4DFS_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
+/// [`fc4dfs_output`], asserting that the command succeeded (its stderr in the message).
+pub fn fc4dfs_ok(args: &[&str]) -> std::process::Output {
+    let out = fc4dfs_output(args);
+    assert!(
+        out.status.success(),
+        "fc4dfs {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// `fc4dfs data synth` of a tiny ICT-4D (8 identities, no statistics) into `out` from the face
 /// model at `face_model`, asserting it succeeds; returns the dataset's labels.
 pub fn synth_tiny_ict4d(face_model: &std::path::Path, out: &std::path::Path) -> Vec<String> {
@@ -542,16 +563,7 @@ pub fn synth_tiny_ict4d(face_model: &std::path::Path, out: &std::path::Path) -> 
         "8",
         "--no-stats",
     ];
-    let done = std::process::Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
-        .args(args)
-        .env("FC4DFS_LOG", "warn")
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "fc4dfs {args:?} failed: {}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    fc4dfs_ok(&args);
     let dataset: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("dataset.json")).unwrap()).unwrap();
     dataset["labels"]
