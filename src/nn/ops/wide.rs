@@ -10,7 +10,7 @@
 use candle_core::{Device, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::gemm::{MatView, sgemm};
+use super::gemm::{MatView, sgemm, small_gemm, small_gemm_nt};
 
 /// Output columns per task: a block of one 100-row direction matrix is 200 KB.
 const BLOCK_COLUMNS: usize = 512;
@@ -184,16 +184,28 @@ fn column_block(
         }
     }
     for p in products {
-        sgemm(
-            &mut block,
-            width,
-            true,
+        let (lhs, rhs) = (
             MatView::contiguous(p.lhs, rows, p.k),
             p.rhs_columns(n, j0, width),
-        )?;
+        );
+        // a few rows: the packed kernel's packing of every direction block costs more than
+        // the products (half the prior's time at batch 8)
+        match (rows <= SMALL_MAX_ROWS, p.linear_weight) {
+            (true, false) => small_gemm(&mut block, width, lhs, rhs)?,
+            (true, true) => small_gemm_nt(
+                &mut block,
+                width,
+                lhs,
+                MatView::contiguous(&p.rhs[j0 * p.k..(j0 + width) * p.k], width, p.k),
+            )?,
+            (false, _) => sgemm(&mut block, width, true, lhs, rhs)?,
+        }
     }
     Ok(block)
 }
+
+/// Rows up to which a row-major term runs in [`small_gemm`] rather than the packed `sgemm`.
+const SMALL_MAX_ROWS: usize = 16;
 
 /// The f32 data of a contiguous CPU tensor's storage.
 fn f32_data<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
