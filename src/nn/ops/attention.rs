@@ -3,12 +3,12 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::gemm::{MatView, sgemm};
-use super::softmax::softmax_rows;
+use super::softmax::{exp_rows, softmax_rows};
 use super::tiles::{Tile, for_each_tile, grouped_sum};
 use super::{f32_inputs, forward_tile_rows};
 
 /// Query rows per attention block.
-const ATTENTION_BLOCK: usize = 64;
+const ATTENTION_BLOCK: usize = 128;
 
 /// Cross-attention whose values are its keys: `softmax(q k^T / sqrt(d)) k`, `q` `[N, d]`,
 /// `k` `[V, d]` -> `[N, d]`. Fused per block of query rows (the `[N, V]` scores never exist
@@ -24,25 +24,42 @@ fn block_rows(data: &[f32], tile: Tile, d: usize) -> &[f32] {
     &data[tile.first * d..(tile.first + tile.rows) * d]
 }
 
-/// Scores of one block: `p[rows, V] = softmax(q_blk k^T * scale)`.
+/// Scores of one block: `p[rows, V] = softmax(q_blk k^T * scale)`, from the keys transposed
+/// (`kt`, `[d, V]`).
 fn attention_probs(
     q_blk: &[f32],
-    k: &[f32],
+    kt: &[f32],
     v: usize,
     d: usize,
     scale: f32,
     p: &mut [f32],
 ) -> Result<()> {
-    let rows = q_blk.len() / d;
+    scores(q_blk, kt, v, d, p)?;
+    softmax_rows(p, v, scale);
+    Ok(())
+}
+
+/// `p[rows, V] = q_blk k^T`, unscaled, from the keys transposed (`kt`, `[d, V]`: packing
+/// `k` itself for the product copied its strided columns one float at a time).
+fn scores(q_blk: &[f32], kt: &[f32], v: usize, d: usize, p: &mut [f32]) -> Result<()> {
     sgemm(
         p,
         v,
         false,
-        MatView::contiguous(q_blk, rows, d),
-        MatView::transposed(k, v, d),
-    )?;
-    softmax_rows(p, v, scale);
-    Ok(())
+        MatView::contiguous(q_blk, q_blk.len() / d, d),
+        MatView::contiguous(kt, d, v),
+    )
+}
+
+/// `[V, d]` keys as `[d, V]`.
+fn transposed_keys(k: &[f32], v: usize, d: usize) -> Vec<f32> {
+    let mut kt = vec![0f32; v * d];
+    for (j, row) in k.chunks_exact(d).enumerate() {
+        for (c, &x) in row.iter().enumerate() {
+            kt[c * v + j] = x;
+        }
+    }
+    kt
 }
 
 /// `(n, d, v)` of a `[N, d]` query and `[V, d]` key layout pair.
@@ -74,23 +91,33 @@ impl CustomOp2 for CrossAttention {
         let [q, k] = f32_inputs(self.name(), [(s1, l1), (s2, l2)])?;
         let (n, d, v) = attention_dims(l1, l2)?;
         let scale = 1.0 / (d as f32).sqrt();
+        let kt = transposed_keys(k, v, d);
         let mut out = vec![0f32; n * d];
         let block = forward_tile_rows(ATTENTION_BLOCK, n);
         for_each_tile(
             &mut out,
             d,
             block,
-            || vec![0f32; block * v],
-            |p, tile, o| {
-                let p = &mut p[..tile.rows * v];
-                attention_probs(block_rows(q, tile, d), k, v, d, scale, p)?;
+            || (vec![0f32; block * v], vec![0f32; block]),
+            |(p, sums), tile, o| {
+                let (p, sums) = (&mut p[..tile.rows * v], &mut sums[..tile.rows]);
+                let q_blk = block_rows(q, tile, d);
+                scores(q_blk, &kt, v, d, p)?;
+                // the numerators times the keys, then each row divided by its sum: a pass
+                // over d values per row instead of v probabilities
+                exp_rows(p, v, scale, sums);
                 sgemm(
                     o,
                     d,
                     false,
                     MatView::contiguous(p, tile.rows, v),
                     MatView::contiguous(k, v, d),
-                )
+                )?;
+                for (row, sum) in o.chunks_exact_mut(d).zip(sums.iter()) {
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
+                }
+                Ok(())
             },
         )?;
         Ok((CpuStorage::F32(out), (n, d).into()))
@@ -136,6 +163,7 @@ impl CustomOp3 for CrossAttentionBackward {
             );
         }
         let scale = 1.0 / (d as f32).sqrt();
+        let kt = transposed_keys(k, v, d);
         let mut dq = vec![0f32; n * d];
         let scratch = || {
             (
@@ -155,7 +183,7 @@ impl CustomOp3 for CrossAttentionBackward {
                 let rows = tile.rows;
                 let (q_blk, g_blk) = (block_rows(q, tile, d), block_rows(g, tile, d));
                 let (p, dp) = (&mut p[..rows * v], &mut dp[..rows * v]);
-                attention_probs(q_blk, k, v, d, scale, p)?;
+                attention_probs(q_blk, &kt, v, d, scale, p)?;
                 // dk += P^T dO (the value path)
                 sgemm(
                     dk,

@@ -17,15 +17,34 @@ struct SoftmaxLastDim;
 /// `softmax(scale * row)` in place for every row of `width` values of `data` (the max is
 /// subtracted first, so large scores do not overflow).
 pub(super) fn softmax_rows(data: &mut [f32], width: usize, scale: f32) {
-    pulp::Arch::new().dispatch(SoftmaxRows { data, width, scale });
+    pulp::Arch::new().dispatch(SoftmaxRows {
+        data,
+        width,
+        scale,
+        sums: None,
+    });
 }
 
-/// [`softmax_rows`], compiled once per instruction set (`pulp` dispatch): the `exp` loop is
-/// 8 lanes wide with fused multiply-adds under AVX2 where the x86-64 baseline gives 4.
+/// The softmax's numerators in place, `exp(scale * (row - max row))`, and each row's sum in
+/// `sums` (one per row): a caller that divides later (the attention, after its product with
+/// the values) saves a pass over the rows.
+pub(super) fn exp_rows(data: &mut [f32], width: usize, scale: f32, sums: &mut [f32]) {
+    pulp::Arch::new().dispatch(SoftmaxRows {
+        data,
+        width,
+        scale,
+        sums: Some(sums),
+    });
+}
+
+/// [`softmax_rows`] and [`exp_rows`], compiled once per instruction set (`pulp` dispatch): the
+/// `exp` loop is 8 lanes wide under AVX2 where the x86-64 baseline gives 4.
 struct SoftmaxRows<'a> {
     data: &'a mut [f32],
     width: usize,
     scale: f32,
+    /// `Some`: leave the numerators, write the rows' sums here.
+    sums: Option<&'a mut [f32]>,
 }
 
 impl pulp::WithSimd for SoftmaxRows<'_> {
@@ -34,33 +53,43 @@ impl pulp::WithSimd for SoftmaxRows<'_> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
         let scale = self.scale;
-        for row in self.data.chunks_exact_mut(self.width.max(1)) {
+        let rows = self.data.chunks_exact_mut(self.width.max(1));
+        let mut sums = self.sums;
+        for (i, row) in rows.enumerate() {
             let max = lane_max(row) * scale;
-            for x in row.iter_mut() {
-                *x = super::fast_math::exp(*x * scale - max);
+            let sum = exp_and_sum(row, scale, max);
+            match sums.as_deref_mut().and_then(|s| s.get_mut(i)) {
+                Some(out) => *out = sum,
+                None => {
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
+                }
             }
-            let inv = 1.0 / lane_sum(row);
-            row.iter_mut().for_each(|x| *x *= inv);
         }
     }
 }
 
-/// The sum of `row` in 8 interleaved partial sums (a loop the compiler vectorises; a single
-/// running sum is a serial chain of adds).
+/// `x = exp(x * scale - shift)` over `row`, returning the sum, in 8 interleaved partial sums.
 #[inline(always)]
-fn lane_sum(row: &[f32]) -> f32 {
+fn exp_and_sum(row: &mut [f32], scale: f32, shift: f32) -> f32 {
     let mut lanes = [0f32; 8];
-    let mut chunks = row.chunks_exact(8);
+    let mut chunks = row.chunks_exact_mut(8);
     for c in &mut chunks {
-        for (l, v) in lanes.iter_mut().zip(c) {
-            *l += v;
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *x = super::fast_math::exp(*x * scale - shift);
+            *l += *x;
         }
     }
-    lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+    let mut tail = 0.0;
+    for x in chunks.into_remainder() {
+        *x = super::fast_math::exp(*x * scale - shift);
+        tail += *x;
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
-/// The max of `row` (NaNs ignored, as `f32::max` does) in 8 interleaved lanes, for the same
-/// reason as [`lane_sum`].
+/// The max of `row` (NaNs ignored, as `f32::max` does) in 8 interleaved lanes (a loop the
+/// compiler vectorises; a single running max is a serial chain).
 #[inline(always)]
 fn lane_max(row: &[f32]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 8];
@@ -150,5 +179,32 @@ mod tests {
             assert!((got - want).abs() < 1e-6, "{got} vs {want}");
         }
         assert!(lane_max(&[1.0, f32::NAN, 3.0]) == 3.0);
+    }
+
+    #[test]
+    fn exp_rows_leaves_the_numerators_and_their_sums() {
+        let width = 19;
+        let src: Vec<f32> = (0..4 * width)
+            .map(|i| ((i * 104_729) % 31) as f32 * 0.41 - 6.0)
+            .collect();
+        let mut probs = src.clone();
+        softmax_rows(&mut probs, width, 0.7);
+        let mut numerators = src.clone();
+        let mut sums = [0f32; 4];
+        exp_rows(&mut numerators, width, 0.7, &mut sums);
+        for ((row, p), (sum, x)) in numerators
+            .chunks(width)
+            .zip(probs.chunks(width))
+            .zip(sums.iter().zip(src.chunks(width)))
+        {
+            // the row's max gives exp(0) = 1, the others less
+            let max = x.iter().copied().fold(f32::MIN, f32::max);
+            let at = x.iter().position(|&v| v == max).unwrap();
+            assert!((row[at] - 1.0).abs() < 1e-6);
+            assert!((row.iter().sum::<f32>() - sum).abs() < 1e-5 * sum);
+            for (n, p) in row.iter().zip(p) {
+                assert!((n / sum - p).abs() < 1e-6, "{n} / {sum} vs {p}");
+            }
+        }
     }
 }
