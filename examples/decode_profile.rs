@@ -4,7 +4,9 @@
 //! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16.
 //! A duration `#N` makes exactly N calls (for instruction counts under callgrind).
 //! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare;
-//! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone.
+//! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone; `FC4DFS_MATMUL=1` runs a
+//! 2048^3 matmul after each timed call and prints the decode's effective rate (the layers' maths
+//! as written) as a share of the matmul's, as `fc4dfs bench` does in `interleaved`.
 
 use std::time::Instant;
 
@@ -15,8 +17,10 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args.first().map_or("models/default", String::as_str);
     let mut bundle = fc4dfs::bundle::model::ModelBundle::load(std::path::Path::new(dir))?;
+    let mut dense_flops = 0;
     if let fc4dfs::bundle::model::Decoder::Miad(m) = &mut bundle.decoder {
         m.set_frozen(std::env::var_os("FC4DFS_THAWED").is_none());
+        dense_flops = m.dense_decode_flops_per_frame();
         eprintln!(
             "frozen {}: {} FLOP/frame",
             m.is_frozen(),
@@ -54,12 +58,34 @@ fn main() -> anyhow::Result<()> {
         let d = delta(b)?;
         let t = Instant::now();
         let mut calls = 0;
+        // `FC4DFS_MATMUL=1`: a 2048^3 matmul after each call, timed apart (the roofline)
+        let matmul = std::env::var_os("FC4DFS_MATMUL").is_some();
+        let (a, mut decode_s, mut matmul_s) = (
+            Tensor::randn(0f32, 1.0, (2048, 2048), &Device::Cpu)?,
+            0.0,
+            0.0,
+        );
         while t.elapsed().as_secs_f64() < secs && calls < max_calls {
+            let c = Instant::now();
             std::hint::black_box(decoder.decode(&features, &d, &lm0)?);
+            decode_s += c.elapsed().as_secs_f64();
             calls += 1;
+            if matmul {
+                let m = Instant::now();
+                std::hint::black_box(a.matmul(&a)?);
+                matmul_s += m.elapsed().as_secs_f64();
+            }
         }
-        let ms = t.elapsed().as_secs_f64() * 1e3 / (calls * b) as f64;
+        let ms = decode_s * 1e3 / (calls * b) as f64;
         eprintln!("batch {b}: {calls} calls, {ms:.3} ms/frame");
+        if matmul {
+            let mm = 2.0 * 2048f64.powi(3) * calls as f64 / matmul_s / 1e9;
+            let dense = dense_flops as f64 / (ms * 1e6);
+            eprintln!(
+                "matmul {mm:.1} GFLOP/s, decode {dense:.1} dense GFLOP/s: {:.1}%",
+                100.0 * dense / mm
+            );
+        }
         return Ok(());
     }
     for b in [1, 2, 4, 8, 16] {
