@@ -190,7 +190,7 @@ fn column_block(
         );
         // a few rows: the packed kernel's packing of every direction block costs more than
         // the products (half the prior's time at batch 8)
-        match (rows <= SMALL_MAX_ROWS, p.linear_weight) {
+        match (SMALL_ROWS.contains(&rows), p.linear_weight) {
             (true, false) => small_gemm(&mut block, width, lhs, rhs)?,
             (true, true) => small_gemm_nt(
                 &mut block,
@@ -204,8 +204,10 @@ fn column_block(
     Ok(block)
 }
 
-/// Rows up to which a row-major term runs in [`small_gemm`] rather than the packed `sgemm`.
-const SMALL_MAX_ROWS: usize = 16;
+/// Rows for which a term runs in [`small_gemm`] (or [`small_gemm_nt`]) rather than the packed
+/// `sgemm`: one row is `gemm`'s own matrix-vector path, as fast on the prior here (measured with
+/// `examples/decode_profile` and `FC4DFS_PRIOR_ONLY=1`); from 32 rows the two were even.
+const SMALL_ROWS: std::ops::RangeInclusive<usize> = 2..=16;
 
 /// The f32 data of a contiguous CPU tensor's storage.
 fn f32_data<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
