@@ -514,6 +514,20 @@ impl<'a, 'b, const N: usize, const C: usize, B: Fn(usize) -> &'b [f32]>
     }
 }
 
+/// `V` vectors of `data` from `at` on.
+///
+/// # Safety
+/// `at + V * S::F32_LANES <= data.len()`.
+#[inline(always)]
+unsafe fn load_vectors<S: pulp::Simd, const V: usize>(data: &[f32], at: usize) -> [S::f32s; V] {
+    // SAFETY: the caller keeps the `V` vectors inside `data`; `f32s` is plain old data made
+    // of f32 lanes, and the reads are unaligned
+    unsafe {
+        let p = data.as_ptr().add(at).cast::<S::f32s>();
+        std::array::from_fn(|v| p.add(v).read_unaligned())
+    }
+}
+
 /// One tile of [`slot_gather`] (its rows `first_row..` in every item), compiled once per
 /// instruction set (`pulp` dispatch) and written in its vectors: `n / lanes` per product slot.
 struct GatherTile<'a, 'b, 'd, B: Fn(usize) -> &'b [f32]> {
@@ -566,6 +580,10 @@ impl<'b, B: Fn(usize) -> &'b [f32]> GatherTile<'_, 'b, '_, B> {
     fn group<S: pulp::Simd, const V: usize, const G: usize>(&mut self, simd: S, first: usize) {
         let n = self.n;
         let rows = self.dsts[first].len() / n;
+        let group = first * self.item_len..(first + G) * self.item_len;
+        let Some(items) = self.products.get(group) else {
+            return;
+        };
         for j in 0..rows {
             let r = self.first_row + j;
             let (bias, _) = S::as_simd_f32s((self.bias)(r));
@@ -575,13 +593,16 @@ impl<'b, B: Fn(usize) -> &'b [f32]> GatherTile<'_, 'b, '_, B> {
             }
             for &(c, l, w) in self.composed.row(r) {
                 let at = c as usize * self.width + l as usize * n;
+                // one check per entry, not one per item and vector (they were most of the
+                // loop's instructions): the slot lies inside an item, so inside every item
+                if at + V * S::F32_LANES > self.item_len {
+                    continue;
+                }
                 let weight = simd.splat_f32s(w);
                 for (g, a) in acc.iter_mut().enumerate() {
-                    let start = (first + g) * self.item_len + at;
-                    let Some(src) = self.products.get(start..start + n) else {
-                        continue;
-                    };
-                    let (src, _) = S::as_simd_f32s(src);
+                    // SAFETY: `g * item_len + at + V * lanes <= (g + 1) * item_len <=
+                    // items.len()`, checked above and when `items` was taken
+                    let src = unsafe { load_vectors::<S, V>(items, g * self.item_len + at) };
                     for v in 0..V {
                         a[v] = simd.mul_add_f32s(weight, src[v], a[v]);
                     }
