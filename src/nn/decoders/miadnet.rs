@@ -39,7 +39,7 @@ use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
-use crate::nn::ops::{Term, cross_attention, wide_matmul};
+use crate::nn::ops::{Term, cross_attention, cross_attention_joined, wide_matmul};
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
@@ -1040,11 +1040,22 @@ impl MiadNet {
                 let f_en = features.levels[level].squeeze(0)?; // [V, d]
                 let (frames, vertices, _) = x.dims3()?;
                 let d = f_en.dim(1)?;
-                let q = wq.forward(&x.reshape((frames * vertices, c_de))?)?; // [T*V, d]
-                // softmax(q F_en^T / sqrt(d)) F_en, fused per block of queries
-                let attended = cross_attention(&q, &f_en)?; // [T*V, d]
-                let joined = Tensor::cat(&[x, &attended.reshape((frames, vertices, d))?], 2)?;
-                conv.forward(&joined)?
+                let rows = x.reshape((frames * vertices, c_de))?;
+                let joined = match self.frozen {
+                    // inference: W_q^T made contiguous (the product packed its strided
+                    // columns one float at a time), the attended rows written beside x
+                    true => {
+                        let q = rows.matmul(&wq.weight().t()?.contiguous()?)?; // [T*V, d]
+                        cross_attention_joined(&rows, &q, &f_en)?
+                    }
+                    false => {
+                        let q = wq.forward(&rows)?; // [T*V, d]
+                        // softmax(q F_en^T / sqrt(d)) F_en, fused per block of queries
+                        let attended = cross_attention(&q, &f_en)?; // [T*V, d]
+                        Tensor::cat(&[&rows, &attended], 1)?
+                    }
+                };
+                conv.forward(&joined.reshape((frames, vertices, c_de + d))?)?
             }
         };
         Ok(y)

@@ -76,6 +76,95 @@ fn attention_dims(l1: &Layout, l2: &Layout) -> Result<(usize, usize, usize)> {
     Ok((n, d, v))
 }
 
+/// The attention's output rows, `[N, c + d]`: each row's `prefix` (`c` values per query row,
+/// or none) then its attended keys.
+fn attention_forward(
+    q: &[f32],
+    k: &[f32],
+    n: usize,
+    d: usize,
+    v: usize,
+    prefix: Option<(&[f32], usize)>,
+) -> Result<Vec<f32>> {
+    let scale = 1.0 / (d as f32).sqrt();
+    let kt = transposed_keys(k, v, d);
+    let c = prefix.map_or(0, |(_, c)| c);
+    let width = c + d;
+    let mut out = vec![0f32; n * width];
+    let block = forward_tile_rows(ATTENTION_BLOCK, n);
+    for_each_tile(
+        &mut out,
+        width,
+        block,
+        || (vec![0f32; block * v], vec![0f32; block]),
+        |(p, sums), tile, o| {
+            let (p, sums) = (&mut p[..tile.rows * v], &mut sums[..tile.rows]);
+            let q_blk = block_rows(q, tile, d);
+            scores(q_blk, &kt, v, d, p)?;
+            // the numerators times the keys, then each row divided by its sum: a pass over d
+            // values per row instead of v probabilities
+            exp_rows(p, v, scale, sums);
+            sgemm(
+                &mut o[c..],
+                width,
+                false,
+                MatView::contiguous(p, tile.rows, v),
+                MatView::contiguous(k, v, d),
+            )?;
+            for (i, (row, sum)) in o.chunks_exact_mut(width).zip(sums.iter()).enumerate() {
+                let (head, attended) = row.split_at_mut(c);
+                if let Some((x, _)) = prefix {
+                    let at = (tile.first + i) * c;
+                    head.copy_from_slice(&x[at..at + c]);
+                }
+                let inv = 1.0 / sum;
+                attended.iter_mut().for_each(|x| *x *= inv);
+            }
+            Ok(())
+        },
+    )?;
+    Ok(out)
+}
+
+/// `[x, cross_attention(q, k)]` joined along the channels (`x` `[N, c]`, `q` `[N, d]`, `k`
+/// `[V, d]` -> `[N, c + d]`) in one pass, for inference: the attended rows are written beside
+/// their `x` rows, with no concatenation after. No gradient flows through the result.
+pub fn cross_attention_joined(x: &Tensor, q: &Tensor, k: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3_no_bwd(&q.contiguous()?, &k.contiguous()?, &CrossAttentionJoined)
+}
+
+struct CrossAttentionJoined;
+
+impl CustomOp3 for CrossAttentionJoined {
+    fn name(&self) -> &'static str {
+        "fc4dfs-cross-attention-joined"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let [x, q, k] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
+        let (n, d, v) = attention_dims(l2, l3)?;
+        let (rows, c) = l1.shape().dims2()?;
+        if rows != n {
+            candle_core::bail!(
+                "cross-attention joined: x {:?} and q {:?} have different rows",
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let out = attention_forward(q, k, n, d, v, Some((x, c)))?;
+        Ok((CpuStorage::F32(out), (n, c + d).into()))
+    }
+}
+
 impl CustomOp2 for CrossAttention {
     fn name(&self) -> &'static str {
         "fc4dfs-cross-attention"
@@ -90,36 +179,7 @@ impl CustomOp2 for CrossAttention {
     ) -> Result<(CpuStorage, Shape)> {
         let [q, k] = f32_inputs(self.name(), [(s1, l1), (s2, l2)])?;
         let (n, d, v) = attention_dims(l1, l2)?;
-        let scale = 1.0 / (d as f32).sqrt();
-        let kt = transposed_keys(k, v, d);
-        let mut out = vec![0f32; n * d];
-        let block = forward_tile_rows(ATTENTION_BLOCK, n);
-        for_each_tile(
-            &mut out,
-            d,
-            block,
-            || (vec![0f32; block * v], vec![0f32; block]),
-            |(p, sums), tile, o| {
-                let (p, sums) = (&mut p[..tile.rows * v], &mut sums[..tile.rows]);
-                let q_blk = block_rows(q, tile, d);
-                scores(q_blk, &kt, v, d, p)?;
-                // the numerators times the keys, then each row divided by its sum: a pass
-                // over d values per row instead of v probabilities
-                exp_rows(p, v, scale, sums);
-                sgemm(
-                    o,
-                    d,
-                    false,
-                    MatView::contiguous(p, tile.rows, v),
-                    MatView::contiguous(k, v, d),
-                )?;
-                for (row, sum) in o.chunks_exact_mut(d).zip(sums.iter()) {
-                    let inv = 1.0 / sum;
-                    row.iter_mut().for_each(|x| *x *= inv);
-                }
-                Ok(())
-            },
-        )?;
+        let out = attention_forward(q, k, n, d, v, None)?;
         Ok((CpuStorage::F32(out), (n, d).into()))
     }
 
@@ -274,5 +334,20 @@ mod tests {
                 .unwrap();
             assert!(d.to_scalar::<f32>().unwrap() < 1e-4);
         }
+    }
+
+    #[test]
+    fn the_joined_op_writes_x_beside_the_attention() {
+        // 150 query rows over blocks, 5 channels of x, 37 keys of width 8
+        let x = Tensor::randn(0f32, 1.0, (150, 5), &Device::Cpu).unwrap();
+        let q = Tensor::randn(0f32, 1.0, (150, 8), &Device::Cpu).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (37, 8), &Device::Cpu).unwrap();
+        let joined = cross_attention_joined(&x, &q, &k).unwrap();
+        let want = Tensor::cat(&[&x, &cross_attention(&q, &k).unwrap()], 1).unwrap();
+        assert_eq!(joined.dims(), [150, 13]);
+        let d = (joined - want).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+        let short = Tensor::randn(0f32, 1.0, (149, 5), &Device::Cpu).unwrap();
+        assert!(cross_attention_joined(&short, &q, &k).is_err());
     }
 }

@@ -34,7 +34,7 @@ pub mod softmax;
 mod tiles;
 pub mod wide;
 
-pub use attention::cross_attention;
+pub use attention::{cross_attention, cross_attention_joined};
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
 pub use gather_linear::{Activation, GatherLinear};
 pub use softmax::softmax_last_dim;
