@@ -51,7 +51,7 @@ pub(super) fn sgemm(
     rhs: MatView,
 ) -> Result<()> {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    let dst_ok = m == 0 || n == 0 || ((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs);
+    let dst_ok = dst_fits(dst.len(), dst_rs, m, n);
     if rhs.rows != k || !lhs.in_bounds() || !rhs.in_bounds() || !dst_ok {
         candle_core::bail!("sgemm: inconsistent shapes m={m} k={k}/{} n={n}", rhs.rows);
     }
@@ -108,22 +108,8 @@ const SMALL_K_BLOCK: usize = 16;
 /// row's coefficient. Every output element sums its `k` in order, so a row's result does not
 /// depend on the rows beside it.
 pub(super) fn small_gemm(dst: &mut [f32], dst_rs: usize, lhs: MatView, rhs: MatView) -> Result<()> {
+    check_unpacked(dst, dst_rs, lhs, rhs, rhs.rows, rhs.cols)?;
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    let dst_ok = m == 0 || n == 0 || ((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs);
-    if rhs.rows != k
-        || lhs.cs != 1
-        || rhs.cs != 1
-        || !lhs.in_bounds()
-        || !rhs.in_bounds()
-        || !dst_ok
-    {
-        candle_core::bail!(
-            "small gemm: inconsistent shapes m={m} k={k}/{} n={n} (column strides {}, {})",
-            rhs.rows,
-            lhs.cs,
-            rhs.cs
-        );
-    }
     if m > 0 && n > 0 && k > 0 {
         pulp::Arch::new().dispatch(SmallGemm {
             dst,
@@ -131,6 +117,35 @@ pub(super) fn small_gemm(dst: &mut [f32], dst_rs: usize, lhs: MatView, rhs: MatV
             lhs,
             rhs,
         });
+    }
+    Ok(())
+}
+
+/// Whether a row-major `[m, n]` output with row stride `rs` fits in `len` floats.
+fn dst_fits(len: usize, rs: usize, m: usize, n: usize) -> bool {
+    m == 0 || n == 0 || ((m - 1) * rs + n <= len && n <= rs)
+}
+
+/// The checks of the unpacked products: `lhs` `[m, k]` and the other operand (`other_k` its
+/// inner size, `n` its outputs) with unit column strides and inside their data, and the `[m, n]`
+/// output inside `dst`.
+fn check_unpacked(
+    dst: &[f32],
+    dst_rs: usize,
+    lhs: MatView,
+    other: MatView,
+    other_k: usize,
+    n: usize,
+) -> Result<()> {
+    let (m, k) = (lhs.rows, lhs.cols);
+    let strides_ok = lhs.cs == 1 && other.cs == 1;
+    let inside = lhs.in_bounds() && other.in_bounds() && dst_fits(dst.len(), dst_rs, m, n);
+    if other_k != k || !strides_ok || !inside {
+        candle_core::bail!(
+            "small gemm: inconsistent shapes m={m} k={k}/{other_k} n={n} (column strides {}, {})",
+            lhs.cs,
+            other.cs
+        );
     }
     Ok(())
 }
@@ -255,16 +270,8 @@ pub(super) fn small_gemm_nt(
     lhs: MatView,
     w: MatView,
 ) -> Result<()> {
+    check_unpacked(dst, dst_rs, lhs, w, w.cols, w.rows)?;
     let (m, k, n) = (lhs.rows, lhs.cols, w.rows);
-    let dst_ok = m == 0 || n == 0 || ((m - 1) * dst_rs + n <= dst.len() && n <= dst_rs);
-    if w.cols != k || lhs.cs != 1 || w.cs != 1 || !lhs.in_bounds() || !w.in_bounds() || !dst_ok {
-        candle_core::bail!(
-            "small gemm: inconsistent shapes m={m} k={k}/{} n={n} (column strides {}, {})",
-            w.cols,
-            lhs.cs,
-            w.cs
-        );
-    }
     if m > 0 && n > 0 && k > 0 {
         pulp::Arch::new().dispatch(SmallDots {
             dst,
