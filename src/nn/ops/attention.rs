@@ -5,7 +5,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use super::gemm::{MatView, sgemm};
 use super::softmax::{exp_rows, softmax_rows};
 use super::tiles::{Tile, for_each_tile, grouped_sum};
-use super::{f32_inputs, forward_tile_rows};
+use super::{f32_inputs, forward_tile_rows, transposed};
 
 /// Query rows per attention block.
 const ATTENTION_BLOCK: usize = 128;
@@ -51,17 +51,6 @@ fn scores(q_blk: &[f32], kt: &[f32], v: usize, d: usize, p: &mut [f32]) -> Resul
     )
 }
 
-/// `[V, d]` keys as `[d, V]`.
-fn transposed_keys(k: &[f32], v: usize, d: usize) -> Vec<f32> {
-    let mut kt = vec![0f32; v * d];
-    for (j, row) in k.chunks_exact(d).enumerate() {
-        for (c, &x) in row.iter().enumerate() {
-            kt[c * v + j] = x;
-        }
-    }
-    kt
-}
-
 /// `(n, d, v)` of a `[N, d]` query and `[V, d]` key layout pair.
 fn attention_dims(l1: &Layout, l2: &Layout) -> Result<(usize, usize, usize)> {
     let (n, d) = l1.shape().dims2()?;
@@ -87,7 +76,7 @@ fn attention_forward(
     prefix: Option<(&[f32], usize)>,
 ) -> Result<Vec<f32>> {
     let scale = 1.0 / (d as f32).sqrt();
-    let kt = transposed_keys(k, v, d);
+    let kt = transposed(k, v, d);
     let c = prefix.map_or(0, |(_, c)| c);
     let width = c + d;
     let mut out = vec![0f32; n * width];
@@ -223,7 +212,7 @@ impl CustomOp3 for CrossAttentionBackward {
             );
         }
         let scale = 1.0 / (d as f32).sqrt();
-        let kt = transposed_keys(k, v, d);
+        let kt = transposed(k, v, d);
         let mut dq = vec![0f32; n * d];
         let scratch = || {
             (

@@ -16,7 +16,9 @@ use rayon::prelude::*;
 use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
 use super::tiles::{for_each_tile, grouped_sum};
-use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows};
+use super::{
+    FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows, transposed,
+};
 
 /// Target size (f32 values) of one gathered tile: a few hundred KiB, inside L2.
 const TILE_FLOATS: usize = 48 * 1024;
@@ -501,42 +503,5 @@ impl CustomOp2 for GatherProductKernel {
             ),
         };
         Ok((CpuStorage::F32(data), shape))
-    }
-}
-
-/// A row-major `[rows, cols]` matrix as `[cols, rows]`, eight source rows at a time (so each
-/// write is eight contiguous floats, not one per cache line).
-fn transposed(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const BLOCK: usize = 8;
-    let mut t = vec![0f32; rows * cols];
-    for i0 in (0..rows).step_by(BLOCK) {
-        let block = BLOCK.min(rows - i0);
-        let src: Vec<&[f32]> = (i0..i0 + block)
-            .map(|i| &m[i * cols..(i + 1) * cols])
-            .collect();
-        for (j, out) in t.chunks_exact_mut(rows).enumerate() {
-            for (o, row) in out[i0..i0 + block].iter_mut().zip(&src) {
-                *o = row[j];
-            }
-        }
-    }
-    t
-}
-
-#[cfg(test)]
-mod tests {
-    use super::transposed;
-
-    #[test]
-    fn transposed_swaps_rows_and_columns_across_blocks_of_rows() {
-        // 11 rows: a block of 8 and a partial one
-        let (rows, cols) = (11, 5);
-        let m: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
-        let t = transposed(&m, rows, cols);
-        for i in 0..rows {
-            for j in 0..cols {
-                assert_eq!(t[j * rows + i], m[i * cols + j]);
-            }
-        }
     }
 }

@@ -20,7 +20,7 @@
 //! - [`fast_math`]: the branch-free `exp` and ELU of the activations and the softmax, which
 //!   their loops vectorise.
 //!
-//! The helpers shared by the ops (storage access, task sizes) live here.
+//! The helpers shared by the ops (storage access, task sizes, a transpose) live here.
 
 use candle_core::{CpuStorage, Layout, Result};
 
@@ -82,5 +82,42 @@ fn batch_rows_width(op: &str, layout: &Layout) -> Result<(usize, usize, usize)> 
         [r, w] => Ok((1, r, w)),
         [b, r, w] => Ok((b, r, w)),
         ref d => candle_core::bail!("{op}: expected rank 2 or 3, got {d:?}"),
+    }
+}
+
+/// A row-major `[rows, cols]` matrix as `[cols, rows]`, eight source rows at a time (so each
+/// write is eight contiguous floats, not one per cache line).
+pub(super) fn transposed(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const BLOCK: usize = 8;
+    let mut t = vec![0f32; rows * cols];
+    for i0 in (0..rows).step_by(BLOCK) {
+        let block = BLOCK.min(rows - i0);
+        let src: Vec<&[f32]> = (i0..i0 + block)
+            .map(|i| &m[i * cols..(i + 1) * cols])
+            .collect();
+        for (j, out) in t.chunks_exact_mut(rows).enumerate() {
+            for (o, row) in out[i0..i0 + block].iter_mut().zip(&src) {
+                *o = row[j];
+            }
+        }
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::transposed;
+
+    #[test]
+    fn transposed_swaps_rows_and_columns_across_blocks_of_rows() {
+        // 11 rows: a block of 8 and a partial one
+        let (rows, cols) = (11, 5);
+        let m: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+        let t = transposed(&m, rows, cols);
+        for i in 0..rows {
+            for j in 0..cols {
+                assert_eq!(t[j * rows + i], m[i * cols + j]);
+            }
+        }
     }
 }
