@@ -41,4 +41,12 @@ pub(crate) mod test_support {
             .to_scalar()
             .unwrap()
     }
+
+    /// The largest absolute difference between two slices, element by element.
+    pub(crate) fn max_abs_diff_slices(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
 }

@@ -521,6 +521,7 @@ fn ridge_inverse(a: &Tensor, alpha: f64) -> Result<Tensor, PcaError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::max_abs_diff_slices;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -591,21 +592,13 @@ mod tests {
             assert_eq!(model.components(), 3, "{target:?}: rank detection");
             for frame in frames {
                 let got = decode(&model, frame);
-                let err = got
-                    .iter()
-                    .zip(&frame[3])
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let err = max_abs_diff_slices(&got, &frame[3]);
                 assert!(err < 1e-3, "{target:?}: reconstruction error {err}");
             }
             // unseen frames of the same low-rank family are also reproduced (the map is exact, not memorised)
             for frame in unseen {
                 let got = decode(&model, frame);
-                let err = got
-                    .iter()
-                    .zip(&frame[3])
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let err = max_abs_diff_slices(&got, &frame[3]);
                 assert!(err < 1e-3, "{target:?}: unseen error {err}");
             }
         }
@@ -634,11 +627,7 @@ mod tests {
                 .to_vec1()
                 .unwrap();
             let want = decode(&model, frame);
-            let err = got
-                .iter()
-                .zip(&want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
+            let err = max_abs_diff_slices(&got, &want);
             assert!(err < 1e-4, "factored vs full map: {err}");
         }
         assert!(fit(PcaTarget::Mesh, &frames).linear_parts().is_err());

@@ -350,6 +350,7 @@ impl SmallDots<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::max_abs_diff_slices;
 
     /// Deterministic values in [-1, 1).
     fn values(len: usize, seed: u32) -> Vec<f32> {
@@ -378,13 +379,6 @@ mod tests {
             }
         }
         out
-    }
-
-    fn worst(a: &[f32], b: &[f32]) -> f32 {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max)
     }
 
     #[test]
@@ -420,9 +414,9 @@ mod tests {
             let want = reference(&dst, dst_rs, lhs, rhs);
             small_gemm(&mut dst, dst_rs, lhs, rhs).unwrap();
             assert!(
-                worst(&dst, &want) < 1e-5,
+                max_abs_diff_slices(&dst, &want) < 1e-5,
                 "{m}x{k}x{n}: {}",
-                worst(&dst, &want)
+                max_abs_diff_slices(&dst, &want)
             );
             // the padding between rows is left alone
             let untouched = values(m * dst_rs, 3);
@@ -446,9 +440,9 @@ mod tests {
             let want = reference(&dst, n, lhs, MatView::transposed(&w_data, n, k));
             small_gemm_nt(&mut dst, n, lhs, w).unwrap();
             assert!(
-                worst(&dst, &want) < 1e-5,
+                max_abs_diff_slices(&dst, &want) < 1e-5,
                 "{m}x{k}x{n}: {}",
-                worst(&dst, &want)
+                max_abs_diff_slices(&dst, &want)
             );
         }
     }
@@ -495,7 +489,7 @@ mod tests {
             }
             dst
         };
-        assert!(worst(&run(true), &run(false)) < 1e-5);
+        assert!(max_abs_diff_slices(&run(true), &run(false)) < 1e-5);
         let w = MatView::contiguous(&rhs_data, n, k);
         let run_nt = |scalar: bool| {
             let mut dst = vec![0f32; m * n];
@@ -511,7 +505,7 @@ mod tests {
             }
             dst
         };
-        assert!(worst(&run_nt(true), &run_nt(false)) < 1e-5);
+        assert!(max_abs_diff_slices(&run_nt(true), &run_nt(false)) < 1e-5);
     }
 
     #[test]

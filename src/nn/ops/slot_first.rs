@@ -638,7 +638,7 @@ impl<'b, B: Fn(usize) -> &'b [f32]> GatherTile<'_, 'b, '_, B> {
 #[cfg(test)]
 mod tests {
     use crate::nn::spiral_conv::MeshHierarchy;
-    use crate::nn::test_support::max_abs_diff;
+    use crate::nn::test_support::{max_abs_diff, max_abs_diff_slices};
     use candle_core::{Device, Tensor};
 
     use super::*;
@@ -794,11 +794,7 @@ mod tests {
         let (mut vector, mut scalar) = (vec![0f32; batch * rows * 3], vec![0f32; batch * rows * 3]);
         direct(&mut vector, false);
         direct(&mut scalar, true);
-        let worst = vector
-            .iter()
-            .zip(&scalar)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = max_abs_diff_slices(&vector, &scalar);
         assert!(worst < 1e-4, "direct: {worst}");
 
         // the products' gather, 16 wide: groups of items in vectors, or one row at a time
