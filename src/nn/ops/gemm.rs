@@ -1,5 +1,5 @@
 //! The single-threaded matrix products under the fused ops: the strided `sgemm` (candle's own
-//! `gemm` kernel) and [`small_gemm`], for products with few rows or a short side, unpacked.
+//! `gemm` kernel) and [`small_gemm`] / [`small_gemm_nt`], unpacked, for products of few rows.
 
 use candle_core::Result;
 
@@ -101,9 +101,9 @@ const SMALL_K_BLOCK: usize = 16;
 /// `dst[m, n] += lhs[m, k] @ rhs[k, n]`, both operands with unit column stride, `dst` row-major
 /// with row stride `dst_rs`; single-threaded, unpacked.
 ///
-/// `gemm` packs its right-hand side into panels for every call: for a product of a few rows, a
-/// short inner side or a narrow output (the prior's directions at batch 8, an attention block's
-/// scores) the packing costs about as much as the products. Here four rows by two vectors of
+/// `gemm` packs its right-hand side into panels for every call: for a product of a few rows (the
+/// prior's directions from 2 to 16 frames) the packing costs about as much as the products. (An
+/// attention block's products measured slower here than in `gemm`, so they stay there.) Here four rows by two vectors of
 /// sums stay in registers while `k` runs in blocks of [`SMALL_K_BLOCK`], broadcasting each
 /// row's coefficient. Every output element sums its `k` in order, so a row's result does not
 /// depend on the rows beside it.
