@@ -4,7 +4,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 
 use super::gemm::{MatView, sgemm};
 use super::softmax::{exp_rows, softmax_rows};
-use super::tiles::{Tile, for_each_tile, grouped_sum};
+use super::tiles::{Tile, grouped_sum, new_tiled_output};
 use super::{f32_inputs, forward_tile_rows, transposed};
 
 /// Query rows per attention block.
@@ -79,10 +79,9 @@ fn attention_forward(
     let kt = transposed(k, v, d);
     let c = prefix.map_or(0, |(_, c)| c);
     let width = c + d;
-    let mut out = vec![0f32; n * width];
     let block = forward_tile_rows(ATTENTION_BLOCK, n);
-    for_each_tile(
-        &mut out,
+    new_tiled_output(
+        n,
         width,
         block,
         || (vec![0f32; block * v], vec![0f32; block]),
@@ -111,8 +110,7 @@ fn attention_forward(
             }
             Ok(())
         },
-    )?;
-    Ok(out)
+    )
 }
 
 /// `[x, cross_attention(q, k)]` joined along the channels (`x` `[N, c]`, `q` `[N, d]`, `k`

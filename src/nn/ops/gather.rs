@@ -23,6 +23,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::tiles::zeroed;
 use super::{FLOATS_PER_TASK, batch_rows_width, f32_slice};
 
 /// One term of a [`RowMap`] output row: `out[dst_slot] += weight * in[src_row, src_slot]`.
@@ -371,17 +372,23 @@ impl RowMap {
     /// Applies the map to contiguous `[batch, rows_in, slots_in * channels]` data.
     pub fn apply_slice(&self, src: &[f32], batch: usize, channels: usize) -> Vec<f32> {
         let width_out = self.slots_out * channels;
-        let mut out = vec![0f32; batch * self.rows_out * width_out];
-        if out.is_empty() {
+        let len = batch * self.rows_out * width_out;
+        let mut out = Vec::with_capacity(len);
+        if len == 0 {
             return out;
         }
         let rows_per_task = (FLOATS_PER_TASK / width_out.max(1)).max(1);
-        out.par_chunks_mut(rows_per_task * width_out)
+        out.spare_capacity_mut()[..len]
+            .par_chunks_mut(rows_per_task * width_out)
             .enumerate()
             .for_each(|(task, chunk)| {
                 let rows = chunk.len() / width_out;
+                // each task zeroes its own rows (see `tiles::new_tiled_output`)
+                let chunk = zeroed(chunk);
                 self.gather_rows(src, channels, task * rows_per_task, rows, chunk);
             });
+        // SAFETY: the tasks' chunks cover the first `len` values, each zeroed before use
+        unsafe { out.set_len(len) };
         out
     }
 }

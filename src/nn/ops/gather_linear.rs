@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
-use super::tiles::{for_each_tile, grouped_sum};
+use super::tiles::{grouped_sum, new_tiled_output};
 use super::{
     FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows, transposed,
 };
@@ -51,10 +51,9 @@ fn gather_matmul_with(
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
-    let mut y = vec![0f32; total * n];
     let rows_per_tile = forward_tile_rows(tile_rows(width, total), total);
-    for_each_tile(
-        &mut y,
+    new_tiled_output(
+        total,
         n,
         rows_per_tile,
         || vec![0f32; rows_per_tile * width],
@@ -65,8 +64,7 @@ fn gather_matmul_with(
             epilogue(tile.first, dst);
             Ok(())
         },
-    )?;
-    Ok(y)
+    )
 }
 
 /// `sum over rows r of M(x)[r]^T g[r]`: `[slots_out * channels, n]`, for `g` `[B*rows_out, n]`.

@@ -10,7 +10,8 @@
 //!   coarse rows first (fewer FLOPs, no backward).
 //! - [`attention`]: [`cross_attention`], fused per block of query rows.
 //! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
-//! - `tiles`: the two drivers the fused kernels share (a parallel pass over output tiles, a
+//! - `tiles`: the drivers the fused kernels share (a parallel pass over output tiles, of a given
+//!   buffer or of a new one each tile zeroes itself, and a
 //!   deterministic grouped sum over tiles): `GatherLinear` and `cross_attention` are one kernel
 //!   family whose variants are the closures they pass.
 //! - [`wide`]: [`wide_matmul`], sums of few-row, many-column products (the linear prior's

@@ -16,6 +16,7 @@
 //! to the input row in registers ([`direct_conv`]) and writes no products.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
@@ -24,7 +25,7 @@ use rayon::prelude::*;
 use super::gather::RowMap;
 use super::gather_linear::{Activation, GatherLinear};
 use super::gemm::{MatView, sgemm};
-use super::tiles::for_each_tile;
+use super::tiles::{for_each_tile, new_tiled_output, zeroed};
 use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, forward_tile_rows};
 
 /// Coarse rows per GEMM tile of `P`.
@@ -323,20 +324,23 @@ fn slot_gather<'b>(
     activation: Activation,
 ) -> Vec<f32> {
     let width = slots * n;
-    let mut y = vec![0f32; batch * rows_out * n];
-    if y.is_empty() {
+    let len = batch * rows_out * n;
+    let mut y = Vec::with_capacity(len);
+    if len == 0 {
         return y;
     }
     let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / (n * batch), rows_out);
-    let mut tiles: Vec<Vec<&mut [f32]>> = (0..rows_out.div_ceil(rows_per_tile))
+    let mut tiles: Vec<Vec<&mut [MaybeUninit<f32>]>> = (0..rows_out.div_ceil(rows_per_tile))
         .map(|_| Vec::with_capacity(batch))
         .collect();
-    for item in y.chunks_mut(rows_out * n) {
+    for item in y.spare_capacity_mut()[..len].chunks_mut(rows_out * n) {
         for (tile, rows) in tiles.iter_mut().zip(item.chunks_mut(rows_per_tile * n)) {
             tile.push(rows);
         }
     }
-    tiles.into_par_iter().enumerate().for_each(|(t, mut dsts)| {
+    tiles.into_par_iter().enumerate().for_each(|(t, parts)| {
+        // each task zeroes its own rows (see `new_tiled_output`)
+        let mut dsts: Vec<&mut [f32]> = parts.into_iter().map(zeroed).collect();
         pulp::Arch::new().dispatch(GatherTile {
             composed,
             item_len: coarse * width,
@@ -349,6 +353,9 @@ fn slot_gather<'b>(
             activation,
         });
     });
+    // SAFETY: the tiles cut every item's `rows_out * n` values, the items cover the first
+    // `len`, and every task zeroed its parts before the gather wrote them
+    unsafe { y.set_len(len) };
     y
 }
 
@@ -370,10 +377,9 @@ fn direct_conv<'b, const N: usize, const C: usize>(
     activation: Activation,
 ) -> Result<Vec<f32>> {
     let blocks = slot_blocks::<N, C>(w, slots);
-    let mut y = vec![0f32; batch * rows_out * N];
     let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / N, batch * rows_out);
-    for_each_tile(
-        &mut y,
+    new_tiled_output(
+        batch * rows_out,
         N,
         rows_per_tile,
         || (),
@@ -391,8 +397,7 @@ fn direct_conv<'b, const N: usize, const C: usize>(
             });
             Ok(())
         },
-    )?;
-    Ok(y)
+    )
 }
 
 /// `W` (`[N, slots * C]`) as its per-slot blocks: `blocks[l][o][c] = W[o, l * C + c]`.

@@ -1,5 +1,6 @@
-//! The two drivers every tiled kernel of [`super`] runs on: a parallel pass over tiles of
-//! output rows, and a deterministic grouped sum over tiles (the weight and key gradients).
+//! The drivers every tiled kernel of [`super`] runs on: a parallel pass over tiles of output
+//! rows (of a given buffer, or of a new output each tile zeroes itself), and a deterministic
+//! grouped sum over tiles (the weight and key gradients).
 //!
 //! [`GatherLinear`](super::GatherLinear) and [`cross_attention`](super::cross_attention) are
 //! one kernel family: each forward pass is "fill a scratch tile, multiply it with
@@ -7,6 +8,8 @@
 //! rows is "accumulate tile contributions in fixed groups, then add the groups in order". What
 //! differs (the gather or the attention probabilities, the epilogue, the products) is the
 //! closure passed to these drivers.
+
+use std::mem::MaybeUninit;
 
 use candle_core::Result;
 use rayon::prelude::*;
@@ -46,6 +49,50 @@ where
             };
             body(scratch, tile, tile_dst)
         })
+}
+
+/// [`for_each_tile`] on a new `[rows, width]` output, which it returns: each task zeroes its
+/// own tile just before `body` writes it, instead of the whole output being zeroed up front
+/// (`vec![0.0; len]`, a memset on the calling thread through memory the tiles then fetch
+/// again: about 4% of a batch-8 decode), so the zeroing runs in parallel and in cache.
+pub(super) fn new_tiled_output<S, I, F>(
+    rows: usize,
+    width: usize,
+    rows_per_tile: usize,
+    init: I,
+    body: F,
+) -> Result<Vec<f32>>
+where
+    I: Fn() -> S + Sync + Send,
+    F: Fn(&mut S, Tile, &mut [f32]) -> Result<()> + Sync + Send,
+{
+    let len = rows * width;
+    let mut out = Vec::with_capacity(len);
+    if len == 0 {
+        return Ok(out);
+    }
+    let rows_per_tile = rows_per_tile.max(1);
+    out.spare_capacity_mut()[..len]
+        .par_chunks_mut(rows_per_tile * width)
+        .enumerate()
+        .try_for_each_init(init, |scratch, (t, chunk)| {
+            let tile = Tile {
+                first: t * rows_per_tile,
+                rows: chunk.len() / width,
+            };
+            body(scratch, tile, zeroed(chunk))
+        })?;
+    // SAFETY: the tasks covered the first `len` values and each zeroed its chunk (an error
+    // returned above, leaving the length 0)
+    unsafe { out.set_len(len) };
+    Ok(out)
+}
+
+/// `chunk` filled with zeros, as initialised values.
+pub(super) fn zeroed(chunk: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    chunk.fill(MaybeUninit::new(0.0));
+    // SAFETY: every value of `chunk` was written just above
+    unsafe { chunk.assume_init_mut() }
 }
 
 /// The sum over all tiles of `rows` rows of what `body(acc, scratch, tile, out_tile)` adds to
@@ -133,6 +180,43 @@ mod tests {
         .unwrap();
         let want: Vec<f32> = (0..23).flat_map(|r| [r as f32 + 1.0; 2]).collect();
         assert_eq!(dst, want);
+    }
+
+    #[test]
+    fn new_tiled_output_writes_every_tile_from_zeros_and_stops_at_an_error() {
+        let out = new_tiled_output(
+            23,
+            2,
+            5,
+            || (),
+            |_, tile, d| {
+                assert_eq!(d.len(), tile.rows * 2);
+                assert!(d.iter().all(|&v| v == 0.0), "a tile starts zeroed");
+                for (j, row) in d.chunks_exact_mut(2).enumerate() {
+                    row[0] = (tile.first + j) as f32 + 1.0;
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+        let want: Vec<f32> = (0..23).flat_map(|r| [r as f32 + 1.0, 0.0]).collect();
+        assert_eq!(out, want);
+        assert!(
+            new_tiled_output(0, 2, 5, || (), |_, _, _| Ok(()))
+                .unwrap()
+                .is_empty()
+        );
+        let failed = new_tiled_output(
+            23,
+            2,
+            5,
+            || (),
+            |_, tile, _| match tile.first {
+                10 => candle_core::bail!("tile 2 fails"),
+                _ => Ok(()),
+            },
+        );
+        assert!(failed.is_err());
     }
 
     #[test]

@@ -129,11 +129,12 @@ pub fn wide_matmul(terms: &[Term], biases: &[(f32, &Tensor)]) -> Result<Tensor> 
             )
         })
         .collect::<Result<_>>()?;
-    let mut out = vec![0f32; rows * n];
-    for (b, block) in blocks.iter().enumerate() {
-        let (j0, width) = (b * BLOCK_COLUMNS, block.len() / rows.max(1));
-        for (t, src) in block.chunks_exact(width.max(1)).enumerate() {
-            out[t * n + j0..t * n + j0 + width].copy_from_slice(src);
+    // each output row is the blocks' rows side by side, appended in order (no zeroed buffer)
+    let mut out = Vec::with_capacity(rows * n);
+    for t in 0..rows {
+        for block in &blocks {
+            let width = block.len() / rows;
+            out.extend_from_slice(&block[t * width..(t + 1) * width]);
         }
     }
     Tensor::from_vec(out, (rows, n), &Device::Cpu)
