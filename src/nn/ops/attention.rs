@@ -4,7 +4,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 
 use super::gemm::{MatView, sgemm};
 use super::softmax::{exp_rows, softmax_rows};
-use super::tiles::{Tile, grouped_sum, new_tiled_output};
+use super::tiles::{Tile, grouped_sum, new_tiled_output, with_tile_scratch};
 use super::{f32_inputs, forward_tile_rows, transposed};
 
 /// Query rows per attention block.
@@ -84,31 +84,35 @@ fn attention_forward(
         n,
         width,
         block,
-        || (vec![0f32; block * v], vec![0f32; block]),
-        |(p, sums), tile, o| {
-            let (p, sums) = (&mut p[..tile.rows * v], &mut sums[..tile.rows]);
-            let q_blk = block_rows(q, tile, d);
-            scores(q_blk, &kt, v, d, p)?;
-            // the numerators times the keys, then each row divided by its sum: a pass over d
-            // values per row instead of v probabilities
-            exp_rows(p, v, scale, sums);
-            sgemm(
-                &mut o[c..],
-                width,
-                false,
-                MatView::contiguous(p, tile.rows, v),
-                MatView::contiguous(k, v, d),
-            )?;
-            for (i, (row, sum)) in o.chunks_exact_mut(width).zip(sums.iter()).enumerate() {
-                let (head, attended) = row.split_at_mut(c);
-                if let Some((x, _)) = prefix {
-                    let at = (tile.first + i) * c;
-                    head.copy_from_slice(&x[at..at + c]);
+        || (),
+        |_, tile, o| {
+            // the scores overwrite the block before the softmax reads it, and `exp_rows`
+            // writes every row's sum
+            with_tile_scratch(tile.rows * (v + 1), |scratch| {
+                let (p, sums) = scratch.split_at_mut(tile.rows * v);
+                let q_blk = block_rows(q, tile, d);
+                scores(q_blk, &kt, v, d, p)?;
+                // the numerators times the keys, then each row divided by its sum: a pass over d
+                // values per row instead of v probabilities
+                exp_rows(p, v, scale, sums);
+                sgemm(
+                    &mut o[c..],
+                    width,
+                    false,
+                    MatView::contiguous(p, tile.rows, v),
+                    MatView::contiguous(k, v, d),
+                )?;
+                for (i, (row, sum)) in o.chunks_exact_mut(width).zip(sums.iter()).enumerate() {
+                    let (head, attended) = row.split_at_mut(c);
+                    if let Some((x, _)) = prefix {
+                        let at = (tile.first + i) * c;
+                        head.copy_from_slice(&x[at..at + c]);
+                    }
+                    let inv = 1.0 / sum;
+                    attended.iter_mut().for_each(|x| *x *= inv);
                 }
-                let inv = 1.0 / sum;
-                attended.iter_mut().for_each(|x| *x *= inv);
-            }
-            Ok(())
+                Ok(())
+            })
         },
     )
 }

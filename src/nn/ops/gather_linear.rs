@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
-use super::tiles::{grouped_sum, new_tiled_output};
+use super::tiles::{grouped_sum, new_tiled_output, with_tile_scratch};
 use super::{
     FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows, transposed,
 };
@@ -56,13 +56,15 @@ fn gather_matmul_with(
         total,
         n,
         rows_per_tile,
-        || vec![0f32; rows_per_tile * width],
-        |buf, tile, dst| {
-            let buf = &mut buf[..tile.rows * width];
-            map.gather_rows(x, channels, tile.first, tile.rows, buf);
-            sgemm(dst, n, false, MatView::contiguous(buf, tile.rows, width), k)?;
-            epilogue(tile.first, dst);
-            Ok(())
+        || (),
+        |_, tile, dst| {
+            // the gather writes every value of the tile before the product reads it
+            with_tile_scratch(tile.rows * width, |buf| {
+                map.gather_rows(x, channels, tile.first, tile.rows, buf);
+                sgemm(dst, n, false, MatView::contiguous(buf, tile.rows, width), k)?;
+                epilogue(tile.first, dst);
+                Ok(())
+            })
         },
     )
 }

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use super::gather::RowMap;
 use super::gather_linear::{Activation, GatherLinear};
 use super::gemm::{MatView, sgemm};
-use super::tiles::{for_each_tile, new_tiled_output, zeroed};
+use super::tiles::{KeptBuffer, for_each_tile, new_tiled_output, with_kept_buffer, zeroed};
 use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, forward_tile_rows};
 
 /// Coarse rows per GEMM tile of `P`.
@@ -39,33 +39,13 @@ thread_local! {
     /// This thread's products buffer `P`, kept between calls: a fresh `[rows, slots * n]`
     /// buffer per call was zeroed (or page-faulted in) each time, about a thirtieth of a
     /// batch-8 decode.
-    static PRODUCTS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static PRODUCTS: KeptBuffer = const { RefCell::new(Vec::new()) };
 }
 
-/// Runs `f` on a `len`-float scratch buffer starting on a 64-byte boundary (so that a 16-wide
-/// slot of `P` is one cache line, not two), whose contents are unspecified: this thread's kept
-/// buffer, or a fresh one when that is in use (a nested call on the same thread).
+/// Runs `f` on a `len`-float products buffer (this thread's kept one, see
+/// [`with_kept_buffer`]).
 fn with_products_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    PRODUCTS.with(|kept| match kept.try_borrow_mut() {
-        Ok(mut buffer) => {
-            let out = f(aligned_prefix(&mut buffer, len));
-            if buffer.capacity() > MAX_KEPT_PRODUCTS {
-                *buffer = Vec::new();
-            }
-            out
-        }
-        Err(_) => f(aligned_prefix(&mut Vec::new(), len)),
-    })
-}
-
-/// `len` floats of `buffer` from its first 64-byte boundary, grown as needed.
-fn aligned_prefix(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
-    const LINE_FLOATS: usize = 64 / std::mem::size_of::<f32>();
-    if buffer.len() < len + LINE_FLOATS {
-        buffer.resize(len + LINE_FLOATS, 0.0);
-    }
-    let start = buffer.as_ptr().align_offset(64).min(LINE_FLOATS);
-    &mut buffer[start..start + len]
+    with_kept_buffer(&PRODUCTS, MAX_KEPT_PRODUCTS, len, f)
 }
 
 impl GatherLinear {
@@ -834,6 +814,11 @@ mod tests {
         h.level(0).len() * n
     }
 
+    /// A tensor's values, flattened.
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
     #[test]
     fn a_reused_products_buffer_never_leaks_into_the_result() {
         let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9]).unwrap();
@@ -848,7 +833,31 @@ mod tests {
         PRODUCTS.with(|kept| kept.borrow_mut().fill(f32::NAN));
         assert!(PRODUCTS.with(|kept| !kept.borrow().is_empty()));
         let again = up.apply_slot_first(&x, &w, &bias, Activation::Elu).unwrap();
-        assert!(max_abs_diff(&clean, &again) == 0.0);
+        // exact equality: a NaN that leaked would fail it (a max of differences may skip NaN)
+        assert_eq!(values(&clean), values(&again));
+    }
+
+    #[test]
+    fn a_reused_tile_scratch_never_leaks_into_the_result() {
+        let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9]).unwrap();
+        let up = h.up_spiral(0);
+        let dev = Device::Cpu;
+        let (coarse, slots) = (up.input_rows(), up.map().slots_out());
+        let x = Tensor::randn(0f32, 1.0, (2, coarse, 4), &dev).unwrap();
+        let w = Tensor::randn(0f32, 0.3, (8, slots * 4), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, 8, &dev).unwrap();
+        let (q, k) = (
+            Tensor::randn(0f32, 1.0, (150, 8), &dev).unwrap(),
+            Tensor::randn(0f32, 1.0, (37, 8), &dev).unwrap(),
+        );
+        let conv = || up.apply(&x, &w, &bias, Activation::Elu).unwrap();
+        let attend = || crate::nn::ops::cross_attention(&q, &k).unwrap();
+        let (clean_conv, clean_attention) = (conv(), attend());
+        // the gathered tiles and the attention's score blocks must overwrite all they read
+        super::super::tiles::poison_tile_scratch();
+        assert_eq!(values(&clean_conv), values(&conv()));
+        super::super::tiles::poison_tile_scratch();
+        assert_eq!(values(&clean_attention), values(&attend()));
     }
 
     #[test]

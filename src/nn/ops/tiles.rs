@@ -9,12 +9,79 @@
 //! differs (the gather or the attention probabilities, the epilogue, the products) is the
 //! closure passed to these drivers.
 
+use std::cell::RefCell;
 use std::mem::MaybeUninit;
+use std::thread::LocalKey;
 
 use candle_core::Result;
 use rayon::prelude::*;
 
 use super::GRAD_GROUPS;
+
+/// A scratch buffer a thread keeps between calls ([`with_kept_buffer`]).
+pub(super) type KeptBuffer = RefCell<Vec<f32>>;
+
+/// The largest tile scratch a thread keeps between calls (floats: 4 MB).
+const MAX_KEPT_TILE_SCRATCH: usize = 1 << 20;
+
+thread_local! {
+    /// This thread's tile scratch (a gathered tile, a block of attention scores), kept between
+    /// calls: a fresh one per rayon job was zeroed each time.
+    static TILE_SCRATCH: KeptBuffer = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a `len`-float tile scratch buffer whose contents are unspecified (see
+/// [`with_kept_buffer`]): `f` must write every value it reads.
+pub(super) fn with_tile_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    with_kept_buffer(&TILE_SCRATCH, MAX_KEPT_TILE_SCRATCH, len, f)
+}
+
+/// Runs `f` on a `len`-float scratch buffer starting on a 64-byte boundary (so that a 16-wide
+/// row is one cache line, not two), whose contents are unspecified: this thread's buffer `kept`
+/// (grown as needed, and let go after the call when it holds more than `max_kept` floats), or
+/// a fresh one when that is in use (a nested call on the same thread).
+pub(super) fn with_kept_buffer<R>(
+    kept: &'static LocalKey<KeptBuffer>,
+    max_kept: usize,
+    len: usize,
+    f: impl FnOnce(&mut [f32]) -> R,
+) -> R {
+    kept.with(|kept| match kept.try_borrow_mut() {
+        Ok(mut buffer) => {
+            let out = f(aligned_prefix(&mut buffer, len));
+            if buffer.capacity() > max_kept {
+                *buffer = Vec::new();
+            }
+            out
+        }
+        Err(_) => f(aligned_prefix(&mut Vec::new(), len)),
+    })
+}
+
+/// `len` floats of `buffer` from its first 64-byte boundary, grown as needed.
+fn aligned_prefix(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    const LINE_FLOATS: usize = 64 / std::mem::size_of::<f32>();
+    if buffer.len() < len + LINE_FLOATS {
+        buffer.resize(len + LINE_FLOATS, 0.0);
+    }
+    let start = buffer.as_ptr().align_offset(64).min(LINE_FLOATS);
+    &mut buffer[start..start + len]
+}
+
+/// Fills every thread's tile scratch (rayon's pool and the caller) with NaN: a kernel that
+/// read a value it had not written would show it.
+#[cfg(test)]
+pub(super) fn poison_tile_scratch() {
+    let poison = || {
+        TILE_SCRATCH.with(|kept| {
+            let mut buffer = kept.borrow_mut();
+            buffer.clear();
+            buffer.resize(1 << 18, f32::NAN);
+        })
+    };
+    rayon::broadcast(|_| poison());
+    poison();
+}
 
 /// One tile of output rows: rows `first..first + rows`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
