@@ -31,6 +31,11 @@ use super::{FLOATS_PER_TASK, batch_rows_width, f32_inputs, forward_tile_rows};
 /// Coarse rows per GEMM tile of `P`.
 const GEMM_ROWS: usize = 64;
 
+/// Output rows per tile of [`direct_conv`]: a task's 3-wide rows each cost a whole spiral of
+/// input rows, so tiles sized by their output (32K floats, about 11K rows) left a batch-8 output
+/// conv in 5 tiles, 3 on one thread and 2 on the other.
+const DIRECT_TILE_ROWS: usize = 512;
+
 /// The largest products buffer a thread keeps between calls (floats: 64 MB); a larger one (a
 /// long batch) is freed after its call.
 const MAX_KEPT_PRODUCTS: usize = 16 << 20;
@@ -357,7 +362,7 @@ fn direct_conv<'b, const N: usize, const C: usize>(
     activation: Activation,
 ) -> Result<Vec<f32>> {
     let blocks = slot_blocks::<N, C>(w, slots);
-    let rows_per_tile = forward_tile_rows(FLOATS_PER_TASK / N, batch * rows_out);
+    let rows_per_tile = forward_tile_rows(DIRECT_TILE_ROWS, batch * rows_out);
     new_tiled_output(
         batch * rows_out,
         N,
