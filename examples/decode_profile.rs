@@ -13,6 +13,10 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use fc4dfs::pipeline::BundleGenerator;
 
+/// The fc4dfs binary's allocator, so the profile sees its buffers' alignment.
+#[global_allocator]
+static ALLOCATOR: fc4dfs::alloc::LineAligned = fc4dfs::alloc::LineAligned;
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args.first().map_or("models/default", String::as_str);

@@ -3,6 +3,7 @@
 //! A Candle model library (FC-LSTM landmark generator, MIADNet mesh decoder),
 //! the data, training and evaluation machinery around it, and an axum server.
 
+pub mod alloc;
 pub mod arkit;
 pub mod bench;
 pub mod bench_fit;

@@ -2,6 +2,10 @@
 
 mod cli;
 
+/// Large allocations on a cache line (`fc4dfs::alloc`).
+#[global_allocator]
+static ALLOCATOR: fc4dfs::alloc::LineAligned = fc4dfs::alloc::LineAligned;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
