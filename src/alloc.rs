@@ -64,38 +64,35 @@ unsafe fn block_base(start: *mut u8) -> *mut u8 {
     unsafe { start.sub(start.sub(8).cast::<usize>().read()) }
 }
 
+/// A block of `layout` from `system` (`System`'s `alloc` or `alloc_zeroed`): its own block, or
+/// for a large one a longer block handed out from a line (`line_start`).
+///
+/// # Safety
+/// `layout` has a non-zero size, and `system` allocates a block of the layout it is given.
+unsafe fn allocate(layout: Layout, system: impl FnOnce(Layout) -> *mut u8) -> *mut u8 {
+    let Some(outer) = padded(layout) else {
+        return system(layout);
+    };
+    let base = system(outer);
+    match base.is_null() {
+        true => base,
+        // SAFETY: a live block ROOM bytes longer than the caller will use, 16-byte aligned
+        false => unsafe { line_start(base) },
+    }
+}
+
 // SAFETY: a small block is `System`'s own, freed with its own layout; a large one lies inside
 // a `System` block `ROOM` bytes longer (`padded`, a function of the caller's layout, which the
 // caller passes unchanged when it frees), starts on a line and has the caller's size after it
 unsafe impl GlobalAlloc for LineAligned {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        match padded(layout) {
-            // SAFETY: a non-zero size; `line_start` gets a block ROOM bytes longer than used
-            Some(outer) => unsafe {
-                let base = System.alloc(outer);
-                match base.is_null() {
-                    true => base,
-                    false => line_start(base),
-                }
-            },
-            // SAFETY: the caller's layout, unchanged
-            None => unsafe { System.alloc(layout) },
-        }
+        // SAFETY: `System.alloc` with a non-zero layout (the caller's, or longer)
+        unsafe { allocate(layout, |l| System.alloc(l)) }
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        match padded(layout) {
-            // SAFETY: as `alloc`; the zeroed block stays zero past the distance's 8 bytes
-            Some(outer) => unsafe {
-                let base = System.alloc_zeroed(outer);
-                match base.is_null() {
-                    true => base,
-                    false => line_start(base),
-                }
-            },
-            // SAFETY: the caller's layout, unchanged
-            None => unsafe { System.alloc_zeroed(layout) },
-        }
+        // SAFETY: as `alloc`; a zeroed block stays zero past the distance's 8 bytes
+        unsafe { allocate(layout, |l| System.alloc_zeroed(l)) }
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {

@@ -824,8 +824,9 @@ mod tests {
         t.flatten_all().unwrap().to_vec1().unwrap()
     }
 
-    #[test]
-    fn a_reused_products_buffer_never_leaks_into_the_result() {
+    /// A small grid's level-0 up-sampling conv with random input (2 items, 4 channels), weights
+    /// (to 8 outputs) and bias.
+    fn small_up_conv() -> (MeshHierarchy, Tensor, Tensor, Tensor) {
         let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9]).unwrap();
         let up = h.up_spiral(0);
         let dev = Device::Cpu;
@@ -833,6 +834,13 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (2, coarse, 4), &dev).unwrap();
         let w = Tensor::randn(0f32, 0.3, (8, slots * 4), &dev).unwrap();
         let bias = Tensor::randn(0f32, 1.0, 8, &dev).unwrap();
+        (h, x, w, bias)
+    }
+
+    #[test]
+    fn a_reused_products_buffer_never_leaks_into_the_result() {
+        let (h, x, w, bias) = small_up_conv();
+        let up = h.up_spiral(0);
         let clean = up.apply_slot_first(&x, &w, &bias, Activation::Elu).unwrap();
         // this thread's kept buffer, poisoned: the GEMM must overwrite every value it reads
         PRODUCTS.with(|kept| kept.borrow_mut().fill(f32::NAN));
@@ -844,13 +852,8 @@ mod tests {
 
     #[test]
     fn a_reused_tile_scratch_never_leaks_into_the_result() {
-        let (h, _) = MeshHierarchy::grid(14, 12, &[9, 9]).unwrap();
-        let up = h.up_spiral(0);
-        let dev = Device::Cpu;
-        let (coarse, slots) = (up.input_rows(), up.map().slots_out());
-        let x = Tensor::randn(0f32, 1.0, (2, coarse, 4), &dev).unwrap();
-        let w = Tensor::randn(0f32, 0.3, (8, slots * 4), &dev).unwrap();
-        let bias = Tensor::randn(0f32, 1.0, 8, &dev).unwrap();
+        let (h, x, w, bias) = small_up_conv();
+        let (up, dev) = (h.up_spiral(0), Device::Cpu);
         let (q, k) = (
             Tensor::randn(0f32, 1.0, (150, 8), &dev).unwrap(),
             Tensor::randn(0f32, 1.0, (37, 8), &dev).unwrap(),
