@@ -6,7 +6,9 @@
 //! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare;
 //! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone; `FC4DFS_MATMUL=1` runs a
 //! 2048^3 matmul after each timed call and prints the decode's effective rate (the layers' maths
-//! as written) as a share of the matmul's, as `fc4dfs bench` does in `interleaved`.
+//! as written) as a share of the matmul's, as `fc4dfs bench` does in `interleaved`;
+//! `FC4DFS_SPANS=1` prints the mean wall time per call of the decode's parts (its `decode.*`
+//! trace spans: the MLP, each level, the attention, the output conv, the prior).
 
 use std::time::Instant;
 
@@ -18,6 +20,7 @@ use fc4dfs::pipeline::BundleGenerator;
 static ALLOCATOR: fc4dfs::alloc::LineAligned = fc4dfs::alloc::LineAligned;
 
 fn main() -> anyhow::Result<()> {
+    let spans = std::env::var_os("FC4DFS_SPANS").map(|_| span_times::install());
     let args: Vec<String> = std::env::args().skip(1).collect();
     let dir = args.first().map_or("models/default", String::as_str);
     let mut bundle = fc4dfs::bundle::model::ModelBundle::load(std::path::Path::new(dir))?;
@@ -82,6 +85,9 @@ fn main() -> anyhow::Result<()> {
         }
         let ms = decode_s * 1e3 / (calls * b) as f64;
         eprintln!("batch {b}: {calls} calls, {ms:.3} ms/frame");
+        if let Some(spans) = &spans {
+            span_times::print(spans, calls);
+        }
         if matmul {
             let mm = 2.0 * 2048f64.powi(3) * calls as f64 / matmul_s / 1e9;
             let dense = dense_flops as f64 / (ms * 1e6);
@@ -106,4 +112,87 @@ fn main() -> anyhow::Result<()> {
         eprintln!("batch {b:>2}: {:.3} ms/frame (median of 15)", times[7]);
     }
     Ok(())
+}
+
+/// A tracing layer that sums the wall time of the decode's `decode.*` spans by name (and level).
+mod span_times {
+    use std::collections::BTreeMap;
+    use std::sync::{Arc, Mutex};
+    use std::time::{Duration, Instant};
+
+    use tracing::span::{Attributes, Id};
+    use tracing::{Subscriber, field::Field, field::Visit};
+    use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
+    use tracing_subscriber::registry::LookupSpan;
+
+    pub type Totals = Arc<Mutex<BTreeMap<String, Duration>>>;
+
+    struct Key(String);
+    struct Started(Instant);
+
+    struct SpanTimes(Totals);
+
+    struct LevelField(Option<u64>);
+
+    impl Visit for LevelField {
+        fn record_u64(&mut self, field: &Field, value: u64) {
+            if field.name() == "level" {
+                self.0 = Some(value);
+            }
+        }
+        fn record_i64(&mut self, field: &Field, value: i64) {
+            self.record_u64(field, value as u64);
+        }
+        fn record_debug(&mut self, _: &Field, _: &dyn std::fmt::Debug) {}
+    }
+
+    impl<S: Subscriber + for<'a> LookupSpan<'a>> Layer<S> for SpanTimes {
+        fn on_new_span(&self, attrs: &Attributes<'_>, id: &Id, ctx: Context<'_, S>) {
+            let mut level = LevelField(None);
+            attrs.record(&mut level);
+            let name = attrs.metadata().name();
+            let key = match level.0 {
+                Some(l) => format!("{name} {l}"),
+                None => name.to_string(),
+            };
+            if let Some(span) = ctx.span(id) {
+                span.extensions_mut().insert(Key(key));
+            }
+        }
+        fn on_enter(&self, id: &Id, ctx: Context<'_, S>) {
+            if let Some(span) = ctx.span(id) {
+                span.extensions_mut().insert(Started(Instant::now()));
+            }
+        }
+        fn on_exit(&self, id: &Id, ctx: Context<'_, S>) {
+            let Some(span) = ctx.span(id) else { return };
+            let ext = span.extensions();
+            if let (Some(Key(key)), Some(Started(t))) = (ext.get::<Key>(), ext.get::<Started>()) {
+                let mut totals = self.0.lock().unwrap_or_else(|e| e.into_inner());
+                *totals.entry(key.clone()).or_default() += t.elapsed();
+            }
+        }
+    }
+
+    /// Installs the layer (trace level for the decoder's spans only) and returns its totals.
+    pub fn install() -> Totals {
+        let totals = Totals::default();
+        let filter = tracing_subscriber::filter::Targets::new()
+            .with_target("fc4dfs::nn::decoders", tracing::Level::TRACE);
+        let subscriber =
+            tracing_subscriber::registry().with(SpanTimes(totals.clone()).with_filter(filter));
+        let _ = tracing::subscriber::set_global_default(subscriber);
+        totals
+    }
+
+    /// Prints each span's mean ms per call over `calls` decode calls.
+    pub fn print(totals: &Totals, calls: usize) {
+        let totals = totals.lock().unwrap_or_else(|e| e.into_inner());
+        for (key, d) in totals.iter() {
+            eprintln!(
+                "  {key:<18} {:.3} ms/call",
+                d.as_secs_f64() * 1e3 / calls.max(1) as f64
+            );
+        }
+    }
 }
