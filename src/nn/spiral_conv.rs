@@ -19,7 +19,7 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::ops::{Activation, Gather, GatherLinear, RowMap, RowMapError};
+use super::ops::{Activation, Gather, GatherLinear, RowMap, RowMapError, transposed_weight};
 
 /// A hierarchy or spiral table that does not fit together.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -214,6 +214,51 @@ impl SpiralConv {
         up_spiral.apply_slot_first(coarse, &weight, &bias, self.activation())
     }
 
+    /// `W^T` (`[L * C_in, C_out]`), made once for [`Self::forward_transposed`].
+    pub fn transposed_weight(&self) -> Result<Tensor> {
+        transposed_weight(&self.weight)
+    }
+
+    /// [`Self::forward`] for inference, from `weight_t` = [`Self::transposed_weight`] made
+    /// once (each call of `forward` transposes `W`): the same values; no gradient flows
+    /// through it.
+    pub fn forward_transposed(&self, x: &Tensor, weight_t: &Tensor) -> Result<Tensor> {
+        self.check_input(x, &(0..self.in_channels))?;
+        self.index
+            .linear
+            .apply_transposed(x, weight_t, &self.bias, self.activation())
+    }
+
+    /// The weight columns of the first `c_x` input channels regrouped per spiral slot
+    /// ([`GatherLinear::regrouped_weight`] of `up_spiral`), made once for
+    /// [`Self::forward_up_regrouped`].
+    pub fn up_regrouped_weight(&self, up_spiral: &GatherLinear, c_x: usize) -> Result<Tensor> {
+        up_spiral.regrouped_weight(&self.weight_columns(0..c_x)?)
+    }
+
+    /// [`Self::forward_up_frozen`] from operands made once: `regrouped` =
+    /// [`Self::up_regrouped_weight`] and, for a joined conv, `joined_bias` =
+    /// [`Self::joined_bias`] of its per-sequence identity share (`None`: the conv's own bias).
+    /// The same values, without regrouping `W` and adding the bias rows in every call.
+    pub fn forward_up_regrouped(
+        &self,
+        coarse: &Tensor,
+        up_spiral: &GatherLinear,
+        regrouped: &Tensor,
+        joined_bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let c_x = coarse.dim(2)?;
+        self.check_up(coarse, up_spiral, joined_bias.is_some())?;
+        if regrouped.dims() != [c_x, self.index.len() * self.out_channels] {
+            candle_core::bail!(
+                "spiral conv: regrouped weight {:?} does not fit a {c_x}-channel coarse input",
+                regrouped.dims()
+            );
+        }
+        let bias = joined_bias.unwrap_or(&self.bias);
+        up_spiral.apply_slot_first_regrouped(coarse, regrouped, bias, self.activation())
+    }
+
     /// FLOPs per frame of [`Self::forward_frozen`]
     /// ([`GatherLinear::slot_first_flops`] of its gather).
     pub fn flops_frozen(&self) -> usize {
@@ -236,19 +281,8 @@ impl SpiralConv {
         up_spiral: &GatherLinear,
         identity_part: Option<&Tensor>,
     ) -> Result<(Tensor, Tensor)> {
-        let (_, rows, c_x) = coarse.dims3()?;
-        let map = up_spiral.map();
-        let fits = map.rows_out() == self.index.vertex_count()
-            && up_spiral.input_rows() == rows
-            && map.slots_out() == self.index.len();
-        if !fits || c_x > self.in_channels || (identity_part.is_none() && c_x != self.in_channels) {
-            candle_core::bail!(
-                "spiral conv: coarse input {:?} and up-spiral map ({} -> {} rows) do not fit this conv",
-                coarse.dims(),
-                up_spiral.input_rows(),
-                map.rows_out()
-            );
-        }
+        let c_x = coarse.dim(2)?;
+        self.check_up(coarse, up_spiral, identity_part.is_some())?;
         let weight = self.weight_columns(0..c_x)?;
         let bias = match identity_part {
             Some(part) => self.joined_bias(part)?,
@@ -257,9 +291,28 @@ impl SpiralConv {
         Ok((weight, bias))
     }
 
+    /// That `coarse` and `up_spiral` fit this conv (`joined`: the coarse rows carry only the
+    /// first channels, the rest coming from an identity share).
+    fn check_up(&self, coarse: &Tensor, up_spiral: &GatherLinear, joined: bool) -> Result<()> {
+        let (_, rows, c_x) = coarse.dims3()?;
+        let map = up_spiral.map();
+        let fits = map.rows_out() == self.index.vertex_count()
+            && up_spiral.input_rows() == rows
+            && map.slots_out() == self.index.len();
+        if !fits || c_x > self.in_channels || (!joined && c_x != self.in_channels) {
+            candle_core::bail!(
+                "spiral conv: coarse input {:?} and up-spiral map ({} -> {} rows) do not fit this conv",
+                coarse.dims(),
+                up_spiral.input_rows(),
+                map.rows_out()
+            );
+        }
+        Ok(())
+    }
+
     /// The per-vertex bias `[V, C_out]` of a joined conv: a per-sequence `identity_part`
     /// `[1, V, C_out]` plus the conv's own bias.
-    fn joined_bias(&self, identity_part: &Tensor) -> Result<Tensor> {
+    pub fn joined_bias(&self, identity_part: &Tensor) -> Result<Tensor> {
         identity_part.squeeze(0)?.broadcast_add(&self.bias)
     }
 

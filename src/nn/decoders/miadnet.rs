@@ -29,7 +29,7 @@
 //! Inputs are normalised by the caller; outputs are displacements in the same units.
 
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use candle_core::{DType, Device, Result as CandleResult, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, VarMap};
@@ -304,6 +304,33 @@ pub struct MiadNet {
     /// Inference only: the up-sampling convs run slot first (`SpiralConv::forward_up_frozen`),
     /// which has no backward. Set by [`Self::frozen`]; training never sets it.
     frozen: bool,
+    /// A frozen model's frame-independent operands, made on its first decode (a fresh cell per
+    /// [`Self::frozen`] / [`Self::set_frozen`]).
+    inference: Arc<OnceLock<Arc<InferenceWeights>>>,
+}
+
+/// The operands a frozen decode derives from the weights alone, made once rather than in every
+/// call (at batch 1 the convs' weight transposes and regroupings were about a twentieth of a
+/// call's samples): per decoder level, what its conv (and attention) needs.
+#[derive(Debug)]
+struct InferenceWeights {
+    levels: Vec<LevelWeights>,
+}
+
+/// One decoder level's operands in [`InferenceWeights`].
+#[derive(Debug)]
+enum LevelWeights {
+    /// An up-sampling conv on the slot-first path: the weight of its coarse input's channels,
+    /// regrouped per slot (`SpiralConv::up_regrouped_weight`).
+    UpRegrouped(Tensor),
+    /// A gather-first conv: `W^T` (`SpiralConv::transposed_weight`) and, at an attention level,
+    /// `W_q^T` made contiguous.
+    Transposed {
+        conv: Tensor,
+        query_t: Option<Tensor>,
+    },
+    /// Operands made per call (a joined conv without up-sampling).
+    PerCall,
 }
 
 /// The frozen linear prior of `miad-lp`: `D = ((x - mu_L) C) B + mu_M`, a reduced-rank
@@ -743,6 +770,7 @@ impl MiadNet {
             output,
             prior,
             frozen: false,
+            inference: Arc::default(),
         })
     }
 
@@ -752,6 +780,7 @@ impl MiadNet {
     pub fn frozen(self) -> Self {
         Self {
             frozen: true,
+            inference: Arc::default(),
             ..self
         }
     }
@@ -764,6 +793,54 @@ impl MiadNet {
     /// Freeze or thaw in place (thawed: the training path, e.g. to compare the two).
     pub fn set_frozen(&mut self, frozen: bool) {
         self.frozen = frozen;
+        self.inference = Arc::default();
+    }
+
+    /// A frozen model's [`InferenceWeights`], made on the first call; `None` unfrozen.
+    fn inference_weights(&self) -> Result<Option<Arc<InferenceWeights>>> {
+        if !self.frozen {
+            return Ok(None);
+        }
+        if let Some(w) = self.inference.get() {
+            return Ok(Some(w.clone()));
+        }
+        let made = Arc::new(self.make_inference_weights()?);
+        // two first calls racing make the same values; either is kept
+        Ok(Some(self.inference.get_or_init(|| made).clone()))
+    }
+
+    fn make_inference_weights(&self) -> Result<InferenceWeights> {
+        let top = self.hierarchy.level_count() - 1;
+        let levels = (0..=top)
+            .map(|level| {
+                let conv = &self.decoder[level];
+                let upsample = level < top;
+                Ok(match (&self.joins[level], upsample) {
+                    (Join::Skip, false) => LevelWeights::PerCall,
+                    (join, true) if !matches!(join, Join::Attention(_)) => {
+                        let c_x = conv.in_channels() - self.identity_channels_joined(level);
+                        let map = self.hierarchy.up_spiral(level);
+                        LevelWeights::UpRegrouped(conv.up_regrouped_weight(map, c_x)?)
+                    }
+                    (join, _) => LevelWeights::Transposed {
+                        conv: conv.transposed_weight()?,
+                        query_t: match join {
+                            Join::Attention(wq) => Some(wq.weight().t()?.contiguous()?),
+                            _ => None,
+                        },
+                    },
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(InferenceWeights { levels })
+    }
+
+    /// Input channels of `level`'s decoder conv that come from the identity features.
+    fn identity_channels_joined(&self, level: usize) -> usize {
+        match self.joins[level] {
+            Join::None => 0,
+            _ => self.identity_channels(level),
+        }
     }
 
     /// A freshly initialised model and its variables.
@@ -945,7 +1022,10 @@ impl MiadNet {
         }
         let frames = delta.dim(0)?;
         let prior = || match &self.prior {
-            Some(p) => p.forward(&delta, features).map(Some),
+            Some(p) => {
+                let _span = tracing::trace_span!("decode.prior").entered();
+                p.forward(&delta, features).map(Some)
+            }
             None => Ok(None),
         };
         let network = || self.network(features, &delta, &lm0);
@@ -977,6 +1057,7 @@ impl MiadNet {
         let top = levels - 1;
         let frames = delta.dim(0)?;
         let delta = scaled(delta.clone(), 1.0 / f64::from(self.config.input_scale))?;
+        let mlp_span = tracing::trace_span!("decode.mlp").entered();
         let mut z = match self.frozen {
             true => self.mlp_m.forward_frozen(&delta)?,
             false => self.mlp_m.forward(&delta)?,
@@ -986,11 +1067,19 @@ impl MiadNet {
         }
         let v_top = self.hierarchy.level(top).vertex_count();
         let mut x = z.reshape((frames, v_top, self.config.decoder_filters[0]))?;
+        drop(mlp_span);
         let mut trace = vec![None; levels];
+        let inference = self.inference_weights()?;
         for level in (0..levels).rev() {
-            x = self.generator_level(level, &x, level < top, features)?;
+            let _span = tracing::trace_span!("decode.level", level).entered();
+            let prepared = inference.as_deref().and_then(|w| w.levels.get(level));
+            x = match prepared {
+                Some(prepared) => self.frozen_level(level, &x, prepared, features)?,
+                None => self.generator_level(level, &x, level < top, features)?,
+            };
             trace[level] = Some(x.clone());
         }
+        let _span = tracing::trace_span!("decode.output").entered();
         let output = match self.frozen {
             true => self.output.forward_frozen(&x)?,
             false => self.output.forward(&x)?,
@@ -1041,6 +1130,7 @@ impl MiadNet {
                 let (frames, vertices, _) = x.dims3()?;
                 let d = f_en.dim(1)?;
                 let rows = x.reshape((frames * vertices, c_de))?;
+                let attention = tracing::trace_span!("decode.attention").entered();
                 let joined = match self.frozen {
                     // inference: W_q^T made contiguous (the product packed its strided
                     // columns one float at a time), the attended rows written beside x
@@ -1055,10 +1145,72 @@ impl MiadNet {
                         Tensor::cat(&[&rows, &attended], 1)?
                     }
                 };
+                drop(attention);
                 conv.forward(&joined.reshape((frames, vertices, c_de + d))?)?
             }
         };
         Ok(y)
+    }
+
+    /// [`Self::generator_level`] of a frozen model, from operands made once (`prepared`): the
+    /// same values.
+    fn frozen_level(
+        &self,
+        level: usize,
+        x: &Tensor,
+        prepared: &LevelWeights,
+        features: &IdentityFeatures,
+    ) -> Result<Tensor> {
+        let conv = &self.decoder[level];
+        let upsample = level + 1 < self.hierarchy.level_count();
+        match (prepared, &self.joins[level]) {
+            (LevelWeights::UpRegrouped(w_r), join) if upsample => {
+                let map = self.hierarchy.up_spiral(level);
+                let bias = match join {
+                    Join::Skip => Some(self.skip_bias(level, x.dim(2)?, features)?),
+                    _ => None,
+                };
+                Ok(conv.forward_up_regrouped(x, map, w_r, bias.as_ref())?)
+            }
+            (LevelWeights::Transposed { conv: w_t, query_t }, join) => {
+                let joined = match (join, query_t) {
+                    (Join::Attention(_), Some(wq_t)) => {
+                        let _attention = tracing::trace_span!("decode.attention").entered();
+                        let up;
+                        let x = if upsample {
+                            up = self.hierarchy.up(level).forward(x)?;
+                            &up
+                        } else {
+                            x
+                        };
+                        let f_en = features.levels[level].squeeze(0)?; // [V, d]
+                        let (frames, vertices, c_de) = x.dims3()?;
+                        let rows = x.reshape((frames * vertices, c_de))?;
+                        let q = rows.matmul(wq_t)?; // [T*V, d]
+                        let joined = cross_attention_joined(&rows, &q, &f_en)?;
+                        joined.reshape((frames, vertices, c_de + f_en.dim(1)?))?
+                    }
+                    (Join::None, None) if !upsample => x.clone(),
+                    _ => return self.generator_level(level, x, upsample, features),
+                };
+                Ok(conv.forward_transposed(&joined, w_t)?)
+            }
+            _ => self.generator_level(level, x, upsample, features),
+        }
+    }
+
+    /// A skip-joined conv's whole per-vertex bias at `level` (`c_x` decoder channels): the
+    /// one the features carry, else its identity share plus the conv's bias, made now.
+    fn skip_bias(&self, level: usize, c_x: usize, features: &IdentityFeatures) -> Result<Tensor> {
+        if let Some(Some(bias)) = features.skip_biases.get(level) {
+            return Ok(bias.clone());
+        }
+        let conv = &self.decoder[level];
+        let part = match features.skip_parts.get(level) {
+            Some(Some(part)) => part.clone(),
+            _ => conv.linear_part(&features.levels[level], c_x..conv.in_channels())?,
+        };
+        Ok(conv.joined_bias(&part)?)
     }
 
     /// `lambda * MLP_n(lm0)` (`[1, z]`) of the landmark decomposition: the one `features` carry
@@ -1092,6 +1244,16 @@ impl MiadNet {
                 _ => Ok(None),
             })
             .collect()
+    }
+
+    /// Each skip share plus its conv's bias ([`IdentityFeatures::skip_biases`]).
+    fn skip_biases(&self, skip_parts: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
+        skip_parts
+            .iter()
+            .zip(&self.decoder)
+            .map(|(part, conv)| part.as_ref().map(|p| conv.joined_bias(p)).transpose())
+            .collect::<CandleResult<_>>()
+            .map_err(Into::into)
     }
 
     /// `[T,68,3]|[T,204]` and `[68,3]|[1,68,3]|[204]|[1,204]` -> `[T,204]`, `[1,204]`.
@@ -1147,6 +1309,10 @@ impl MeshDecoder for MiadNet {
             }
         }
         let skip_parts = self.skip_parts(&levels)?;
+        let skip_biases = match self.frozen {
+            true => self.skip_biases(&skip_parts)?,
+            false => Vec::new(),
+        };
         let prior_moved = match &self.prior {
             Some(p) => p.moved(&neutral)?,
             None => None,
@@ -1155,6 +1321,7 @@ impl MeshDecoder for MiadNet {
             neutral,
             levels,
             skip_parts,
+            skip_biases,
             landmark_part: None,
             prior_moved,
         })
@@ -1425,6 +1592,60 @@ mod tests {
                 model.decode_flops_per_frame()
             );
             assert!(frozen.decode_flops_per_frame() < model.decode_flops_per_frame());
+        }
+    }
+
+    #[test]
+    fn a_frozen_models_operands_made_once_decode_the_same_bits_as_per_call() {
+        let (h, pos) = hierarchy();
+        for variant in [Variant::S2d, Variant::Miad] {
+            let (model, _vars) = MiadNet::fresh(small_config(variant), h.clone()).unwrap();
+            let frozen = model.frozen();
+            let (neutral, lm0, delta) = inputs(3, &pos);
+            let feats = frozen.encode(&neutral).unwrap();
+            let once = frozen.decode(&feats, &delta, &lm0).unwrap();
+            // the operands were made, of both kinds (S2d: slot-first levels and a gather-first
+            // top; Miad: a skip-joined level 0 and attention levels above)
+            let made = frozen
+                .inference
+                .get()
+                .expect("made on the first frozen decode");
+            let kinds = |f: fn(&LevelWeights) -> bool| made.levels.iter().filter(|l| f(l)).count();
+            assert!(
+                kinds(|l| matches!(l, LevelWeights::UpRegrouped(_))) >= 1,
+                "{variant}"
+            );
+            assert!(
+                kinds(|l| matches!(l, LevelWeights::Transposed { .. })) >= 1,
+                "{variant}"
+            );
+            let joined = feats.skip_biases.iter().flatten().count();
+            assert_eq!(joined, usize::from(variant.uses_identity()), "{variant}");
+            // the same model with every operand made per call, and no joined biases carried
+            let mut per_call = frozen.clone();
+            per_call.inference = Arc::new(OnceLock::from(Arc::new(InferenceWeights {
+                levels: (0..made.levels.len())
+                    .map(|_| LevelWeights::PerCall)
+                    .collect(),
+            })));
+            let bare = IdentityFeatures {
+                skip_biases: vec![],
+                ..feats.clone()
+            };
+            let each = per_call.decode(&bare, &delta, &lm0).unwrap();
+            let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(bits(&once), bits(&each), "{variant}");
+            // features without the joined biases decode the same through the operands too
+            assert_eq!(
+                bits(&frozen.decode(&bare, &delta, &lm0).unwrap()),
+                bits(&once)
+            );
+            // thawing drops the operands: the training path, its own kernels
+            let mut thawed = frozen.clone();
+            thawed.set_frozen(false);
+            assert!(thawed.inference.get().is_none());
+            thawed.decode(&bare, &delta, &lm0).unwrap();
+            assert!(thawed.inference.get().is_none());
         }
     }
 
@@ -2028,6 +2249,7 @@ mod tests {
             neutral: feats.neutral.clone(),
             levels: vec![],
             skip_parts: vec![],
+            skip_biases: vec![],
             landmark_part: None,
             prior_moved: None,
         };

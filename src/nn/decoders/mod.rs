@@ -37,6 +37,11 @@ pub struct IdentityFeatures {
     /// decoding pays it once per sequence. Tied to the weights at encode time; `None` (or an
     /// empty vector) means "compute it in decode".
     pub skip_parts: Vec<Option<Tensor>>,
+    /// Frozen inference only: per level, a skip-joined conv's whole per-vertex bias (its
+    /// `skip_parts` share plus the conv's own bias, `[V_i, C_out]`), made by a frozen model's
+    /// `encode` so that a decode does not add the two every call. Tied to the weights like
+    /// `skip_parts`; `None` (or an empty vector) means "add them in decode".
+    pub skip_biases: Vec<Option<Tensor>>,
     /// The share of the decode that depends on the neutral's landmarks alone (MIADNet's
     /// `lambda * MLP_n(lm0)`), with the `lm0` `[1, 3L]` it was computed for: set by
     /// [`MeshDecoder::bind_landmarks`], used by `decode` only for that same `lm0`.
@@ -61,6 +66,7 @@ impl IdentityFeatures {
             neutral: neutral.reshape((1, vertices, 3))?,
             levels: Vec::new(),
             skip_parts: Vec::new(),
+            skip_biases: Vec::new(),
             landmark_part: None,
             prior_moved: None,
         })

@@ -140,6 +140,17 @@ struct GatherLinearOp {
     adjoint: Arc<RowMap>,
     pre: Option<(Arc<RowMap>, Arc<RowMap>)>,
     activation: Activation,
+    /// The weight operand is `W^T` (`[slots_out * C, N]`, made once by [`transposed_weight`]),
+    /// not `W`: inference only, no backward.
+    weight_transposed: bool,
+}
+
+/// `W^T` (`[slots_out * C, N]`, contiguous) of a gather-linear weight `W` `[N, slots_out * C]`,
+/// for [`GatherLinear::apply_transposed`]: made once per frozen model, not once per call.
+pub fn transposed_weight(weight: &Tensor) -> Result<Tensor> {
+    let (n, width) = weight.dims2()?;
+    let w = weight.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    Tensor::from_vec(transposed(&w, n, width), (width, n), weight.device())
 }
 
 impl GatherLinearOp {
@@ -207,14 +218,38 @@ impl GatherLinear {
         bias: &Tensor,
         activation: Activation,
     ) -> Result<Tensor> {
-        let op = GatherLinearOp {
+        x.contiguous()?.apply_op3(
+            &weight.contiguous()?,
+            &bias.contiguous()?,
+            self.op(activation, false),
+        )
+    }
+
+    /// [`Self::apply`] with the weight given as `weight_t` = [`transposed_weight`]`(W)`
+    /// (`[slots_out * C, N]`): the same values, without transposing `W` in every call (a
+    /// frozen decoder makes it once); no gradient flows through the result.
+    pub fn apply_transposed(
+        &self,
+        x: &Tensor,
+        weight_t: &Tensor,
+        bias: &Tensor,
+        activation: Activation,
+    ) -> Result<Tensor> {
+        x.contiguous()?.apply_op3_no_bwd(
+            &weight_t.contiguous()?,
+            &bias.contiguous()?,
+            &self.op(activation, true),
+        )
+    }
+
+    fn op(&self, activation: Activation, weight_transposed: bool) -> GatherLinearOp {
+        GatherLinearOp {
             map: self.map.clone(),
             adjoint: self.adjoint.clone(),
             pre: self.pre.clone(),
             activation,
-        };
-        x.contiguous()?
-            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+            weight_transposed,
+        }
     }
 }
 
@@ -234,7 +269,13 @@ impl CustomOp3 for GatherLinearOp {
     ) -> Result<(CpuStorage, Shape)> {
         let [x, w, bias] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
         let (batch, mut rows, channels) = batch_rows_width(self.name(), l1)?;
-        let (n, width) = l2.shape().dims2()?;
+        let (n, width) = match self.weight_transposed {
+            false => l2.shape().dims2()?,
+            true => {
+                let (width, n) = l2.shape().dims2()?;
+                (n, width)
+            }
+        };
         let map = &self.map;
         let pre_x;
         let x = match &self.pre {
@@ -278,15 +319,22 @@ impl CustomOp3 for GatherLinearOp {
             }
             activation.apply_all(dst);
         };
-        // W^T made contiguous once: packed straight from `w`, every tile's GEMM copied its
-        // strided columns one float at a time (4% of a batch-8 decode)
-        let w_t = transposed(w, n, width);
+        // W^T made contiguous (here, or once by the caller): packed straight from `w`, every
+        // tile's GEMM copied its strided columns one float at a time (4% of a batch-8 decode)
+        let made;
+        let w_t = match self.weight_transposed {
+            true => w,
+            false => {
+                made = transposed(w, n, width);
+                made.as_slice()
+            }
+        };
         let y = gather_matmul_with(
             map,
             x,
             batch,
             channels,
-            MatView::contiguous(&w_t, width, n),
+            MatView::contiguous(w_t, width, n),
             epilogue,
         )?;
         let shape: Shape = if l1.dims().len() == 2 {
@@ -305,6 +353,9 @@ impl CustomOp3 for GatherLinearOp {
         y: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if self.weight_transposed {
+            candle_core::bail!("gather-linear: a transposed-weight (inference) op has no backward");
+        }
         let (n, width) = w.dims2()?;
         let slots = self.map.slots_out();
         let c = width / slots;

@@ -97,19 +97,57 @@ impl GatherLinear {
         if !self.has_slot_first() {
             candle_core::bail!("slot-first gather-linear: the gather takes slots, not whole rows");
         }
+        let op = self.slot_first_op(activation, false);
+        x.contiguous()?
+            .apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &op)
+    }
+
+    /// [`Self::apply_slot_first`] with the weight given as `regrouped` =
+    /// [`Self::regrouped_weight`]`(W)` (`[C, slots * N]`): the same values, without regrouping
+    /// `W` in every call (a frozen decoder does it once). For the products path only: a conv
+    /// that takes the direct path ([`direct_conv`]: no pre-map, 16 channels to 3) is an error.
+    pub fn apply_slot_first_regrouped(
+        &self,
+        x: &Tensor,
+        regrouped: &Tensor,
+        bias: &Tensor,
+        activation: Activation,
+    ) -> Result<Tensor> {
+        let op = self.slot_first_op(activation, true);
+        x.contiguous()?
+            .apply_op3_no_bwd(&regrouped.contiguous()?, &bias.contiguous()?, &op)
+    }
+
+    /// `W_r` `[C, slots * N]` of a weight `W` `[N, slots * C]` (`W_r[c, l*N + o] = W[o, l*C + c]`),
+    /// for [`Self::apply_slot_first_regrouped`].
+    pub fn regrouped_weight(&self, weight: &Tensor) -> Result<Tensor> {
+        let (n, width) = weight.dims2()?;
+        let slots = self.map.slots_out();
+        if slots == 0 || !width.is_multiple_of(slots) {
+            candle_core::bail!(
+                "slot-first gather-linear: weight {:?} does not split into {slots} slots",
+                weight.dims()
+            );
+        }
+        let channels = width / slots;
+        let w = weight.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let w_r = regroup(&w, channels, n, slots);
+        Tensor::from_vec(w_r, (channels, slots * n), weight.device())
+    }
+
+    fn slot_first_op(&self, activation: Activation, regrouped: bool) -> SlotFirstOp {
         let pre = self.pre.as_ref().map(|(pre, _)| pre.clone());
         let composed = self
             .composed
             .get_or_init(|| Arc::new(Composed::new(&self.map, pre.as_deref())))
             .clone();
-        let op = SlotFirstOp {
+        SlotFirstOp {
             map: self.map.clone(),
             pre,
             composed,
             activation,
-        };
-        x.contiguous()?
-            .apply_op3_no_bwd(&weight.contiguous()?, &bias.contiguous()?, &op)
+            regrouped,
+        }
     }
 }
 
@@ -118,6 +156,8 @@ struct SlotFirstOp {
     pre: Option<Arc<RowMap>>,
     composed: Arc<Composed>,
     activation: Activation,
+    /// The weight operand is `W_r` `[C, slots * N]` ([`GatherLinear::regrouped_weight`]), not `W`.
+    regrouped: bool,
 }
 
 /// A gather composed with its one-slot pre-map (if any), flattened: per output row, the
@@ -182,10 +222,23 @@ impl CustomOp3 for SlotFirstOp {
     ) -> Result<(CpuStorage, Shape)> {
         let [x, w, bias] = f32_inputs(self.name(), [(s1, l1), (s2, l2), (s3, l3)])?;
         let (batch, rows, channels) = batch_rows_width(self.name(), l1)?;
-        let (n, width) = l2.shape().dims2()?;
         let map = &*self.map;
         let rows_in = self.pre.as_ref().map_or(map.rows_in(), |pre| pre.rows_in());
         let slots = map.slots_out();
+        let (n, width) = match self.regrouped {
+            false => l2.shape().dims2()?,
+            true => {
+                let (c, slots_n) = l2.shape().dims2()?;
+                (slots_n / slots.max(1), c * slots)
+            }
+        };
+        let direct = direct_applies(self.pre.is_some(), channels, n);
+        if self.regrouped && (direct || n * slots != l2.dims()[1]) {
+            candle_core::bail!(
+                "slot-first gather-linear: a regrouped weight {:?} needs the products path with {slots} slots",
+                l2.dims()
+            );
+        }
         let per_row_bias = bias.len() == map.rows_out() * n && l3.dims().len() == 2;
         if rows != rows_in
             || self
@@ -209,7 +262,7 @@ impl CustomOp3 for SlotFirstOp {
             true => &bias[r * n..(r + 1) * n],
             false => bias,
         };
-        let y = match direct_applies(self.pre.is_some(), channels, n) {
+        let y = match direct {
             true => direct_conv::<3, 16>(
                 &self.composed,
                 map.rows_out(),
@@ -222,7 +275,15 @@ impl CustomOp3 for SlotFirstOp {
                 self.activation,
             )?,
             false => with_products_buffer(batch * rows * slots * n, |products| {
-                coarse_products(products, x, batch * rows, channels, w, n, slots)?;
+                let made;
+                let w_r = match self.regrouped {
+                    true => w,
+                    false => {
+                        made = regroup(w, channels, n, slots);
+                        made.as_slice()
+                    }
+                };
+                coarse_products(products, x, batch * rows, channels, w_r, slots * n)?;
                 Result::Ok(slot_gather(
                     &self.composed,
                     map.rows_out(),
@@ -251,17 +312,8 @@ fn direct_applies(has_pre: bool, channels: usize, n: usize) -> bool {
     !has_pre && (channels, n) == (16, 3)
 }
 
-/// `P = x @ W_r`, `[rows, slots * n]`, into `p` (whatever it held): `W_r[c, l*n + o] =
-/// W[o, l*channels + c]`, so row `r` holds `W_l x[r]` for every slot `l`.
-fn coarse_products(
-    p: &mut [f32],
-    x: &[f32],
-    rows: usize,
-    channels: usize,
-    w: &[f32],
-    n: usize,
-    slots: usize,
-) -> Result<()> {
+/// `W_r[c, l*n + o] = W[o, l*channels + c]` (`[channels, slots * n]`) of `W` `[n, slots * channels]`.
+fn regroup(w: &[f32], channels: usize, n: usize, slots: usize) -> Vec<f32> {
     let width = slots * n;
     let mut w_r = vec![0f32; channels * width];
     for o in 0..n {
@@ -271,6 +323,19 @@ fn coarse_products(
             }
         }
     }
+    w_r
+}
+
+/// `P = x @ W_r`, `[rows, width = slots * n]`, into `p` (whatever it held), for `W_r`
+/// ([`regroup`]) `[channels, width]`: row `r` holds `W_l x[r]` for every slot `l`.
+fn coarse_products(
+    p: &mut [f32],
+    x: &[f32],
+    rows: usize,
+    channels: usize,
+    w_r: &[f32],
+    width: usize,
+) -> Result<()> {
     // the GEMM overwrites P (beta 0), so a reused buffer's old values never reach it
     for_each_tile(
         &mut p[..rows * width],
@@ -284,7 +349,7 @@ fn coarse_products(
                 width,
                 false,
                 MatView::contiguous(lhs, tile.rows, channels),
-                MatView::contiguous(&w_r, channels, width),
+                MatView::contiguous(w_r, channels, width),
             )
         },
     )
@@ -866,6 +931,56 @@ mod tests {
         assert_eq!(values(&clean_conv), values(&conv()));
         super::super::tiles::poison_tile_scratch();
         assert_eq!(values(&clean_attention), values(&attend()));
+    }
+
+    #[test]
+    fn weights_prepared_once_give_the_same_bits_and_misfits_are_errors() {
+        let (h, x, w, bias) = small_up_conv();
+        let up = h.up_spiral(0);
+        // slot first: W regrouped once, against W regrouped in the call
+        let regrouped = up.regrouped_weight(&w).unwrap();
+        assert_eq!(regrouped.dims(), [4, up.map().slots_out() * 8]);
+        let per_call = up.apply_slot_first(&x, &w, &bias, Activation::Elu).unwrap();
+        let once = up
+            .apply_slot_first_regrouped(&x, &regrouped, &bias, Activation::Elu)
+            .unwrap();
+        assert_eq!(values(&per_call), values(&once));
+        // gather first: W^T made once, against W transposed in the call
+        let w_t = super::super::transposed_weight(&w).unwrap();
+        assert_eq!(w_t.dims(), [w.dim(1).unwrap(), 8]);
+        let per_call = up.apply(&x, &w, &bias, Activation::None).unwrap();
+        let once = up
+            .apply_transposed(&x, &w_t, &bias, Activation::None)
+            .unwrap();
+        assert_eq!(values(&per_call), values(&once));
+        // a weight as stored where the regrouped one belongs (or one of the wrong channels)
+        assert!(
+            up.apply_slot_first_regrouped(&x, &w, &bias, Activation::Elu)
+                .is_err()
+        );
+        let narrow = x.narrow(2, 0, 3).unwrap();
+        assert!(
+            up.apply_slot_first_regrouped(&narrow, &regrouped, &bias, Activation::Elu)
+                .is_err()
+        );
+        // the direct path (16 channels to 3, no pre-map) takes no regrouped weight
+        let level = h.level(0);
+        let map =
+            RowMap::spiral_gather(level.spirals(), level.vertex_count(), level.len()).unwrap();
+        let spiral = GatherLinear::new(map).unwrap();
+        let dev = Device::Cpu;
+        let (rows, slots) = (level.vertex_count(), level.len());
+        let x16 = Tensor::randn(0f32, 1.0, (1, rows, 16), &dev).unwrap();
+        let w3 = Tensor::randn(0f32, 1.0, (3, slots * 16), &dev).unwrap();
+        let b3 = Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap();
+        let direct_r = spiral.regrouped_weight(&w3).unwrap();
+        assert!(
+            spiral
+                .apply_slot_first_regrouped(&x16, &direct_r, &b3, Activation::None)
+                .is_err()
+        );
+        let ragged = w3.narrow(1, 0, slots * 16 - 3).unwrap();
+        assert!(spiral.regrouped_weight(&ragged).is_err());
     }
 
     #[test]
