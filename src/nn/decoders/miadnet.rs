@@ -1130,7 +1130,7 @@ impl MiadNet {
                 let (frames, vertices, _) = x.dims3()?;
                 let d = f_en.dim(1)?;
                 let rows = x.reshape((frames * vertices, c_de))?;
-                let attention = tracing::trace_span!("decode.attention").entered();
+                let attention = tracing::trace_span!("decode.attention", level).entered();
                 let joined = match self.frozen {
                     // inference: W_q^T made contiguous (the product packed its strided
                     // columns one float at a time), the attended rows written beside x
@@ -1175,7 +1175,7 @@ impl MiadNet {
             (LevelWeights::Transposed { conv: w_t, query_t }, join) => {
                 let joined = match (join, query_t) {
                     (Join::Attention(_), Some(wq_t)) => {
-                        let _attention = tracing::trace_span!("decode.attention").entered();
+                        let _attention = tracing::trace_span!("decode.attention", level).entered();
                         let up;
                         let x = if upsample {
                             up = self.hierarchy.up(level).forward(x)?;

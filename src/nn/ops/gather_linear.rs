@@ -51,6 +51,10 @@ fn gather_matmul_with(
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
+    let threads = rayon::current_num_threads();
+    if total < FEW_ROWS && threads > 1 && n >= 2 * MIN_BLOCK_COLUMNS {
+        return gather_matmul_by_columns(map, x, batch, channels, k, epilogue, threads);
+    }
     let rows_per_tile = forward_tile_rows(tile_rows(width, total), total);
     new_tiled_output(
         total,
@@ -67,6 +71,59 @@ fn gather_matmul_with(
             })
         },
     )
+}
+
+/// Output rows below which [`gather_matmul_with`] splits the product by output columns (a
+/// coarse level at batch 1: 27 or 105 rows). Split by rows, every thread's GEMM packed the
+/// whole right-hand side (level 4's `W^T` is 0.9 MB) for a dozen rows.
+const FEW_ROWS: usize = 128;
+
+/// The narrowest column block of [`gather_matmul_by_columns`].
+const MIN_BLOCK_COLUMNS: usize = 16;
+
+/// [`gather_matmul_with`] for few rows: the rows gathered once, the product in one block of
+/// output columns per thread (each packs its share of `k`), the epilogue over the whole result.
+fn gather_matmul_by_columns(
+    map: &RowMap,
+    x: &[f32],
+    batch: usize,
+    channels: usize,
+    k: MatView,
+    epilogue: impl Fn(usize, &mut [f32]) + Sync + Send,
+    threads: usize,
+) -> Result<Vec<f32>> {
+    let n = k.cols;
+    let width = map.slots_out() * channels;
+    let total = batch * map.rows_out();
+    let mut gathered = vec![0f32; total * width];
+    map.gather_rows(x, channels, 0, total, &mut gathered);
+    let lhs = MatView::contiguous(&gathered, total, width);
+    let block = n.div_ceil(threads).next_multiple_of(MIN_BLOCK_COLUMNS);
+    let blocks: Vec<Vec<f32>> = (0..n.div_ceil(block))
+        .into_par_iter()
+        .map(|b| {
+            let (j0, nb) = (b * block, block.min(n - b * block));
+            let rhs = MatView {
+                data: &k.data[j0 * k.cs..],
+                rows: k.rows,
+                cols: nb,
+                rs: k.rs,
+                cs: k.cs,
+            };
+            let mut dst = vec![0f32; total * nb];
+            sgemm(&mut dst, nb, false, lhs, rhs)?;
+            Ok(dst)
+        })
+        .collect::<Result<_>>()?;
+    let mut y = Vec::with_capacity(total * n);
+    for r in 0..total {
+        for b in &blocks {
+            let nb = b.len() / total;
+            y.extend_from_slice(&b[r * nb..(r + 1) * nb]);
+        }
+    }
+    epilogue(0, &mut y);
+    Ok(y)
 }
 
 /// `sum over rows r of M(x)[r]^T g[r]`: `[slots_out * channels, n]`, for `g` `[B*rows_out, n]`.

@@ -335,3 +335,33 @@ fn bad_hierarchies_are_rejected() {
         Err(HierarchyError::Count { .. })
     ));
 }
+
+#[test]
+fn few_rows_split_by_output_columns_match_the_reference() {
+    // 2 x 30 rows: fewer than the row tiles' floor, so the product runs per block of output
+    // columns (3 threads: blocks of 16, 16 and 8 of the 40 columns)
+    let (h, _) = MeshHierarchy::grid(6, 5, &[7]).unwrap();
+    let map = VarMap::new();
+    let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+    let conv = SpiralConv::new(vb, h.level(0).clone(), 5, 40, true).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (2, 30, 5), &Device::Cpu).unwrap();
+    let bias = Tensor::randn(0f32, 1.0, 40, &Device::Cpu).unwrap();
+    map.data().lock().unwrap()["bias"].set(&bias).unwrap();
+    let reference = conv.forward_reference(&x).unwrap();
+    let w_t = conv.transposed_weight().unwrap();
+    for threads in [1, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let (fused, once) = pool.install(|| {
+            (
+                conv.forward(&x).unwrap(),
+                conv.forward_transposed(&x, &w_t).unwrap(),
+            )
+        });
+        assert_eq!(fused.dims(), [2, 30, 40]);
+        assert!(max_abs_diff(&reference, &fused) < 1e-5, "{threads} threads");
+        assert!(max_abs_diff(&reference, &once) < 1e-5, "{threads} threads");
+    }
+}
