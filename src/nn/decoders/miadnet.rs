@@ -1119,17 +1119,9 @@ impl MiadNet {
                 }
             }
             (Join::Attention(wq), _) => {
-                let up;
-                let x = if upsample {
-                    up = self.hierarchy.up(level).forward(x)?;
-                    &up
-                } else {
-                    x
-                };
-                let f_en = features.levels[level].squeeze(0)?; // [V, d]
-                let (frames, vertices, _) = x.dims3()?;
+                let (rows, f_en, (frames, vertices)) =
+                    self.attention_rows(level, x, upsample, features)?;
                 let d = f_en.dim(1)?;
-                let rows = x.reshape((frames * vertices, c_de))?;
                 let attention = tracing::trace_span!("decode.attention", level).entered();
                 let joined = match self.frozen {
                     // inference: W_q^T made contiguous (the product packed its strided
@@ -1175,20 +1167,12 @@ impl MiadNet {
             (LevelWeights::Transposed { conv: w_t, query_t }, join) => {
                 let joined = match (join, query_t) {
                     (Join::Attention(_), Some(wq_t)) => {
+                        let (rows, f_en, (frames, vertices)) =
+                            self.attention_rows(level, x, upsample, features)?;
                         let _attention = tracing::trace_span!("decode.attention", level).entered();
-                        let up;
-                        let x = if upsample {
-                            up = self.hierarchy.up(level).forward(x)?;
-                            &up
-                        } else {
-                            x
-                        };
-                        let f_en = features.levels[level].squeeze(0)?; // [V, d]
-                        let (frames, vertices, c_de) = x.dims3()?;
-                        let rows = x.reshape((frames * vertices, c_de))?;
                         let q = rows.matmul(wq_t)?; // [T*V, d]
                         let joined = cross_attention_joined(&rows, &q, &f_en)?;
-                        joined.reshape((frames, vertices, c_de + f_en.dim(1)?))?
+                        joined.reshape((frames, vertices, rows.dim(1)? + f_en.dim(1)?))?
                     }
                     (Join::None, None) if !upsample => x.clone(),
                     _ => return self.generator_level(level, x, upsample, features),
@@ -1197,6 +1181,28 @@ impl MiadNet {
             }
             _ => self.generator_level(level, x, upsample, features),
         }
+    }
+
+    /// What an attention level attends from: `x` (up-sampled when `upsample`) as rows
+    /// `[T*V, C]`, the level's identity features `F_en` `[V, d]`, and `(T, V)`.
+    fn attention_rows(
+        &self,
+        level: usize,
+        x: &Tensor,
+        upsample: bool,
+        features: &IdentityFeatures,
+    ) -> Result<(Tensor, Tensor, (usize, usize))> {
+        let x = match upsample {
+            true => self.hierarchy.up(level).forward(x)?,
+            false => x.clone(),
+        };
+        let f_en = features.levels[level].squeeze(0)?;
+        let (frames, vertices, c_de) = x.dims3()?;
+        Ok((
+            x.reshape((frames * vertices, c_de))?,
+            f_en,
+            (frames, vertices),
+        ))
     }
 
     /// A skip-joined conv's whole per-vertex bias at `level` (`c_x` decoder channels): the
