@@ -310,8 +310,9 @@ pub struct MiadNet {
 }
 
 /// The operands a frozen decode derives from the weights alone, made once rather than in every
-/// call (at batch 1 the convs' weight transposes and regroupings were about a twentieth of a
-/// call's samples): per decoder level, what its conv (and attention) needs.
+/// call (at batch 1, making the convs' transposed and regrouped weights into fresh buffers in
+/// every call cost about a quarter of the call): per decoder level, what its conv (and
+/// attention) needs. A snapshot: a frozen model's weights are not meant to change.
 #[derive(Debug)]
 struct InferenceWeights {
     levels: Vec<LevelWeights>,
