@@ -1605,29 +1605,43 @@ mod tests {
     #[test]
     fn a_frozen_models_operands_made_once_decode_the_same_bits_as_per_call() {
         let (h, pos) = hierarchy();
-        for variant in [Variant::S2d, Variant::Miad] {
-            let (model, _vars) = MiadNet::fresh(small_config(variant), h.clone()).unwrap();
+        // per level, finest first: U slot-first regrouped, T gather-first transposed, P per call
+        for (variant, attention_max_vertices, kinds, joined) in [
+            // slot-first levels and a gather-first top
+            (Variant::S2d, 50, "UUUT", 0),
+            // a skip-joined level 0, attention levels above
+            (Variant::Miad, 50, "UTTT", 1),
+            // skip joins only: the top one without up-sampling stays per call
+            (Variant::Miad, 0, "UUUP", 4),
+        ] {
+            let config = MiadConfig {
+                attention_max_vertices,
+                ..small_config(variant)
+            };
+            let (model, _vars) = MiadNet::fresh(config, h.clone()).unwrap();
             let frozen = model.frozen();
             let (neutral, lm0, delta) = inputs(3, &pos);
             let feats = frozen.encode(&neutral).unwrap();
             let once = frozen.decode(&feats, &delta, &lm0).unwrap();
-            // the operands were made, of both kinds (S2d: slot-first levels and a gather-first
-            // top; Miad: a skip-joined level 0 and attention levels above)
             let made = frozen
                 .inference
                 .get()
                 .expect("made on the first frozen decode");
-            let kinds = |f: fn(&LevelWeights) -> bool| made.levels.iter().filter(|l| f(l)).count();
-            assert!(
-                kinds(|l| matches!(l, LevelWeights::UpRegrouped(_))) >= 1,
+            let made_kinds: String = made
+                .levels
+                .iter()
+                .map(|l| match l {
+                    LevelWeights::UpRegrouped(_) => 'U',
+                    LevelWeights::Transposed { .. } => 'T',
+                    LevelWeights::PerCall => 'P',
+                })
+                .collect();
+            assert_eq!(made_kinds, kinds, "{variant}");
+            assert_eq!(
+                feats.skip_biases.iter().flatten().count(),
+                joined,
                 "{variant}"
             );
-            assert!(
-                kinds(|l| matches!(l, LevelWeights::Transposed { .. })) >= 1,
-                "{variant}"
-            );
-            let joined = feats.skip_biases.iter().flatten().count();
-            assert_eq!(joined, usize::from(variant.uses_identity()), "{variant}");
             // the same model with every operand made per call, and no joined biases carried
             let mut per_call = frozen.clone();
             per_call.inference = Arc::new(OnceLock::from(Arc::new(InferenceWeights {
