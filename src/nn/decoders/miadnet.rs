@@ -1110,10 +1110,7 @@ impl MiadNet {
             (Join::None, Some(map)) => up(x, map, None)?,
             (Join::None, None) => conv.forward(x)?,
             (Join::Skip, up_spiral) => {
-                let identity = match features.skip_parts.get(level) {
-                    Some(Some(part)) => part.clone(),
-                    _ => conv.linear_part(&features.levels[level], c_de..conv.in_channels())?,
-                };
+                let identity = self.skip_part(level, c_de, features)?;
                 match up_spiral {
                     Some(map) => up(x, map, Some(&identity))?,
                     None => conv.forward_joined(x, &identity)?,
@@ -1212,12 +1209,18 @@ impl MiadNet {
         if let Some(Some(bias)) = features.skip_biases.get(level) {
             return Ok(bias.clone());
         }
+        let part = self.skip_part(level, c_x, features)?;
+        Ok(self.decoder[level].joined_bias(&part)?)
+    }
+
+    /// A skip-joined conv's identity share at `level` (`c_x` decoder channels before the
+    /// identity ones): the one the features carry, else computed now.
+    fn skip_part(&self, level: usize, c_x: usize, features: &IdentityFeatures) -> Result<Tensor> {
+        if let Some(Some(part)) = features.skip_parts.get(level) {
+            return Ok(part.clone());
+        }
         let conv = &self.decoder[level];
-        let part = match features.skip_parts.get(level) {
-            Some(Some(part)) => part.clone(),
-            _ => conv.linear_part(&features.levels[level], c_x..conv.in_channels())?,
-        };
-        Ok(conv.joined_bias(&part)?)
+        Ok(conv.linear_part(&features.levels[level], c_x..conv.in_channels())?)
     }
 
     /// `lambda * MLP_n(lm0)` (`[1, z]`) of the landmark decomposition: the one `features` carry
