@@ -17,7 +17,8 @@ use super::gather::{Gather, RowMap, RowMapError};
 use super::gemm::{MatView, sgemm};
 use super::tiles::{grouped_sum, new_tiled_output, with_tile_scratch};
 use super::{
-    FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows, transposed,
+    FLOATS_PER_TASK, batch_rows_width, f32_inputs, f32_slice, forward_tile_rows, rows_side_by_side,
+    transposed,
 };
 
 /// Target size (f32 values) of one gathered tile: a few hundred KiB, inside L2.
@@ -95,33 +96,29 @@ fn gather_matmul_by_columns(
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
-    let mut gathered = vec![0f32; total * width];
-    map.gather_rows(x, channels, 0, total, &mut gathered);
-    let lhs = MatView::contiguous(&gathered, total, width);
     let block = n.div_ceil(threads).next_multiple_of(MIN_BLOCK_COLUMNS);
-    let blocks: Vec<Vec<f32>> = (0..n.div_ceil(block))
-        .into_par_iter()
-        .map(|b| {
-            let (j0, nb) = (b * block, block.min(n - b * block));
-            let rhs = MatView {
-                data: &k.data[j0 * k.cs..],
-                rows: k.rows,
-                cols: nb,
-                rs: k.rs,
-                cs: k.cs,
-            };
-            let mut dst = vec![0f32; total * nb];
-            sgemm(&mut dst, nb, false, lhs, rhs)?;
-            Ok(dst)
-        })
-        .collect::<Result<_>>()?;
-    let mut y = Vec::with_capacity(total * n);
-    for r in 0..total {
-        for b in &blocks {
-            let nb = b.len() / total;
-            y.extend_from_slice(&b[r * nb..(r + 1) * nb]);
-        }
-    }
+    // the gather writes every value of the scratch before the products read it
+    let blocks: Vec<Vec<f32>> = with_tile_scratch(total * width, |gathered| {
+        map.gather_rows(x, channels, 0, total, gathered);
+        let lhs = MatView::contiguous(gathered, total, width);
+        (0..n.div_ceil(block))
+            .into_par_iter()
+            .map(|b| {
+                let (j0, nb) = (b * block, block.min(n - b * block));
+                let rhs = MatView {
+                    data: &k.data[j0 * k.cs..],
+                    rows: k.rows,
+                    cols: nb,
+                    rs: k.rs,
+                    cs: k.cs,
+                };
+                let mut dst = vec![0f32; total * nb];
+                sgemm(&mut dst, nb, false, lhs, rhs)?;
+                Ok(dst)
+            })
+            .collect::<Result<_>>()
+    })?;
+    let mut y = rows_side_by_side(&blocks, total);
     epilogue(0, &mut y);
     Ok(y)
 }

@@ -56,6 +56,19 @@ fn forward_tile_rows(preferred: usize, total: usize) -> usize {
     preferred.min(total.div_ceil(threads).max(8)).max(1)
 }
 
+/// The `[rows, sum of widths]` matrix whose rows are the column blocks' rows side by side, in
+/// order (each block `[rows, width_b]`, row-major), appended row by row with no zeroed buffer.
+fn rows_side_by_side(blocks: &[Vec<f32>], rows: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(blocks.iter().map(Vec::len).sum());
+    for r in 0..rows {
+        for block in blocks {
+            let width = block.len() / rows;
+            out.extend_from_slice(&block[r * width..(r + 1) * width]);
+        }
+    }
+    out
+}
+
 /// Contiguous f32 data of a CPU storage, or an error naming the op.
 fn f32_slice<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
     match (storage, layout.contiguous_offsets()) {

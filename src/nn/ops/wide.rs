@@ -11,6 +11,7 @@ use candle_core::{Device, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
 use super::gemm::{MatView, sgemm, small_gemm, small_gemm_nt};
+use super::rows_side_by_side;
 
 /// Output columns per task: a block of one 100-row direction matrix is 200 KB.
 const BLOCK_COLUMNS: usize = 512;
@@ -129,15 +130,7 @@ pub fn wide_matmul(terms: &[Term], biases: &[(f32, &Tensor)]) -> Result<Tensor> 
             )
         })
         .collect::<Result<_>>()?;
-    // each output row is the blocks' rows side by side, appended in order (no zeroed buffer)
-    let mut out = Vec::with_capacity(rows * n);
-    for t in 0..rows {
-        for block in &blocks {
-            let width = block.len() / rows;
-            out.extend_from_slice(&block[t * width..(t + 1) * width]);
-        }
-    }
-    Tensor::from_vec(out, (rows, n), &Device::Cpu)
+    Tensor::from_vec(rows_side_by_side(&blocks, rows), (rows, n), &Device::Cpu)
 }
 
 /// One term's data: `lhs [rows, k]` and its right-hand side, row-major `[k, n]` or a linear
