@@ -4,8 +4,8 @@
 //! glibc's `malloc` returns large blocks 16 bytes past a page boundary, so a buffer of 16-float
 //! rows (the level-0 decoder output the output conv gathers, 64 bytes a row) had every row
 //! across two cache lines, and each gathered row cost two line fetches instead of one. A decode
-//! with every allocation of [`LINE_ALIGNED_FROM`] bytes or more aligned to 64 bytes took about
-//! 3% less time per frame at batch 8 (paired calls in one process, docs/performance.md). Small
+//! with every allocation of [`LINE_ALIGNED_FROM`] bytes or more aligned to 64 bytes took 1.8 to
+//! 2.5% less time per frame at batch 8 (paired calls in one process, docs/performance.md). Small
 //! allocations are left as they are.
 
 use std::alloc::{GlobalAlloc, Layout, System};
