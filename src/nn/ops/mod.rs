@@ -16,6 +16,8 @@
 //!   family whose variants are the closures they pass.
 //! - [`wide`]: [`wide_matmul`], sums of few-row, many-column products (the linear prior's
 //!   directions, the MLP's output layer) split by column blocks across the threads.
+//! - [`panels`]: [`Panels`], a frozen matrix stored by column panels, and [`panel_matmul`], the
+//!   few-row products that stream it (a frozen model's prior directions and MLP output layer).
 //! - [`softmax`]: [`softmax_last_dim`] with a backward pass, and the row softmax the attention
 //!   uses.
 //! - [`fast_math`]: the branch-free `exp` and ELU of the activations and the softmax, which
@@ -30,6 +32,7 @@ pub mod fast_math;
 pub mod gather;
 pub mod gather_linear;
 pub mod gemm;
+pub mod panels;
 pub mod slot_first;
 pub mod softmax;
 mod tiles;
@@ -38,6 +41,7 @@ pub mod wide;
 pub use attention::{cross_attention, cross_attention_joined};
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
 pub use gather_linear::{Activation, GatherLinear, transposed_weight};
+pub use panels::{Panels, panel_matmul, panels_pay};
 pub use softmax::softmax_last_dim;
 pub use wide::{Term, wide_matmul};
 

@@ -1,0 +1,573 @@
+//! Frozen matrices stored as column panels, and the few-row products that stream them (the
+//! linear prior's direction matrices and the landmark MLP's output layer at inference).
+//!
+//! Multiplied by a frame or a few, a `[K, N]` matrix is read once from memory and little else
+//! is done with it: the product runs as fast as the matrix streams in. Row-major, a block of
+//! output columns reads `K` short runs far apart (the prior's: 2 KB runs 80 KB apart), which
+//! the hardware prefetchers follow badly. As panels of [`PANEL`] columns, each panel's
+//! `[K, PANEL]` values contiguous and the panels in column order, a block of output columns is
+//! one sequential run. The panels are made once: when a frozen model makes its inference
+//! operands, or when a frozen model encodes a neutral.
+//!
+//! Every output value is its bias plus the products in term and `k` order, one fused
+//! multiply-add at a time, however many rows are computed together: a frame's result does not
+//! depend on the frames decoded beside it, nor on the thread count. (The decoder multiplies 2,
+//! 3 and more than 16 frames row-major: [`panels_pay`].)
+
+use std::sync::Arc;
+
+use candle_core::{Device, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
+
+use super::rows_side_by_side;
+
+/// Columns per panel: one frame's sums of a whole panel fit in eight 8-lane registers.
+pub const PANEL: usize = 64;
+/// Panels per task: 512 output columns (a 100-row block of the prior's directions is 200 KB).
+const PANELS_PER_TASK: usize = 8;
+/// Most rows computed together: each panel vector loaded serves up to six frames (six rows
+/// of sixteen columns are twelve 8-lane sums, the most that leave registers for the operands).
+const ROW_GROUP: usize = 6;
+/// A cache line, in f32 values: the panels start on one.
+const LINE_FLOATS: usize = 16;
+
+/// Whether `rows` rows multiply faster from panels than row-major through
+/// [`super::wide_matmul`]: 1 row, and 4 to 16. At 2 and 3 rows the row-major unpacked kernel
+/// streamed the shipped prior's directions faster (`examples/panel_bench`, matrices from
+/// memory: 0.84 to 0.94 ms against 0.91 to 1.06 at 2 rows); past 16 `wide_matmul` runs the
+/// packed GEMM, and a 32-frame decode was slower from panels (`fc4dfs bench --quick`, six
+/// alternating runs: a median 9% more time per frame).
+pub fn panels_pay(rows: usize) -> bool {
+    rows == 1 || (4..=16).contains(&rows)
+}
+
+/// A `[K, N]` matrix as panels of [`PANEL`] columns (the last one zero-padded), each panel
+/// `[K, PANEL]` row-major and contiguous, starting on a cache line. Cheap to clone.
+#[derive(Clone)]
+pub struct Panels {
+    data: Arc<Vec<f32>>,
+    start: usize,
+    k: usize,
+    n: usize,
+}
+
+impl std::fmt::Debug for Panels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Panels")
+            .field("k", &self.k)
+            .field("n", &self.n)
+            .finish()
+    }
+}
+
+impl Panels {
+    /// A row-major `[K, N]` matrix (any layout; it is read as its logical values).
+    pub fn from_rows(m: &Tensor) -> Result<Self> {
+        let (k, n) = m.dims2()?;
+        let values = m.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Self::build(k, n, |row, col| values[row * n + col]))
+    }
+
+    /// A linear layer's weight `W [N, K]` as the panels of `W^T [K, N]`.
+    pub fn from_linear_weight(w: &Tensor) -> Result<Self> {
+        let (n, k) = w.dims2()?;
+        let values = w.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Self::build(k, n, |row, col| values[col * k + row]))
+    }
+
+    fn build(k: usize, n: usize, value: impl Fn(usize, usize) -> f32) -> Self {
+        let count = n.div_ceil(PANEL);
+        let mut data = vec![0f32; count * k * PANEL + LINE_FLOATS];
+        let start = data.as_ptr().align_offset(LINE_FLOATS * 4).min(LINE_FLOATS);
+        for p in 0..count {
+            let panel = &mut data[start + p * k * PANEL..start + (p + 1) * k * PANEL];
+            let columns = PANEL.min(n - p * PANEL);
+            for (row, out) in panel.chunks_exact_mut(PANEL).enumerate() {
+                for (c, o) in out[..columns].iter_mut().enumerate() {
+                    *o = value(row, p * PANEL + c);
+                }
+            }
+        }
+        Self {
+            data: Arc::new(data),
+            start,
+            k,
+            n,
+        }
+    }
+
+    /// `(K, N)`.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.k, self.n)
+    }
+
+    fn count(&self) -> usize {
+        self.n.div_ceil(PANEL)
+    }
+
+    /// Panel `p`'s `[K, PANEL]` values.
+    fn panel(&self, p: usize) -> &[f32] {
+        let len = self.k * PANEL;
+        &self.data[self.start + p * len..self.start + (p + 1) * len]
+    }
+}
+
+/// `sum_i lhs_i @ M_i + sum_j scale_j * bias_j` as a `[T, N]` tensor: each `lhs_i [T, K_i]`
+/// with its matrix `M_i [K_i, N]` as [`Panels`], each bias `[N]` or `[1, N]`. Computed per
+/// block of output columns across the threads; no gradient.
+pub fn panel_matmul(terms: &[(&Tensor, &Panels)], biases: &[(f32, &Tensor)]) -> Result<Tensor> {
+    let Some((first, m0)) = terms.first() else {
+        candle_core::bail!("panel matmul: no terms");
+    };
+    let rows = first.dims2()?.0;
+    let n = m0.n;
+    for (lhs, m) in terms {
+        let (t, k) = lhs.dims2()?;
+        if t != rows || m.dims() != (k, n) {
+            candle_core::bail!(
+                "panel matmul: {:?} @ panels {:?} does not give [{rows}, {n}]",
+                lhs.dims(),
+                m.dims()
+            );
+        }
+    }
+    for (_, b) in biases {
+        if b.elem_count() != n {
+            candle_core::bail!("panel matmul: bias {:?} is not [{n}]", b.dims());
+        }
+    }
+    let lhs: Vec<Tensor> = terms
+        .iter()
+        .map(|(l, _)| l.contiguous())
+        .collect::<Result<_>>()?;
+    let bias: Vec<Tensor> = biases
+        .iter()
+        .map(|(_, b)| b.contiguous())
+        .collect::<Result<_>>()?;
+    let guards: Vec<_> = lhs
+        .iter()
+        .chain(&bias)
+        .map(|t| t.storage_and_layout())
+        .collect();
+    let slices: Vec<&[f32]> = guards
+        .iter()
+        .map(|(s, l)| f32_data(s, l))
+        .collect::<Result<_>>()?;
+    let (lhs_data, bias_data) = slices.split_at(terms.len());
+    let products: Vec<Product> = terms
+        .iter()
+        .zip(lhs_data)
+        .map(|((_, m), &lhs)| Product { lhs, panels: m })
+        .collect();
+    let scaled: Vec<(f32, &[f32])> = biases
+        .iter()
+        .zip(bias_data)
+        .map(|((s, _), &d)| (*s, d))
+        .collect();
+    let kernel = Kernel::detect();
+    let count = m0.count();
+    let blocks: Vec<Vec<f32>> = (0..count.div_ceil(PANELS_PER_TASK))
+        .into_par_iter()
+        .map(|task| {
+            let p0 = task * PANELS_PER_TASK;
+            let panels = p0..(p0 + PANELS_PER_TASK).min(count);
+            task_block(kernel, &products, &scaled, rows, n, panels)
+        })
+        .collect();
+    Tensor::from_vec(rows_side_by_side(&blocks, rows), (rows, n), &Device::Cpu)
+}
+
+/// One term of a [`panel_matmul`]: its left-hand rows `[T, K]` and its panels.
+struct Product<'a> {
+    lhs: &'a [f32],
+    panels: &'a Panels,
+}
+
+/// The instruction set the panel products run in, detected once per call.
+#[derive(Debug, Clone, Copy)]
+enum Kernel {
+    #[cfg(target_arch = "x86_64")]
+    Avx2Fma,
+    Scalar,
+}
+
+impl Kernel {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return Self::Avx2Fma;
+        }
+        Self::Scalar
+    }
+
+    /// `sums[r] += lhs[r] @ panel` for each of up to [`ROW_GROUP`] rows.
+    fn accumulate(self, sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (detected)
+            Self::Avx2Fma => unsafe { avx2::rows(sums, lhs, panel) },
+            Self::Scalar => {
+                for (s, l) in sums.iter_mut().zip(lhs) {
+                    for (m, &x) in panel.chunks_exact(PANEL).zip(*l) {
+                        for (s, &m) in s.iter_mut().zip(m) {
+                            *s = x.mul_add(m, *s);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Row groups of at most [`ROW_GROUP`] rows, as even as they can be (8 rows: 4 and 4).
+fn row_groups(rows: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
+    let count = rows.div_ceil(ROW_GROUP).max(1);
+    (0..count).map(move |g| g * rows / count..(g + 1) * rows / count)
+}
+
+/// Output columns of `panels` for every row, `[rows, width]`.
+fn task_block(
+    kernel: Kernel,
+    products: &[Product],
+    biases: &[(f32, &[f32])],
+    rows: usize,
+    n: usize,
+    panels: std::ops::Range<usize>,
+) -> Vec<f32> {
+    let first_col = panels.start * PANEL;
+    let width = (panels.end * PANEL).min(n) - first_col;
+    let mut out = vec![0f32; rows * width];
+    for p in panels {
+        let col0 = p * PANEL;
+        let columns = PANEL.min(n - col0);
+        let bias = panel_bias(biases, col0, columns);
+        for group in row_groups(rows) {
+            let mut sums = [bias; ROW_GROUP];
+            let sums = &mut sums[..group.len()];
+            for product in products {
+                let k = product.panels.k;
+                let lhs: Vec<&[f32]> = group
+                    .clone()
+                    .map(|r| &product.lhs[r * k..(r + 1) * k])
+                    .collect();
+                kernel.accumulate(sums, &lhs, product.panels.panel(p));
+            }
+            for (r, s) in group.zip(sums.iter()) {
+                let at = r * width + col0 - first_col;
+                out[at..at + columns].copy_from_slice(&s[..columns]);
+            }
+        }
+    }
+    out
+}
+
+/// The biases' sum over a panel's columns (zero past the matrix's last column).
+fn panel_bias(biases: &[(f32, &[f32])], col0: usize, columns: usize) -> [f32; PANEL] {
+    let mut bias = [0f32; PANEL];
+    for (scale, b) in biases {
+        for (o, &v) in bias.iter_mut().zip(&b[col0..col0 + columns]) {
+            *o += scale * v;
+        }
+    }
+    bias
+}
+
+/// The panel products in AVX2 with FMA: the same fused multiply-adds, in the same order, as
+/// the scalar kernel.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::PANEL;
+
+    /// Panel rows ahead of the one multiplied whose lines are prefetched.
+    const AHEAD: usize = 16;
+
+    /// `sums[r] += lhs[r] @ panel` for each row (one to six rows; more go one at a time).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn rows(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
+        match lhs.len().min(sums.len()) {
+            1 => one_row(&mut sums[0], lhs[0], panel),
+            2 => strips::<2>(sums, lhs, panel),
+            3 => strips::<3>(sums, lhs, panel),
+            4 => strips::<4>(sums, lhs, panel),
+            5 => strips::<5>(sums, lhs, panel),
+            6 => strips::<6>(sums, lhs, panel),
+            _ => {
+                for (s, l) in sums.iter_mut().zip(lhs) {
+                    one_row(s, l, panel);
+                }
+            }
+        }
+    }
+
+    /// `sums += lhs @ panel` for one row, its 64 sums in eight registers.
+    #[target_feature(enable = "avx2,fma")]
+    fn one_row(sums: &mut [f32; PANEL], lhs: &[f32], panel: &[f32]) {
+        let k = lhs.len().min(panel.len() / PANEL);
+        let s = sums.as_mut_ptr();
+        // SAFETY: every read is of `panel[kk * PANEL..(kk + 1) * PANEL]` or `lhs[kk]` with
+        // `kk < k`, or of `sums`; prefetches of addresses past the panel do not fault
+        unsafe {
+            let mut acc: [__m256; 8] = std::array::from_fn(|v| _mm256_loadu_ps(s.add(8 * v)));
+            for kk in 0..k {
+                let row = panel.as_ptr().add(kk * PANEL);
+                prefetch_row(row.wrapping_add(AHEAD * PANEL));
+                let x = _mm256_set1_ps(*lhs.get_unchecked(kk));
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(x, _mm256_loadu_ps(row.add(8 * v)), *a);
+                }
+            }
+            for (v, a) in acc.iter().enumerate() {
+                _mm256_storeu_ps(s.add(8 * v), *a);
+            }
+        }
+    }
+
+    /// `sums[r] += lhs[r] @ panel` for the first `R` rows (`sums` and `lhs` hold at least
+    /// `R`), 16 columns at a time: `2R` registers of sums, each panel vector loaded once for
+    /// the `R` rows. The first strip prefetches whole panel rows ahead and every strip a
+    /// quarter of the next panel (the panels lie in column order, each `K * PANEL` long).
+    #[target_feature(enable = "avx2,fma")]
+    fn strips<const R: usize>(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
+        let (sums, lhs) = (&mut sums[..R], &lhs[..R]);
+        let k = lhs
+            .iter()
+            .map(|l| l.len())
+            .fold(panel.len() / PANEL, usize::min);
+        let x: [*const f32; R] = std::array::from_fn(|r| lhs[r].as_ptr());
+        for col in (0..PANEL).step_by(16) {
+            // SAFETY: as in `one_row`, with `col + 16 <= PANEL` and `r < R`
+            unsafe {
+                let mut acc: [[__m256; 2]; R] = std::array::from_fn(|r| {
+                    let s = sums[r].as_ptr().add(col);
+                    [_mm256_loadu_ps(s), _mm256_loadu_ps(s.add(8))]
+                });
+                for kk in 0..k {
+                    let row = panel.as_ptr().add(kk * PANEL + col);
+                    if col == 0 {
+                        prefetch_row(row.wrapping_add(AHEAD * PANEL));
+                    }
+                    // a quarter of the next panel per strip, so that memory keeps streaming
+                    // while the later strips compute from cache
+                    let next = row.wrapping_add(k * PANEL);
+                    _mm_prefetch::<_MM_HINT_T1>(next.cast());
+                    let (m0, m1) = (_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8)));
+                    for (a, x) in acc.iter_mut().zip(&x) {
+                        let x = _mm256_set1_ps(*x.add(kk));
+                        a[0] = _mm256_fmadd_ps(x, m0, a[0]);
+                        a[1] = _mm256_fmadd_ps(x, m1, a[1]);
+                    }
+                }
+                for (a, s) in acc.iter().zip(sums.iter_mut()) {
+                    let s = s.as_mut_ptr().add(col);
+                    _mm256_storeu_ps(s, a[0]);
+                    _mm256_storeu_ps(s.add(8), a[1]);
+                }
+            }
+        }
+    }
+
+    /// Asks for the four lines of one panel row.
+    #[inline(always)]
+    fn prefetch_row(row: *const f32) {
+        for line in 0..PANEL / 16 {
+            // SAFETY: a prefetch never faults, whatever the address
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(16 * line).cast()) };
+        }
+    }
+}
+
+/// The f32 data of a contiguous CPU tensor's storage.
+fn f32_data<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
+    match storage {
+        Storage::Cpu(cpu) => super::f32_slice("panel matmul", cpu, layout),
+        _ => candle_core::bail!("panel matmul: only CPU tensors are supported"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn randn(shape: (usize, usize)) -> Tensor {
+        Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    /// `sum lhs_i @ m_i + sum s_j b_j` in f64, `[T * N]`.
+    fn reference(terms: &[(&Tensor, &Tensor)], biases: &[(f32, &Tensor)]) -> Vec<f64> {
+        let (t, n) = (terms[0].0.dim(0).unwrap(), terms[0].1.dim(1).unwrap());
+        let mut out = vec![0f64; t * n];
+        for (s, b) in biases {
+            let b = values(b);
+            for (i, o) in out.iter_mut().enumerate() {
+                *o += f64::from(*s) * f64::from(b[i % n]);
+            }
+        }
+        for (lhs, m) in terms {
+            let (k, lhs, m) = (lhs.dim(1).unwrap(), values(lhs), values(m));
+            for (i, o) in out.iter_mut().enumerate() {
+                let (r, j) = (i / n, i % n);
+                *o += (0..k)
+                    .map(|kk| f64::from(lhs[r * k + kk]) * f64::from(m[kk * n + j]))
+                    .sum::<f64>();
+            }
+        }
+        out
+    }
+
+    fn worst(got: &Tensor, want: &[f64]) -> f64 {
+        values(got)
+            .iter()
+            .zip(want)
+            .map(|(&g, &w)| (f64::from(g) - w).abs())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn panels_hold_the_matrix_by_columns_padded_with_zeros() {
+        let m = randn((3, 70));
+        let p = Panels::from_rows(&m).unwrap();
+        assert_eq!((p.dims(), p.count()), ((3, 70), 2));
+        let want = m.to_vec2::<f32>().unwrap();
+        for (row, values) in want.iter().enumerate() {
+            for (col, &v) in values.iter().enumerate() {
+                let panel = p.panel(col / PANEL);
+                assert_eq!(panel[row * PANEL + col % PANEL], v);
+            }
+            // past the last column
+            assert!(
+                p.panel(1)[row * PANEL + 6..(row + 1) * PANEL]
+                    .iter()
+                    .all(|&v| v == 0.0)
+            );
+        }
+        assert_eq!(p.panel(0).as_ptr().align_offset(64), 0, "starts on a line");
+        // a linear weight [N, K] is held as its transpose
+        let w = randn((70, 3));
+        let from_weight = Panels::from_linear_weight(&w).unwrap();
+        let from_transpose = Panels::from_rows(&w.t().unwrap()).unwrap();
+        assert_eq!(from_weight.dims(), (3, 70));
+        assert_eq!(from_weight.panel(1), from_transpose.panel(1));
+    }
+
+    #[test]
+    fn sums_of_products_and_biases_match_a_double_precision_reference() {
+        // widths that end mid-panel and span several tasks, odd depths, 1 to 13 rows (every
+        // group size of the kernels)
+        let shapes = [
+            (1, 7, 5, 70),
+            (2, 3, 4, 129),
+            (3, 100, 2, 1100),
+            (4, 1, 9, 64),
+            (5, 16, 16, 200),
+            (6, 40, 1, 513),
+            (9, 33, 17, 650),
+            (13, 20, 3, 90),
+        ];
+        for (t, k1, k2, n) in shapes {
+            let (l1, m1, l2, m2) = (
+                randn((t, k1)),
+                randn((k1, n)),
+                randn((t, k2)),
+                randn((k2, n)),
+            );
+            let (b1, b2) = (randn((1, n)), randn((1, n)).flatten_all().unwrap());
+            let (p1, p2) = (
+                Panels::from_rows(&m1).unwrap(),
+                Panels::from_rows(&m2).unwrap(),
+            );
+            let got = panel_matmul(&[(&l1, &p1), (&l2, &p2)], &[(0.5, &b1), (-2.0, &b2)]).unwrap();
+            assert_eq!(got.dims(), &[t, n]);
+            let want = reference(&[(&l1, &m1), (&l2, &m2)], &[(0.5, &b1), (-2.0, &b2)]);
+            let tolerance = 1e-5 * (k1 + k2) as f64;
+            assert!(
+                worst(&got, &want) < tolerance,
+                "{t}x{k1}+{k2}x{n}: {}",
+                worst(&got, &want)
+            );
+        }
+    }
+
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_rows_beside_it_or_the_threads() {
+        let (lhs, m, b) = (randn((9, 100)), randn((100, 300)), randn((1, 300)));
+        let p = Panels::from_rows(&m).unwrap();
+        let all = values(&panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
+        for r in 0..9 {
+            let row = lhs.narrow(0, r, 1).unwrap();
+            let alone = values(&panel_matmul(&[(&row, &p)], &[(1.0, &b)]).unwrap());
+            assert_eq!(alone, all[r * 300..(r + 1) * 300], "row {r}");
+        }
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let pooled = pool.install(|| panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
+            assert_eq!(values(&pooled), all, "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn row_groups_cover_every_row_once_in_even_groups() {
+        for rows in 1..=40 {
+            let groups: Vec<_> = row_groups(rows).collect();
+            let sizes: Vec<usize> = groups.iter().map(|g| g.len()).collect();
+            assert_eq!(groups.first().map(|g| g.start), Some(0), "{rows}");
+            assert_eq!(groups.last().map(|g| g.end), Some(rows), "{rows}");
+            assert!(groups.windows(2).all(|w| w[0].end == w[1].start), "{rows}");
+            assert_eq!(groups.len(), rows.div_ceil(ROW_GROUP), "{rows}");
+            let (lo, hi) = (sizes.iter().min(), sizes.iter().max());
+            assert!(hi <= Some(&ROW_GROUP) && hi.zip(lo).is_some_and(|(h, l)| h - l <= 1));
+        }
+        let eight: Vec<_> = row_groups(8).collect();
+        assert_eq!(eight, [0..4, 4..8]);
+    }
+
+    #[test]
+    fn the_vector_kernel_gives_the_scalar_kernels_bits() {
+        // the same fused multiply-adds in the same order: not merely close, identical
+        let (k, n) = (37, 200);
+        let (lhs, m) = (randn((7, k)), Panels::from_rows(&randn((k, n))).unwrap());
+        let lhs_values = values(&lhs);
+        let products = [Product {
+            lhs: &lhs_values,
+            panels: &m,
+        }];
+        let bias = values(&randn((1, n)));
+        let biases = [(0.5, &bias[..])];
+        let scalar = task_block(Kernel::Scalar, &products, &biases, 7, n, 0..m.count());
+        let detected = task_block(Kernel::detect(), &products, &biases, 7, n, 0..m.count());
+        assert_eq!(scalar, detected, "{:?}", Kernel::detect());
+        for rows in 1..=7 {
+            let part = task_block(Kernel::detect(), &products, &biases, rows, n, 0..m.count());
+            assert_eq!(part, scalar[..rows * n], "{rows} rows");
+        }
+    }
+
+    #[test]
+    fn misfits_are_errors() {
+        let p = Panels::from_rows(&randn((4, 10))).unwrap();
+        let q = Panels::from_rows(&randn((4, 11))).unwrap();
+        let (x, b) = (randn((2, 4)), randn((1, 10)));
+        assert!(panel_matmul(&[], &[]).is_err());
+        assert!(panel_matmul(&[(&randn((2, 5)), &p)], &[]).is_err(), "depth");
+        assert!(panel_matmul(&[(&x, &p), (&x, &q)], &[]).is_err(), "widths");
+        assert!(
+            panel_matmul(&[(&x, &p), (&randn((3, 4)), &p)], &[]).is_err(),
+            "rows"
+        );
+        assert!(
+            panel_matmul(&[(&x, &p)], &[(1.0, &randn((1, 9)))]).is_err(),
+            "bias"
+        );
+        let f64_lhs = x.to_dtype(candle_core::DType::F64).unwrap();
+        assert!(panel_matmul(&[(&f64_lhs, &p)], &[]).is_err(), "dtype");
+        assert!(panel_matmul(&[(&x, &p)], &[(1.0, &b)]).is_ok());
+    }
+}
