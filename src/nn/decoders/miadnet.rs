@@ -39,7 +39,9 @@ use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
-use crate::nn::ops::{Term, cross_attention, cross_attention_joined, wide_matmul};
+use crate::nn::ops::{
+    Panels, Term, cross_attention, cross_attention_joined, panel_matmul, panels_pay, wide_matmul,
+};
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
@@ -276,6 +278,14 @@ impl Mlp {
         let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
         wide_matmul(&[Term::linear(&h, self.second.weight())], &bias)
     }
+
+    /// [`Self::forward_frozen`] with the output layer's weight as panels (`second`, made by
+    /// [`Panels::from_linear_weight`]); no gradient.
+    fn forward_panels(&self, x: &Tensor, second: &Panels) -> CandleResult<Tensor> {
+        let h = self.first.forward(x)?.elu(1.0)?;
+        let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
+        panel_matmul(&[(&h, second)], &bias)
+    }
 }
 
 /// How a generator level joins identity features.
@@ -316,6 +326,10 @@ pub struct MiadNet {
 #[derive(Debug)]
 struct InferenceWeights {
     levels: Vec<LevelWeights>,
+    /// The landmark MLP's output layer as panels (`W^T`, 3.5 MB in the shipped bundle).
+    mlp_out: Panels,
+    /// The linear prior's own direction matrix `B` as panels (`miad-lp` only).
+    prior_basis: Option<Panels>,
 }
 
 /// One decoder level's operands in [`InferenceWeights`].
@@ -646,6 +660,18 @@ impl LinearPrior {
     /// -> `[T, 3V]` vertex displacements. The prior is frozen: its tensors are detached, so no
     /// gradient reaches them.
     fn forward(&self, delta: &Tensor, features: &IdentityFeatures) -> Result<Tensor> {
+        self.forward_with(delta, features, None)
+    }
+
+    /// [`Self::forward`]; with `basis` (a frozen decoder's `B` as panels), from the direction
+    /// matrices as panels: the neutral's carried ones from
+    /// [`IdentityFeatures::prior_moved_panels`], else made now.
+    fn forward_with(
+        &self,
+        delta: &Tensor,
+        features: &IdentityFeatures,
+        basis: Option<&Panels>,
+    ) -> Result<Tensor> {
         let neutral = &features.neutral;
         let x = match &self.identity {
             None => delta.clone(),
@@ -653,10 +679,11 @@ impl LinearPrior {
         };
         let c = map_coefficients(&x, &self.lm_mean, &self.coef)?;
         let Some(map) = &self.transfer else {
-            return Ok(wide_matmul(
-                &[Term::rows(&c, &self.basis)],
-                &[(1.0, &self.mesh_mean)],
-            )?);
+            let mean = [(1.0, &self.mesh_mean)];
+            return Ok(match basis {
+                Some(panels) => panel_matmul(&[(&c, panels)], &mean)?,
+                None => wide_matmul(&[Term::rows(&c, &self.basis)], &mean)?,
+            });
         };
         let moved = match &features.prior_moved {
             Some(m) => m.clone(),
@@ -669,11 +696,23 @@ impl LinearPrior {
         let c = (c * f64::from(keep))?;
         let c_t = map.coefficients(delta)?;
         let (moved_basis, moved_mean) = (moved.narrow(0, 0, k)?, moved.narrow(0, k, 1)?);
-        Ok(wide_matmul(
-            &[Term::rows(&c, &self.basis), Term::rows(&c_t, &moved_basis)],
-            &[(keep, &self.mesh_mean), (1.0, &moved_mean)],
-        )?)
+        let means = [(keep, &self.mesh_mean), (1.0, &moved_mean)];
+        let Some(basis) = basis else {
+            let terms = [Term::rows(&c, &self.basis), Term::rows(&c_t, &moved_basis)];
+            return Ok(wide_matmul(&terms, &means)?);
+        };
+        let moved_panels = match &features.prior_moved_panels {
+            Some(panels) => panels.clone(),
+            None => Arc::new(Panels::from_rows(&moved_basis)?),
+        };
+        Ok(panel_matmul(&[(&c, basis), (&c_t, &moved_panels)], &means)?)
     }
+}
+
+/// The output directions of carried directions `[K + 1, 3V]` (all rows but the mean) as panels.
+fn moved_panels(moved: &Tensor) -> Result<Panels> {
+    let k = moved.dim(0)?.saturating_sub(1);
+    Ok(Panels::from_rows(&moved.narrow(0, 0, k)?)?)
 }
 
 fn prior_err(e: LinearMapError) -> DecoderError {
@@ -833,7 +872,15 @@ impl MiadNet {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(InferenceWeights { levels })
+        Ok(InferenceWeights {
+            levels,
+            mlp_out: Panels::from_linear_weight(self.mlp_m.second.weight())?,
+            prior_basis: self
+                .prior
+                .as_ref()
+                .map(|p| Panels::from_rows(&p.basis))
+                .transpose()?,
+        })
     }
 
     /// Input channels of `level`'s decoder conv that come from the identity features.
@@ -1022,14 +1069,19 @@ impl MiadNet {
             )));
         }
         let frames = delta.dim(0)?;
+        let inference = self.inference_weights()?;
+        let inference = inference.as_deref();
         let prior = || match &self.prior {
             Some(p) => {
                 let _span = tracing::trace_span!("decode.prior").entered();
-                p.forward(&delta, features).map(Some)
+                let basis = inference
+                    .and_then(|w| w.prior_basis.as_ref())
+                    .filter(|_| panels_pay(frames));
+                p.forward_with(&delta, features, basis).map(Some)
             }
             None => Ok(None),
         };
-        let network = || self.network(features, &delta, &lm0);
+        let network = || self.network(features, &delta, &lm0, inference);
         // frozen, a single frame's prior (a memory-bound pass over its 16 MB of direction
         // matrices) runs beside the network's compute-bound levels instead of before them:
         // about a fifth off a batch-1 decode here, but slower from 4 frames on (measured with
@@ -1047,21 +1099,26 @@ impl MiadNet {
     }
 
     /// The network's share of a decode (everything but the linear prior): `[T, V, 3]` and the
-    /// generator's feature map at every level.
+    /// generator's feature map at every level; a frozen model's operands made once in
+    /// `inference`.
     fn network(
         &self,
         features: &IdentityFeatures,
         delta: &Tensor,
         lm0: &Tensor,
+        inference: Option<&InferenceWeights>,
     ) -> Result<(Tensor, Vec<Tensor>)> {
         let levels = self.hierarchy.level_count();
         let top = levels - 1;
         let frames = delta.dim(0)?;
         let delta = scaled(delta.clone(), 1.0 / f64::from(self.config.input_scale))?;
         let mlp_span = tracing::trace_span!("decode.mlp").entered();
-        let mut z = match self.frozen {
-            true => self.mlp_m.forward_frozen(&delta)?,
-            false => self.mlp_m.forward(&delta)?,
+        let mut z = match (self.frozen, inference) {
+            (true, Some(w)) if panels_pay(frames) => {
+                self.mlp_m.forward_panels(&delta, &w.mlp_out)?
+            }
+            (true, _) => self.mlp_m.forward_frozen(&delta)?,
+            (false, _) => self.mlp_m.forward(&delta)?,
         };
         if let Some(part) = self.landmark_part(features, lm0)? {
             z = z.broadcast_add(&part)?;
@@ -1070,10 +1127,9 @@ impl MiadNet {
         let mut x = z.reshape((frames, v_top, self.config.decoder_filters[0]))?;
         drop(mlp_span);
         let mut trace = vec![None; levels];
-        let inference = self.inference_weights()?;
         for level in (0..levels).rev() {
             let _span = tracing::trace_span!("decode.level", level).entered();
-            let prepared = inference.as_deref().and_then(|w| w.levels.get(level));
+            let prepared = inference.and_then(|w| w.levels.get(level));
             x = match prepared {
                 Some(prepared) => self.frozen_level(level, &x, prepared, features)?,
                 None => self.generator_level(level, &x, level < top, features)?,
@@ -1327,6 +1383,10 @@ impl MeshDecoder for MiadNet {
             Some(p) => p.moved(&neutral)?,
             None => None,
         };
+        let prior_moved_panels = match (&prior_moved, self.frozen) {
+            (Some(moved), true) => Some(Arc::new(moved_panels(moved)?)),
+            _ => None,
+        };
         Ok(IdentityFeatures {
             neutral,
             levels,
@@ -1334,6 +1394,7 @@ impl MeshDecoder for MiadNet {
             skip_biases,
             landmark_part: None,
             prior_moved,
+            prior_moved_panels,
         })
     }
 
@@ -1651,6 +1712,8 @@ mod tests {
                 levels: (0..made.levels.len())
                     .map(|_| LevelWeights::PerCall)
                     .collect(),
+                mlp_out: made.mlp_out.clone(),
+                prior_basis: made.prior_basis.clone(),
             })));
             let bare = IdentityFeatures {
                 skip_biases: vec![],
@@ -1958,6 +2021,39 @@ mod tests {
             ..feats.clone()
         };
         assert!(max_abs_diff(&full, &model.decode(&lazy, &delta, &lm0).unwrap()) < 1e-6);
+        // frozen, the direction matrices stream as panels: the prior's own made once, the
+        // neutral's carried by encode (or made in decode), the same values as thawed and the
+        // same bits whether carried or made
+        let frozen = model.clone().frozen();
+        let frozen_feats = frozen.encode(&sheared).unwrap();
+        assert!(feats.prior_moved_panels.is_none());
+        assert_eq!(
+            frozen_feats.prior_moved_panels.as_ref().map(|p| p.dims()),
+            Some((2, nv))
+        );
+        let made_now = IdentityFeatures {
+            prior_moved_panels: None,
+            ..frozen_feats.clone()
+        };
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // one frame (one row per panel pass) and four (a strip kernel); 2, 3 and over 16 go
+        // row-major
+        let four = Tensor::cat(&[&delta, &delta.narrow(0, 0, 1).unwrap()], 0).unwrap();
+        for d in [delta.narrow(0, 0, 1).unwrap(), four] {
+            let frames = d.dim(0).unwrap();
+            assert!(panels_pay(frames));
+            let thawed = model.decode(&feats, &d, &lm0).unwrap();
+            let streamed = frozen.decode(&frozen_feats, &d, &lm0).unwrap();
+            let off = max_abs_diff(&thawed, &streamed);
+            assert!(off < 1e-6, "{frames} frames: {off}");
+            let again = frozen.decode(&made_now, &d, &lm0).unwrap();
+            assert_eq!(bits(&streamed), bits(&again), "{frames} frames");
+        }
+        let made = frozen
+            .inference
+            .get()
+            .expect("made on the first frozen decode");
+        assert_eq!(made.prior_basis.as_ref().map(|p| p.dims()), Some((2, nv)));
         // no gradient reaches the transferred map either
         let grads = full.sqr().unwrap().mean_all().unwrap().backward().unwrap();
         {
@@ -2276,6 +2372,7 @@ mod tests {
             skip_biases: vec![],
             landmark_part: None,
             prior_moved: None,
+            prior_moved_panels: None,
         };
         assert!(matches!(
             model.decode(&empty, &delta, &lm0),

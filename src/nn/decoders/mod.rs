@@ -50,6 +50,10 @@ pub struct IdentityFeatures {
     /// scaled by its blend; `miadnet::TransferredMap`), made by `encode`; `None` without such
     /// a prior, or "carry them in decode".
     pub prior_moved: Option<Tensor>,
+    /// Frozen inference only: `prior_moved`'s output directions (all its rows but the last)
+    /// as column panels, made by a frozen model's `encode` so that a decode streams them in
+    /// order; `None` means "make them in decode".
+    pub prior_moved_panels: Option<std::sync::Arc<crate::nn::ops::Panels>>,
 }
 
 impl IdentityFeatures {
@@ -69,6 +73,7 @@ impl IdentityFeatures {
             skip_biases: Vec::new(),
             landmark_part: None,
             prior_moved: None,
+            prior_moved_panels: None,
         })
     }
 }
