@@ -44,6 +44,13 @@ use crate::nn::ops::{
 };
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
+/// Most frames whose frozen prior (a memory-bound pass over its 16 MB of direction matrices)
+/// runs beside the network's compute-bound levels rather than after them. Alternating rounds
+/// of `examples/decode_profile` (2026-12-24, a 2-core AMD EPYC VM): beside took 14% less time
+/// at 1 frame (6 of 6 rounds), 6 to 10% less at 2 (9 of 9), about 3% less at 4 (7 of 9) and
+/// the same at 8, where the two passes contend for the caches.
+const PRIOR_BESIDE_MAX_FRAMES: usize = 4;
+
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -1082,12 +1089,8 @@ impl MiadNet {
             None => Ok(None),
         };
         let network = || self.network(features, &delta, &lm0, inference);
-        // frozen, a single frame's prior (a memory-bound pass over its 16 MB of direction
-        // matrices) runs beside the network's compute-bound levels instead of before them:
-        // about a fifth off a batch-1 decode here, but slower from 4 frames on (measured with
-        // examples/decode_profile), where the two passes contend for the caches
-        let (prior, network) = match (self.frozen, self.prior.is_some(), frames) {
-            (true, true, 1) => rayon::join(prior, network),
+        let (prior, network) = match (self.frozen, self.prior.is_some()) {
+            (true, true) if frames <= PRIOR_BESIDE_MAX_FRAMES => rayon::join(prior, network),
             _ => (prior(), network()),
         };
         let (mut out, trace) = network?;
@@ -2135,14 +2138,19 @@ mod tests {
             "{}",
             max_abs_diff(&lin, &want)
         );
-        // frozen, one frame (the prior beside the network) and three (after it) decode the same
+        // frozen, one and three frames (the prior beside the network) and five (after it)
+        // decode the same
         let frozen = model.clone().frozen();
-        for frames in [1, 3] {
-            let d = delta.narrow(0, 0, frames).unwrap();
+        let five = Tensor::cat(&[&delta, &delta.narrow(0, 0, 2).unwrap()], 0).unwrap();
+        const { assert!(PRIOR_BESIDE_MAX_FRAMES >= 3 && PRIOR_BESIDE_MAX_FRAMES < 5) };
+        for frames in [1, 3, 5] {
+            let d = five.narrow(0, 0, frames).unwrap();
             let thawed = model.decode(&feats, &d, &lm0).unwrap();
             let fast = frozen.decode(&feats, &d, &lm0).unwrap();
             assert!(max_abs_diff(&thawed, &fast) < 1e-4, "{frames} frames");
-            assert!(max_abs_diff(&fast, &full.narrow(0, 0, frames).unwrap()) < 1e-4);
+            if frames <= 3 {
+                assert!(max_abs_diff(&fast, &full.narrow(0, 0, frames).unwrap()) < 1e-4);
+            }
         }
         // the same parts as a standalone prior decode the same; parts that do not fit are refused
         let standalone = LinearPrior::from_parts(
