@@ -279,19 +279,15 @@ impl Mlp {
         self.second.forward(&self.first.forward(x)?.elu(1.0)?)
     }
 
-    /// [`Self::forward`] with the wide output layer split across the threads; no gradient.
-    fn forward_frozen(&self, x: &Tensor) -> CandleResult<Tensor> {
+    /// [`Self::forward`] with the wide output layer split across the threads, from its weight
+    /// as panels when `second` holds them ([`Panels::from_linear_weight`]); no gradient.
+    fn forward_frozen(&self, x: &Tensor, second: Option<&Panels>) -> CandleResult<Tensor> {
         let h = self.first.forward(x)?.elu(1.0)?;
         let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
-        wide_matmul(&[Term::linear(&h, self.second.weight())], &bias)
-    }
-
-    /// [`Self::forward_frozen`] with the output layer's weight as panels (`second`, made by
-    /// [`Panels::from_linear_weight`]); no gradient.
-    fn forward_panels(&self, x: &Tensor, second: &Panels) -> CandleResult<Tensor> {
-        let h = self.first.forward(x)?.elu(1.0)?;
-        let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
-        panel_matmul(&[(&h, second)], &bias)
+        match second {
+            Some(panels) => panel_matmul(&[(&h, panels)], &bias),
+            None => wide_matmul(&[Term::linear(&h, self.second.weight())], &bias),
+        }
     }
 }
 
@@ -1116,12 +1112,12 @@ impl MiadNet {
         let frames = delta.dim(0)?;
         let delta = scaled(delta.clone(), 1.0 / f64::from(self.config.input_scale))?;
         let mlp_span = tracing::trace_span!("decode.mlp").entered();
-        let mut z = match (self.frozen, inference) {
-            (true, Some(w)) if panels_pay(frames) => {
-                self.mlp_m.forward_panels(&delta, &w.mlp_out)?
+        let mut z = match self.frozen {
+            true => {
+                let second = inference.map(|w| &w.mlp_out).filter(|_| panels_pay(frames));
+                self.mlp_m.forward_frozen(&delta, second)?
             }
-            (true, _) => self.mlp_m.forward_frozen(&delta)?,
-            (false, _) => self.mlp_m.forward(&delta)?,
+            false => self.mlp_m.forward(&delta)?,
         };
         if let Some(part) = self.landmark_part(features, lm0)? {
             z = z.broadcast_add(&part)?;

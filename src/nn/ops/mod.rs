@@ -25,7 +25,7 @@
 //!
 //! The helpers shared by the ops (storage access, task sizes, a transpose) live here.
 
-use candle_core::{CpuStorage, Layout, Result};
+use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 
 pub mod attention;
 pub mod fast_math;
@@ -80,6 +80,29 @@ fn f32_slice<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&
         (CpuStorage::F32(_), None) => candle_core::bail!("{op}: input must be contiguous"),
         _ => candle_core::bail!("{op}: only f32 is supported"),
     }
+}
+
+/// The f32 data of a contiguous CPU tensor's storage (see [`f32_slice`]), or an error naming
+/// the op.
+fn storage_f32<'a>(op: &str, storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
+    match storage {
+        Storage::Cpu(cpu) => f32_slice(op, cpu, layout),
+        _ => candle_core::bail!("{op}: only CPU tensors are supported"),
+    }
+}
+
+/// An error naming the op unless every bias holds `n` values (`[N]` or `[1, N]`).
+fn check_bias_widths<'a>(
+    op: &str,
+    biases: impl IntoIterator<Item = &'a Tensor>,
+    n: usize,
+) -> Result<()> {
+    for b in biases {
+        if b.elem_count() != n {
+            candle_core::bail!("{op}: bias {:?} is not [{n}]", b.dims());
+        }
+    }
+    Ok(())
 }
 
 /// The contiguous f32 data of each of an op's inputs (see [`f32_slice`]).

@@ -16,7 +16,7 @@
 
 use std::sync::Arc;
 
-use candle_core::{Device, Layout, Result, Storage, Tensor};
+use candle_core::{Device, Result, Tensor};
 use rayon::prelude::*;
 
 use super::rows_side_by_side;
@@ -131,11 +131,7 @@ pub fn panel_matmul(terms: &[(&Tensor, &Panels)], biases: &[(f32, &Tensor)]) -> 
             );
         }
     }
-    for (_, b) in biases {
-        if b.elem_count() != n {
-            candle_core::bail!("panel matmul: bias {:?} is not [{n}]", b.dims());
-        }
-    }
+    super::check_bias_widths("panel matmul", biases.iter().map(|(_, b)| *b), n)?;
     let lhs: Vec<Tensor> = terms
         .iter()
         .map(|(l, _)| l.contiguous())
@@ -151,7 +147,7 @@ pub fn panel_matmul(terms: &[(&Tensor, &Panels)], biases: &[(f32, &Tensor)]) -> 
         .collect();
     let slices: Vec<&[f32]> = guards
         .iter()
-        .map(|(s, l)| f32_data(s, l))
+        .map(|(s, l)| super::storage_f32("panel matmul", s, l))
         .collect::<Result<_>>()?;
     let (lhs_data, bias_data) = slices.split_at(terms.len());
     let products: Vec<Product> = terms
@@ -375,14 +371,6 @@ mod avx2 {
             // SAFETY: a prefetch never faults, whatever the address
             unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(16 * line).cast()) };
         }
-    }
-}
-
-/// The f32 data of a contiguous CPU tensor's storage.
-fn f32_data<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
-    match storage {
-        Storage::Cpu(cpu) => super::f32_slice("panel matmul", cpu, layout),
-        _ => candle_core::bail!("panel matmul: only CPU tensors are supported"),
     }
 }
 

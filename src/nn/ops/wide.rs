@@ -7,7 +7,7 @@
 //! of a sum of products and with the bias terms added in the same pass. No gradient flows
 //! through the result: callers use it for frozen weights or inference only.
 
-use candle_core::{Device, Layout, Result, Storage, Tensor};
+use candle_core::{Device, Result, Tensor};
 use rayon::prelude::*;
 
 use super::gemm::{MatView, sgemm, small_gemm, small_gemm_nt};
@@ -84,11 +84,7 @@ pub fn wide_matmul(terms: &[Term], biases: &[(f32, &Tensor)]) -> Result<Tensor> 
             );
         }
     }
-    for b in &bias {
-        if b.elem_count() != n {
-            candle_core::bail!("wide matmul: bias {:?} is not [{n}]", b.dims());
-        }
-    }
+    super::check_bias_widths("wide matmul", &bias, n)?;
     let guards: Vec<_> = lhs
         .iter()
         .chain(&rhs)
@@ -97,7 +93,7 @@ pub fn wide_matmul(terms: &[Term], biases: &[(f32, &Tensor)]) -> Result<Tensor> 
         .collect();
     let slices: Vec<&[f32]> = guards
         .iter()
-        .map(|(s, l)| f32_data(s, l))
+        .map(|(s, l)| super::storage_f32("wide matmul", s, l))
         .collect::<Result<_>>()?;
     let (lhs_data, rest) = slices.split_at(terms.len());
     let (rhs_data, bias_data) = rest.split_at(terms.len());
@@ -202,14 +198,6 @@ fn column_block(
 /// `sgemm`: one row is `gemm`'s own matrix-vector path, as fast on the prior here (measured with
 /// `examples/decode_profile` and `FC4DFS_PRIOR_ONLY=1`); from 32 rows the two were even.
 const SMALL_ROWS: std::ops::RangeInclusive<usize> = 2..=16;
-
-/// The f32 data of a contiguous CPU tensor's storage.
-fn f32_data<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
-    match storage {
-        Storage::Cpu(cpu) => super::f32_slice("wide matmul", cpu, layout),
-        _ => candle_core::bail!("wide matmul: only CPU tensors are supported"),
-    }
-}
 
 #[cfg(test)]
 mod tests {
