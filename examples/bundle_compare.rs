@@ -8,14 +8,20 @@
 //! from the test `lm_0` (Table 1's `fc+tl/<decoder>` row). E_mesh is the mean per-vertex error
 //! against the ground-truth meshes over frames 1.. in mm, as `fc4dfs eval` computes it; the
 //! differences are between the two bundles' meshes of the same sequence.
+//!
+//! `SETTINGS_A` / `SETTINGS_B` (a comma list of `prior=f16|f32` and `mlp=f16|f32`) set how
+//! that side's frozen decoder stores the prior's directions and the MLP's output layer
+//! (`MiadNet::with_prior_precision`, `with_mlp_precision`): the same bundle twice with
+//! `SETTINGS_A=prior=f32,mlp=f32` measures what the default f16 panels change.
 use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use fc4dfs::bundle::model::ModelBundle;
+use fc4dfs::bundle::model::{Decoder, ModelBundle};
 use fc4dfs::data::{Dataset, Split};
 use fc4dfs::eval::e2e::decode_meshes;
 use fc4dfs::eval::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
+use fc4dfs::nn::ops::Precision;
 
 type Meshes = Vec<Vec<[f32; 3]>>;
 
@@ -75,6 +81,23 @@ impl Diff {
     }
 }
 
+/// `b` with its decoder's panel precisions set from the environment variable `var`, if set.
+fn with_settings(mut b: ModelBundle, var: &str) -> anyhow::Result<ModelBundle> {
+    let spec = std::env::var(var).unwrap_or_default();
+    if let Decoder::Miad(mut m) = b.decoder {
+        for item in spec.split(',').filter(|s| !s.is_empty()) {
+            let parse = |v: &str| v.parse::<Precision>().map_err(anyhow::Error::msg);
+            m = match item.split_once('=') {
+                Some(("prior", v)) => m.with_prior_precision(parse(v)?),
+                Some(("mlp", v)) => m.with_mlp_precision(parse(v)?),
+                _ => anyhow::bail!("{var}: unknown setting {item}"),
+            };
+        }
+        b.decoder = Decoder::Miad(m);
+    }
+    Ok(b)
+}
+
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let usage = "bundle_compare BUNDLE_A BUNDLE_B DATA [IDENTITIES] [FRAMES]";
@@ -84,7 +107,8 @@ fn main() -> anyhow::Result<()> {
     let identities: usize = args.next().unwrap_or_else(|| "5".into()).parse()?;
     let frames: usize = args.next().unwrap_or_else(|| "30".into()).parse()?;
     let ds = Dataset::open(&data)?;
-    let (a, b) = (ModelBundle::load(&a_dir)?, ModelBundle::load(&b_dir)?);
+    let a = with_settings(ModelBundle::load(&a_dir)?, "SETTINGS_A")?;
+    let b = with_settings(ModelBundle::load(&b_dir)?, "SETTINGS_B")?;
     let mm = mm_per_unit(&a.manifest.units).ok_or_else(|| anyhow::anyhow!("unknown units"))?;
     let test = ds.split(Split::Test);
     let mut ids: Vec<usize> = test.iter().map(|&s| ds.sequences()[s].identity).collect();

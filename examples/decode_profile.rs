@@ -7,6 +7,8 @@
 //! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone; `FC4DFS_MATMUL=1` runs a
 //! 2048^3 matmul after each timed call and prints the decode's effective rate (the layers' maths
 //! as written) as a share of the matmul's, as `fc4dfs bench` does in `interleaved`;
+//! `FC4DFS_PRIOR_F32=1` stores the frozen prior's directions as f32 panels (the default is
+//! f16: `MiadNet::with_prior_precision`), to compare the two;
 //! `FC4DFS_SPANS=1` prints the mean wall time per call of the decode's parts (its `decode.*`
 //! trace spans: the MLP, each level, the attention, the output conv, the prior).
 
@@ -25,6 +27,13 @@ fn main() -> anyhow::Result<()> {
     let dir = args.first().map_or("models/default", String::as_str);
     let mut bundle = fc4dfs::bundle::model::ModelBundle::load(std::path::Path::new(dir))?;
     let mut dense_flops = 0;
+    if let fc4dfs::bundle::model::Decoder::Miad(m) = bundle.decoder {
+        let precision = match std::env::var_os("FC4DFS_PRIOR_F32") {
+            Some(_) => fc4dfs::nn::ops::Precision::F32,
+            None => fc4dfs::nn::ops::Precision::F16,
+        };
+        bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(m.with_prior_precision(precision));
+    }
     if let fc4dfs::bundle::model::Decoder::Miad(m) = &mut bundle.decoder {
         m.set_frozen(std::env::var_os("FC4DFS_THAWED").is_none());
         dense_flops = m.dense_decode_flops_per_frame();

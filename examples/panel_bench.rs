@@ -1,7 +1,7 @@
 //! Times the few-row products of a frozen decoder both ways: row-major through `wide_matmul`
 //! and as column panels through `panel_matmul`, on the shipped bundle's shapes (the linear
 //! prior's two `[100, 20118]` direction matrices, the landmark MLP's `[3456, 256]` output
-//! layer) at 1, 2, 4, 8 and 32 rows, alternating the two so that load drifts hit both alike.
+//! layer; each also as f16 panels) at 1, 2, 4, 8 and 32 rows, alternating the two so that load drifts hit both alike.
 //! Each call starts after a pass over 64 MB, so that its matrices stream from memory as they
 //! do in a decode (whose levels evict them); `PANEL_BENCH_WARM=1` times back-to-back calls.
 //!
@@ -10,7 +10,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use fc4dfs::nn::ops::{Panels, Term, panel_matmul, wide_matmul};
+use fc4dfs::nn::ops::{Panels, Precision, Term, panel_matmul, wide_matmul};
 
 /// Mean milliseconds of `f` over `reps` calls; with `evict`, each call timed alone after a
 /// pass over that buffer (untimed), so that the matrices come from memory, as in a decode, not
@@ -48,11 +48,16 @@ fn main() -> anyhow::Result<()> {
     );
     let mean = Tensor::randn(0f32, 1.0, (1, n), &dev)?;
     let (p1, p2) = (Panels::from_rows(&b1)?, Panels::from_rows(&b2)?);
+    let (h1, h2) = (
+        Panels::from_rows_as(&b1, Precision::F16)?,
+        Panels::from_rows_as(&b2, Precision::F16)?,
+    );
     let (hidden, out) = (256, 3456);
     let w = Tensor::randn(0f32, 1.0, (out, hidden), &dev)?;
     let bias = Tensor::randn(0f32, 1.0, out, &dev)?;
     let pw = Panels::from_linear_weight(&w)?;
-    println!("rows  prior wide/panels ms   mlp-out wide/panels ms");
+    let hw = Panels::from_linear_weight_as(&w, Precision::F16)?;
+    println!("rows  prior wide/panels/f16 panels ms   mlp-out wide/panels/f16 panels ms");
     for t in [1usize, 2, 4, 8, 32] {
         let c = Tensor::randn(0f32, 1.0, (t, k), &dev)?;
         let h = Tensor::randn(0f32, 1.0, (t, hidden), &dev)?;
@@ -65,14 +70,20 @@ fn main() -> anyhow::Result<()> {
             let prior_panels = time_ms(reps, evict, || {
                 Ok(panel_matmul(&[(&c, &p1), (&c, &p2)], &[(1.0, &mean)])?)
             })?;
+            let prior_half = time_ms(reps, evict, || {
+                Ok(panel_matmul(&[(&c, &h1), (&c, &h2)], &[(1.0, &mean)])?)
+            })?;
             let mlp_wide = time_ms(reps, evict, || {
                 Ok(wide_matmul(&[Term::linear(&h, &w)], &[(1.0, &bias)])?)
             })?;
             let mlp_panels = time_ms(reps, evict, || {
                 Ok(panel_matmul(&[(&h, &pw)], &[(1.0, &bias)])?)
             })?;
+            let mlp_half = time_ms(reps, evict, || {
+                Ok(panel_matmul(&[(&h, &hw)], &[(1.0, &bias)])?)
+            })?;
             println!(
-                "{t:>4}  {prior_wide:>6.3} / {prior_panels:>6.3}        {mlp_wide:>6.3} / {mlp_panels:>6.3}"
+                "{t:>4}  {prior_wide:>6.3} / {prior_panels:>6.3} / {prior_half:>6.3}        {mlp_wide:>6.3} / {mlp_panels:>6.3} / {mlp_half:>6.3}"
             );
         }
     }

@@ -27,6 +27,7 @@ use crate::nn::decoders::miadnet::MiadNet;
 use crate::nn::decoders::{IdentityFeatures, MeshDecoder};
 use crate::nn::landmarks::Condition;
 use crate::nn::landmarks::condition::timing_warp;
+use crate::nn::ops::Precision;
 use crate::tensors::{NamedTensor, serialize};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
@@ -98,6 +99,13 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
     let Decoder::Miad(miad) = &bundle.decoder else {
         return Err(OnnxExportError::Unsupported("the pca decoder".into()));
     };
+    // the graphs hold the weights as they are: the reference is Candle's decode with its
+    // streamed matrices kept f32, not the default f16 panels (which round them)
+    let exact = miad
+        .clone()
+        .with_prior_precision(Precision::F32)
+        .with_mlp_precision(Precision::F32);
+    let miad = &exact;
     let template = bundle.topology.template.vertices.clone();
     let label = bundle
         .labels

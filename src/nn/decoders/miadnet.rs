@@ -40,7 +40,8 @@ use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
 use crate::nn::ops::{
-    Panels, Term, cross_attention, cross_attention_joined, panel_matmul, panels_pay, wide_matmul,
+    Panels, Precision, Term, cross_attention, cross_attention_joined, panel_matmul, panels_pay,
+    wide_matmul,
 };
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
@@ -317,6 +318,12 @@ pub struct MiadNet {
     /// Inference only: the up-sampling convs run slot first (`SpiralConv::forward_up_frozen`),
     /// which has no backward. Set by [`Self::frozen`]; training never sets it.
     frozen: bool,
+    /// How a frozen model stores the linear prior's direction matrices as panels (its own `B`
+    /// and each neutral's transferred ones): [`Precision::F16`] unless set otherwise.
+    prior_precision: Precision,
+    /// How a frozen model stores the landmark MLP's output layer as panels:
+    /// [`Precision::F16`] unless set otherwise.
+    mlp_precision: Precision,
     /// A frozen model's frame-independent operands, made on its first decode (a fresh cell per
     /// [`Self::frozen`] / [`Self::set_frozen`]).
     inference: Arc<OnceLock<Arc<InferenceWeights>>>,
@@ -706,16 +713,17 @@ impl LinearPrior {
         };
         let moved_panels = match &features.prior_moved_panels {
             Some(panels) => panels.clone(),
-            None => Arc::new(Panels::from_rows(&moved_basis)?),
+            None => Arc::new(Panels::from_rows_as(&moved_basis, basis.precision())?),
         };
         Ok(panel_matmul(&[(&c, basis), (&c_t, &moved_panels)], &means)?)
     }
 }
 
-/// The output directions of carried directions `[K + 1, 3V]` (all rows but the mean) as panels.
-fn moved_panels(moved: &Tensor) -> Result<Panels> {
+/// The output directions of carried directions `[K + 1, 3V]` (all rows but the mean) as panels
+/// in `precision`.
+fn moved_panels(moved: &Tensor, precision: Precision) -> Result<Panels> {
     let k = moved.dim(0)?.saturating_sub(1);
-    Ok(Panels::from_rows(&moved.narrow(0, 0, k)?)?)
+    Ok(Panels::from_rows_as(&moved.narrow(0, 0, k)?, precision)?)
 }
 
 fn prior_err(e: LinearMapError) -> DecoderError {
@@ -813,6 +821,8 @@ impl MiadNet {
             output,
             prior,
             frozen: false,
+            prior_precision: Precision::F16,
+            mlp_precision: Precision::F16,
             inference: Arc::default(),
         })
     }
@@ -826,6 +836,37 @@ impl MiadNet {
             inference: Arc::default(),
             ..self
         }
+    }
+
+    /// The same model with a frozen decode's prior directions stored in `precision`
+    /// ([`Precision::F16`] by default: half the bytes to stream at small batches, each value
+    /// rounded to 11 significant bits; [`Precision::F32`] keeps them exact).
+    pub fn with_prior_precision(self, precision: Precision) -> Self {
+        Self {
+            prior_precision: precision,
+            inference: Arc::default(),
+            ..self
+        }
+    }
+
+    /// The same model with a frozen decode's landmark-MLP output layer (`[256, 3456]` in the
+    /// shipped bundle) stored as panels in `precision` ([`Precision::F16`] by default).
+    pub fn with_mlp_precision(self, precision: Precision) -> Self {
+        Self {
+            mlp_precision: precision,
+            inference: Arc::default(),
+            ..self
+        }
+    }
+
+    /// How a frozen decode stores the prior's directions.
+    pub fn prior_precision(&self) -> Precision {
+        self.prior_precision
+    }
+
+    /// How a frozen decode stores the landmark MLP's output layer.
+    pub fn mlp_precision(&self) -> Precision {
+        self.mlp_precision
     }
 
     /// Whether the model is [`Self::frozen`].
@@ -877,11 +918,11 @@ impl MiadNet {
             .collect::<Result<_>>()?;
         Ok(InferenceWeights {
             levels,
-            mlp_out: Panels::from_linear_weight(self.mlp_m.second.weight())?,
+            mlp_out: Panels::from_linear_weight_as(self.mlp_m.second.weight(), self.mlp_precision)?,
             prior_basis: self
                 .prior
                 .as_ref()
-                .map(|p| Panels::from_rows(&p.basis))
+                .map(|p| Panels::from_rows_as(&p.basis, self.prior_precision))
                 .transpose()?,
         })
     }
@@ -1079,7 +1120,7 @@ impl MiadNet {
                 let _span = tracing::trace_span!("decode.prior").entered();
                 let basis = inference
                     .and_then(|w| w.prior_basis.as_ref())
-                    .filter(|_| panels_pay(frames));
+                    .filter(|b| panels_pay(frames, b.precision()));
                 p.forward_with(&delta, features, basis).map(Some)
             }
             None => Ok(None),
@@ -1114,7 +1155,9 @@ impl MiadNet {
         let mlp_span = tracing::trace_span!("decode.mlp").entered();
         let mut z = match self.frozen {
             true => {
-                let second = inference.map(|w| &w.mlp_out).filter(|_| panels_pay(frames));
+                let second = inference
+                    .map(|w| &w.mlp_out)
+                    .filter(|p| panels_pay(frames, p.precision()));
                 self.mlp_m.forward_frozen(&delta, second)?
             }
             false => self.mlp_m.forward(&delta)?,
@@ -1383,7 +1426,7 @@ impl MeshDecoder for MiadNet {
             None => None,
         };
         let prior_moved_panels = match (&prior_moved, self.frozen) {
-            (Some(moved), true) => Some(Arc::new(moved_panels(moved)?)),
+            (Some(moved), true) => Some(Arc::new(moved_panels(moved, self.prior_precision)?)),
             _ => None,
         };
         Ok(IdentityFeatures {
@@ -1634,28 +1677,49 @@ mod tests {
         ));
     }
 
+    /// The largest magnitude in `t`.
+    fn largest(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// `model` frozen with its streamed matrices kept f32 (the default f16 panels round them).
+    fn frozen_exact(model: &MiadNet) -> MiadNet {
+        model
+            .clone()
+            .with_prior_precision(Precision::F32)
+            .with_mlp_precision(Precision::F32)
+            .frozen()
+    }
+
     #[test]
     fn a_frozen_model_decodes_the_same_with_fewer_flops() {
         let (h, pos) = hierarchy();
         for variant in [Variant::S2d, Variant::Miad] {
             let (model, _vars) = MiadNet::fresh(small_config(variant), h.clone()).unwrap();
-            let frozen = model.clone().frozen();
+            let frozen = frozen_exact(&model);
             assert!(frozen.is_frozen() && !model.is_frozen());
             let (neutral, lm0, delta) = inputs(3, &pos);
             let feats = model.encode(&neutral).unwrap();
             let a = model.decode(&feats, &delta, &lm0).unwrap();
             let b = frozen.decode(&feats, &delta, &lm0).unwrap();
-            let scale = a
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = largest(&a);
             assert!(
                 max_abs_diff(&a, &b) <= 1e-5 * (1.0 + scale),
                 "{variant}: {}",
                 max_abs_diff(&a, &b)
+            );
+            // the default: the MLP's output layer streamed as f16 panels, within its rounding
+            let half = model.clone().frozen();
+            assert_eq!(half.mlp_precision(), Precision::F16);
+            let c = half.decode(&feats, &delta, &lm0).unwrap();
+            assert!(
+                max_abs_diff(&a, &c) <= 2e-3 * (1.0 + scale),
+                "{variant} f16"
             );
             assert_eq!(
                 frozen.dense_decode_flops_per_frame(),
@@ -2021,38 +2085,62 @@ mod tests {
         };
         assert!(max_abs_diff(&full, &model.decode(&lazy, &delta, &lm0).unwrap()) < 1e-6);
         // frozen, the direction matrices stream as panels: the prior's own made once, the
-        // neutral's carried by encode (or made in decode), the same values as thawed and the
-        // same bits whether carried or made
-        let frozen = model.clone().frozen();
-        let frozen_feats = frozen.encode(&sheared).unwrap();
-        assert!(feats.prior_moved_panels.is_none());
-        assert_eq!(
-            frozen_feats.prior_moved_panels.as_ref().map(|p| p.dims()),
-            Some((2, nv))
-        );
-        let made_now = IdentityFeatures {
-            prior_moved_panels: None,
-            ..frozen_feats.clone()
-        };
+        // neutral's carried by encode (or made in decode); f32 panels the same values as
+        // thawed, f16 ones (the default) within their rounding, and the same bits whether
+        // carried or made
         let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        // one frame (one row per panel pass) and four (a strip kernel); 2, 3 and over 16 go
-        // row-major
+        // one frame (one row per panel pass), two (f16 panels only; f32 go row-major) and four
+        // (a strip kernel)
         let four = Tensor::cat(&[&delta, &delta.narrow(0, 0, 1).unwrap()], 0).unwrap();
-        for d in [delta.narrow(0, 0, 1).unwrap(), four] {
-            let frames = d.dim(0).unwrap();
-            assert!(panels_pay(frames));
-            let thawed = model.decode(&feats, &d, &lm0).unwrap();
-            let streamed = frozen.decode(&frozen_feats, &d, &lm0).unwrap();
-            let off = max_abs_diff(&thawed, &streamed);
-            assert!(off < 1e-6, "{frames} frames: {off}");
-            let again = frozen.decode(&made_now, &d, &lm0).unwrap();
-            assert_eq!(bits(&streamed), bits(&again), "{frames} frames");
+        let inputs = [
+            delta.narrow(0, 0, 1).unwrap(),
+            delta.narrow(0, 0, 2).unwrap(),
+            four,
+        ];
+        assert_eq!(model.prior_precision(), Precision::F16, "the default");
+        for (precision, tolerance) in [(Precision::F32, 1e-6), (Precision::F16, 1e-3)] {
+            let frozen = model
+                .clone()
+                .with_prior_precision(precision)
+                .with_mlp_precision(precision)
+                .frozen();
+            let frozen_feats = frozen.encode(&sheared).unwrap();
+            assert!(feats.prior_moved_panels.is_none());
+            let carried = frozen_feats.prior_moved_panels.as_ref();
+            assert_eq!(carried.map(|p| p.dims()), Some((2, nv)));
+            assert_eq!(carried.map(|p| p.precision()), Some(precision));
+            let made_now = IdentityFeatures {
+                prior_moved_panels: None,
+                ..frozen_feats.clone()
+            };
+            for d in &inputs {
+                let frames = d.dim(0).unwrap();
+                let thawed = model.decode(&feats, d, &lm0).unwrap();
+                let streamed = frozen.decode(&frozen_feats, d, &lm0).unwrap();
+                let off = max_abs_diff(&thawed, &streamed);
+                let scale = largest(&thawed);
+                assert!(
+                    off < tolerance * scale.max(1.0),
+                    "{precision:?} {frames}: {off}"
+                );
+                let again = frozen.decode(&made_now, d, &lm0).unwrap();
+                assert_eq!(
+                    bits(&streamed),
+                    bits(&again),
+                    "{precision:?} {frames} frames"
+                );
+            }
+            let made = frozen
+                .inference
+                .get()
+                .expect("made on the first frozen decode");
+            let basis = made.prior_basis.as_ref();
+            assert_eq!(
+                basis.map(|p| (p.dims(), p.precision())),
+                Some(((2, nv), precision))
+            );
+            assert_eq!(made.mlp_out.precision(), precision);
         }
-        let made = frozen
-            .inference
-            .get()
-            .expect("made on the first frozen decode");
-        assert_eq!(made.prior_basis.as_ref().map(|p| p.dims()), Some((2, nv)));
         // no gradient reaches the transferred map either
         let grads = full.sqr().unwrap().mean_all().unwrap().backward().unwrap();
         {
@@ -2135,8 +2223,10 @@ mod tests {
             max_abs_diff(&lin, &want)
         );
         // frozen, one and three frames (the prior beside the network) and five (after it)
-        // decode the same
-        let frozen = model.clone().frozen();
+        // decode the same (the streamed matrices kept f32; the default f16 panels within
+        // their rounding)
+        let frozen = frozen_exact(&model);
+        let half = model.clone().frozen();
         let five = Tensor::cat(&[&delta, &delta.narrow(0, 0, 2).unwrap()], 0).unwrap();
         const { assert!(PRIOR_BESIDE_MAX_FRAMES >= 3 && PRIOR_BESIDE_MAX_FRAMES < 5) };
         for frames in [1, 3, 5] {
@@ -2144,6 +2234,12 @@ mod tests {
             let thawed = model.decode(&feats, &d, &lm0).unwrap();
             let fast = frozen.decode(&feats, &d, &lm0).unwrap();
             assert!(max_abs_diff(&thawed, &fast) < 1e-4, "{frames} frames");
+            let rounded = half.decode(&feats, &d, &lm0).unwrap();
+            let scale = largest(&thawed);
+            assert!(
+                max_abs_diff(&thawed, &rounded) < 2e-3 * (1.0 + scale),
+                "{frames} f16"
+            );
             if frames <= 3 {
                 assert!(max_abs_diff(&fast, &full.narrow(0, 0, frames).unwrap()) < 1e-4);
             }

@@ -13,10 +13,15 @@
 //! multiply-add at a time, however many rows are computed together: a frame's result does not
 //! depend on the frames decoded beside it, nor on the thread count. (The decoder multiplies 2,
 //! 3 and more than 16 frames row-major: [`panels_pay`].)
+//!
+//! Panels hold f32 values or, made with [`Precision::F16`], IEEE half-precision ones, which
+//! stream in half the bytes and widen to f32 exactly before each multiply-add: the products
+//! and sums stay f32, only the stored matrix is rounded (to 11 significant bits).
 
 use std::sync::Arc;
 
 use candle_core::{Device, Result, Tensor};
+use half::f16;
 use rayon::prelude::*;
 
 use super::rows_side_by_side;
@@ -28,27 +33,67 @@ const PANELS_PER_TASK: usize = 8;
 /// Most rows computed together: each panel vector loaded serves up to six frames (six rows
 /// of sixteen columns are twelve 8-lane sums, the most that leave registers for the operands).
 const ROW_GROUP: usize = 6;
-/// A cache line, in f32 values: the panels start on one.
-const LINE_FLOATS: usize = 16;
+/// A cache line, in bytes: the panels start on one.
+const LINE_BYTES: usize = 64;
 
-/// Whether `rows` rows multiply faster from panels than row-major through
-/// [`super::wide_matmul`]: 1 row, and 4 to 16. At 2 and 3 rows the row-major unpacked kernel
-/// streamed the shipped prior's directions faster (`examples/panel_bench`, matrices from
-/// memory: 0.84 to 0.94 ms against 0.91 to 1.06 at 2 rows); past 16 `wide_matmul` runs the
-/// packed GEMM, and a 32-frame decode was slower from panels (`fc4dfs bench --quick`, six
+/// Whether `rows` rows multiply faster from panels stored in `precision` than row-major (f32)
+/// through [`super::wide_matmul`]. f32 panels: 1 row, and 4 to 16; at 2 and 3 rows the
+/// row-major unpacked kernel streamed the shipped prior's directions faster
+/// (`examples/panel_bench`, matrices from memory: 0.84 to 0.94 ms against 0.91 to 1.06 at 2
+/// rows). f16 panels, half the bytes: 1 to 16 rows. Past 16 `wide_matmul` runs the packed
+/// GEMM, and a 32-frame decode was slower from f32 panels (`fc4dfs bench --quick`, six
 /// alternating runs: a median 9% more time per frame).
-pub fn panels_pay(rows: usize) -> bool {
-    rows == 1 || (4..=16).contains(&rows)
+pub fn panels_pay(rows: usize, precision: Precision) -> bool {
+    match precision {
+        Precision::F32 => rows == 1 || (4..=16).contains(&rows),
+        Precision::F16 => (1..=16).contains(&rows),
+    }
+}
+
+/// How [`Panels`] store their values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    /// The values as they are.
+    F32,
+    /// Rounded to IEEE half precision (relative error at most 2^-11): half the bytes to
+    /// stream; the products are still summed in f32.
+    F16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    /// `f32` or `f16`.
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "f16" => Ok(Self::F16),
+            other => Err(format!("unknown precision {other:?} (expected f32 or f16)")),
+        }
+    }
 }
 
 /// A `[K, N]` matrix as panels of [`PANEL`] columns (the last one zero-padded), each panel
 /// `[K, PANEL]` row-major and contiguous, starting on a cache line. Cheap to clone.
 #[derive(Clone)]
 pub struct Panels {
-    data: Arc<Vec<f32>>,
+    data: Arc<Store>,
     start: usize,
     k: usize,
     n: usize,
+}
+
+/// The panels' values, with [`LINE_BYTES`] of slack so that they can start on a line.
+enum Store {
+    F32(Vec<f32>),
+    F16(Vec<f16>),
+}
+
+/// One panel's `[K, PANEL]` values.
+#[derive(Clone, Copy)]
+enum Panel<'a> {
+    F32(&'a [f32]),
+    F16(&'a [f16]),
 }
 
 impl std::fmt::Debug for Panels {
@@ -56,6 +101,7 @@ impl std::fmt::Debug for Panels {
         f.debug_struct("Panels")
             .field("k", &self.k)
             .field("n", &self.n)
+            .field("precision", &self.precision())
             .finish()
     }
 }
@@ -63,37 +109,57 @@ impl std::fmt::Debug for Panels {
 impl Panels {
     /// A row-major `[K, N]` matrix (any layout; it is read as its logical values).
     pub fn from_rows(m: &Tensor) -> Result<Self> {
+        Self::from_rows_as(m, Precision::F32)
+    }
+
+    /// [`Self::from_rows`], the values stored in `precision`. A value too large for it (an f16
+    /// above 65,504) is an error, not an infinity.
+    pub fn from_rows_as(m: &Tensor, precision: Precision) -> Result<Self> {
         let (k, n) = m.dims2()?;
         let values = m.flatten_all()?.to_vec1::<f32>()?;
-        Ok(Self::build(k, n, |row, col| values[row * n + col]))
+        Self::build(k, n, precision, |row, col| values[row * n + col])
     }
 
     /// A linear layer's weight `W [N, K]` as the panels of `W^T [K, N]`.
     pub fn from_linear_weight(w: &Tensor) -> Result<Self> {
-        let (n, k) = w.dims2()?;
-        let values = w.flatten_all()?.to_vec1::<f32>()?;
-        Ok(Self::build(k, n, |row, col| values[col * k + row]))
+        Self::from_linear_weight_as(w, Precision::F32)
     }
 
-    fn build(k: usize, n: usize, value: impl Fn(usize, usize) -> f32) -> Self {
-        let count = n.div_ceil(PANEL);
-        let mut data = vec![0f32; count * k * PANEL + LINE_FLOATS];
-        let start = data.as_ptr().align_offset(LINE_FLOATS * 4).min(LINE_FLOATS);
-        for p in 0..count {
-            let panel = &mut data[start + p * k * PANEL..start + (p + 1) * k * PANEL];
-            let columns = PANEL.min(n - p * PANEL);
-            for (row, out) in panel.chunks_exact_mut(PANEL).enumerate() {
-                for (c, o) in out[..columns].iter_mut().enumerate() {
-                    *o = value(row, p * PANEL + c);
-                }
+    /// [`Self::from_linear_weight`], the values stored in `precision`.
+    pub fn from_linear_weight_as(w: &Tensor, precision: Precision) -> Result<Self> {
+        let (n, k) = w.dims2()?;
+        let values = w.flatten_all()?.to_vec1::<f32>()?;
+        Self::build(k, n, precision, |row, col| values[col * k + row])
+    }
+
+    fn build(
+        k: usize,
+        n: usize,
+        precision: Precision,
+        value: impl Fn(usize, usize) -> f32,
+    ) -> Result<Self> {
+        let (data, start) = match precision {
+            Precision::F32 => {
+                let (data, start) = laid_out(k, n, &value, Some);
+                (Store::F32(data), start)
             }
-        }
-        Self {
+            Precision::F16 => {
+                let (data, start) = laid_out(k, n, &value, |v| {
+                    let h = f16::from_f32(v);
+                    (h.is_finite() || !v.is_finite()).then_some(h)
+                });
+                (Store::F16(data), start)
+            }
+        };
+        let Some(start) = start else {
+            candle_core::bail!("panels: a value of the [{k}, {n}] matrix overflows {precision:?}");
+        };
+        Ok(Self {
             data: Arc::new(data),
             start,
             k,
             n,
-        }
+        })
     }
 
     /// `(K, N)`.
@@ -101,15 +167,64 @@ impl Panels {
         (self.k, self.n)
     }
 
+    /// How the values are stored.
+    pub fn precision(&self) -> Precision {
+        match *self.data {
+            Store::F32(_) => Precision::F32,
+            Store::F16(_) => Precision::F16,
+        }
+    }
+
+    /// The bytes of the panels' values (what a product streams).
+    pub fn bytes(&self) -> usize {
+        let size = match self.precision() {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        };
+        self.count() * self.k * PANEL * size
+    }
+
     fn count(&self) -> usize {
         self.n.div_ceil(PANEL)
     }
 
     /// Panel `p`'s `[K, PANEL]` values.
-    fn panel(&self, p: usize) -> &[f32] {
+    fn panel(&self, p: usize) -> Panel<'_> {
         let len = self.k * PANEL;
-        &self.data[self.start + p * len..self.start + (p + 1) * len]
+        let range = self.start + p * len..self.start + (p + 1) * len;
+        match &*self.data {
+            Store::F32(d) => Panel::F32(&d[range]),
+            Store::F16(d) => Panel::F16(&d[range]),
+        }
     }
+}
+
+/// The values `value(row, col)` of a `[K, N]` matrix converted by `convert` and laid out as
+/// panels in a buffer with a line of slack, and the offset at which the first panel starts on
+/// a line; `None` for the offset when `convert` refused a value.
+fn laid_out<E: Copy + Default>(
+    k: usize,
+    n: usize,
+    value: impl Fn(usize, usize) -> f32,
+    convert: impl Fn(f32) -> Option<E>,
+) -> (Vec<E>, Option<usize>) {
+    let count = n.div_ceil(PANEL);
+    let line = LINE_BYTES / std::mem::size_of::<E>();
+    let mut data = vec![E::default(); count * k * PANEL + line];
+    let start = data.as_ptr().align_offset(LINE_BYTES).min(line);
+    for p in 0..count {
+        let panel = &mut data[start + p * k * PANEL..start + (p + 1) * k * PANEL];
+        let columns = PANEL.min(n - p * PANEL);
+        for (row, out) in panel.chunks_exact_mut(PANEL).enumerate() {
+            for (c, o) in out[..columns].iter_mut().enumerate() {
+                match convert(value(row, p * PANEL + c)) {
+                    Some(v) => *o = v,
+                    None => return (data, None),
+                }
+            }
+        }
+    }
+    (data, Some(start))
 }
 
 /// `sum_i lhs_i @ M_i + sum_j scale_j * bias_j` as a `[T, N]` tensor: each `lhs_i [T, K_i]`
@@ -190,26 +305,53 @@ enum Kernel {
 impl Kernel {
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c")
+        {
             return Self::Avx2Fma;
         }
         Self::Scalar
     }
 
     /// `sums[r] += lhs[r] @ panel` for each of up to [`ROW_GROUP`] rows.
-    fn accumulate(self, sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
-        match self {
+    fn accumulate(self, sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: Panel) {
+        match (self, panel) {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU has AVX2 and FMA (detected)
-            Self::Avx2Fma => unsafe { avx2::rows(sums, lhs, panel) },
-            Self::Scalar => {
-                for (s, l) in sums.iter_mut().zip(lhs) {
-                    for (m, &x) in panel.chunks_exact(PANEL).zip(*l) {
-                        for (s, &m) in s.iter_mut().zip(m) {
-                            *s = x.mul_add(m, *s);
-                        }
-                    }
-                }
+            // SAFETY: the CPU has AVX2, FMA and F16C (detected)
+            (Self::Avx2Fma, Panel::F32(p)) => unsafe { avx2::rows(sums, lhs, p) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above
+            (Self::Avx2Fma, Panel::F16(p)) => unsafe { avx2::rows(sums, lhs, p) },
+            (Self::Scalar, Panel::F32(p)) => scalar_rows(sums, lhs, p),
+            (Self::Scalar, Panel::F16(p)) => scalar_rows(sums, lhs, p),
+        }
+    }
+}
+
+/// A stored panel value, widened to f32 exactly.
+trait Element: Copy {
+    fn widen(self) -> f32;
+}
+
+impl Element for f32 {
+    fn widen(self) -> f32 {
+        self
+    }
+}
+
+impl Element for f16 {
+    fn widen(self) -> f32 {
+        self.to_f32()
+    }
+}
+
+/// The products without vector instructions: the kernels' fused multiply-adds in their order.
+fn scalar_rows<E: Element>(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[E]) {
+    for (s, l) in sums.iter_mut().zip(lhs) {
+        for (m, &x) in panel.chunks_exact(PANEL).zip(*l) {
+            for (s, &m) in s.iter_mut().zip(m) {
+                *s = x.mul_add(m.widen(), *s);
             }
         }
     }
@@ -268,27 +410,54 @@ fn panel_bias(biases: &[(f32, &[f32])], col0: usize, columns: usize) -> [f32; PA
     bias
 }
 
-/// The panel products in AVX2 with FMA: the same fused multiply-adds, in the same order, as
-/// the scalar kernel.
+/// The panel products in AVX2 with FMA (and F16C to widen half-precision panels): the same
+/// fused multiply-adds, in the same order, as the scalar kernel.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    use super::PANEL;
+    use half::f16;
+
+    use super::{Element, LINE_BYTES, PANEL};
 
     /// Panel rows ahead of the one multiplied whose lines are prefetched.
     const AHEAD: usize = 16;
 
+    /// A stored panel value that loads as eight f32 lanes.
+    pub(super) trait Lanes: Element {
+        /// Eight values from `p` (unaligned), widened to f32.
+        ///
+        /// # Safety
+        /// `p..p + 8` must be readable and the CPU must have AVX2 and F16C.
+        unsafe fn load8(p: *const Self) -> __m256;
+    }
+
+    impl Lanes for f32 {
+        #[inline(always)]
+        unsafe fn load8(p: *const Self) -> __m256 {
+            // SAFETY: the caller's contract
+            unsafe { _mm256_loadu_ps(p) }
+        }
+    }
+
+    impl Lanes for f16 {
+        #[inline(always)]
+        unsafe fn load8(p: *const Self) -> __m256 {
+            // SAFETY: the caller's contract; eight f16 are the 16 bytes loaded
+            unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p.cast())) }
+        }
+    }
+
     /// `sums[r] += lhs[r] @ panel` for each row (one to six rows; more go one at a time).
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) fn rows(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub(super) fn rows<E: Lanes>(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[E]) {
         match lhs.len().min(sums.len()) {
             1 => one_row(&mut sums[0], lhs[0], panel),
-            2 => strips::<2>(sums, lhs, panel),
-            3 => strips::<3>(sums, lhs, panel),
-            4 => strips::<4>(sums, lhs, panel),
-            5 => strips::<5>(sums, lhs, panel),
-            6 => strips::<6>(sums, lhs, panel),
+            2 => strips::<E, 2>(sums, lhs, panel),
+            3 => strips::<E, 3>(sums, lhs, panel),
+            4 => strips::<E, 4>(sums, lhs, panel),
+            5 => strips::<E, 5>(sums, lhs, panel),
+            6 => strips::<E, 6>(sums, lhs, panel),
             _ => {
                 for (s, l) in sums.iter_mut().zip(lhs) {
                     one_row(s, l, panel);
@@ -298,8 +467,8 @@ mod avx2 {
     }
 
     /// `sums += lhs @ panel` for one row, its 64 sums in eight registers.
-    #[target_feature(enable = "avx2,fma")]
-    fn one_row(sums: &mut [f32; PANEL], lhs: &[f32], panel: &[f32]) {
+    #[target_feature(enable = "avx2,fma,f16c")]
+    fn one_row<E: Lanes>(sums: &mut [f32; PANEL], lhs: &[f32], panel: &[E]) {
         let k = lhs.len().min(panel.len() / PANEL);
         let s = sums.as_mut_ptr();
         // SAFETY: every read is of `panel[kk * PANEL..(kk + 1) * PANEL]` or `lhs[kk]` with
@@ -311,7 +480,7 @@ mod avx2 {
                 prefetch_row(row.wrapping_add(AHEAD * PANEL));
                 let x = _mm256_set1_ps(*lhs.get_unchecked(kk));
                 for (v, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_fmadd_ps(x, _mm256_loadu_ps(row.add(8 * v)), *a);
+                    *a = _mm256_fmadd_ps(x, E::load8(row.add(8 * v)), *a);
                 }
             }
             for (v, a) in acc.iter().enumerate() {
@@ -324,8 +493,8 @@ mod avx2 {
     /// `R`), 16 columns at a time: `2R` registers of sums, each panel vector loaded once for
     /// the `R` rows. The first strip prefetches whole panel rows ahead and every strip a
     /// quarter of the next panel (the panels lie in column order, each `K * PANEL` long).
-    #[target_feature(enable = "avx2,fma")]
-    fn strips<const R: usize>(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[f32]) {
+    #[target_feature(enable = "avx2,fma,f16c")]
+    fn strips<E: Lanes, const R: usize>(sums: &mut [[f32; PANEL]], lhs: &[&[f32]], panel: &[E]) {
         let (sums, lhs) = (&mut sums[..R], &lhs[..R]);
         let k = lhs
             .iter()
@@ -348,7 +517,7 @@ mod avx2 {
                     // while the later strips compute from cache
                     let next = row.wrapping_add(k * PANEL);
                     _mm_prefetch::<_MM_HINT_T1>(next.cast());
-                    let (m0, m1) = (_mm256_loadu_ps(row), _mm256_loadu_ps(row.add(8)));
+                    let (m0, m1) = (E::load8(row), E::load8(row.add(8)));
                     for (a, x) in acc.iter_mut().zip(&x) {
                         let x = _mm256_set1_ps(*x.add(kk));
                         a[0] = _mm256_fmadd_ps(x, m0, a[0]);
@@ -364,12 +533,15 @@ mod avx2 {
         }
     }
 
-    /// Asks for the four lines of one panel row.
+    /// Asks for the lines of one panel row (four of f32 values, two of f16).
     #[inline(always)]
-    fn prefetch_row(row: *const f32) {
-        for line in 0..PANEL / 16 {
+    fn prefetch_row<E>(row: *const E) {
+        let bytes = PANEL * std::mem::size_of::<E>();
+        for line in 0..bytes / LINE_BYTES {
             // SAFETY: a prefetch never faults, whatever the address
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(16 * line).cast()) };
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(row.cast::<i8>().wrapping_add(LINE_BYTES * line))
+            };
         }
     }
 }
@@ -416,31 +588,75 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// Panel `p`'s values widened to f32.
+    fn panel_values(m: &Panels, p: usize) -> Vec<f32> {
+        match m.panel(p) {
+            Panel::F32(v) => v.to_vec(),
+            Panel::F16(v) => v.iter().map(|h| h.to_f32()).collect(),
+        }
+    }
+
+    /// `m` with every value rounded to f16 and back.
+    fn rounded(m: &Tensor) -> Tensor {
+        m.to_dtype(candle_core::DType::F16)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+    }
+
     #[test]
     fn panels_hold_the_matrix_by_columns_padded_with_zeros() {
         let m = randn((3, 70));
-        let p = Panels::from_rows(&m).unwrap();
-        assert_eq!((p.dims(), p.count()), ((3, 70), 2));
-        let want = m.to_vec2::<f32>().unwrap();
-        for (row, values) in want.iter().enumerate() {
-            for (col, &v) in values.iter().enumerate() {
-                let panel = p.panel(col / PANEL);
-                assert_eq!(panel[row * PANEL + col % PANEL], v);
+        for precision in [Precision::F32, Precision::F16] {
+            let p = Panels::from_rows_as(&m, precision).unwrap();
+            assert_eq!((p.dims(), p.count()), ((3, 70), 2));
+            assert_eq!(p.precision(), precision);
+            // f16 panels hold each value rounded to the nearest half
+            let want = match precision {
+                Precision::F32 => m.to_vec2::<f32>().unwrap(),
+                Precision::F16 => rounded(&m).to_vec2::<f32>().unwrap(),
+            };
+            let panels = [panel_values(&p, 0), panel_values(&p, 1)];
+            for (row, values) in want.iter().enumerate() {
+                for (col, &v) in values.iter().enumerate() {
+                    assert_eq!(panels[col / PANEL][row * PANEL + col % PANEL], v);
+                }
+                // past the last column
+                assert!(
+                    panels[1][row * PANEL + 6..(row + 1) * PANEL]
+                        .iter()
+                        .all(|&v| v == 0.0)
+                );
             }
-            // past the last column
-            assert!(
-                p.panel(1)[row * PANEL + 6..(row + 1) * PANEL]
-                    .iter()
-                    .all(|&v| v == 0.0)
-            );
+            let start = match p.panel(0) {
+                Panel::F32(v) => v.as_ptr().align_offset(64),
+                Panel::F16(v) => v.as_ptr().align_offset(64),
+            };
+            assert_eq!(start, 0, "{precision:?} panels start on a line");
         }
-        assert_eq!(p.panel(0).as_ptr().align_offset(64), 0, "starts on a line");
+        let (full, half) = (
+            Panels::from_rows(&m).unwrap(),
+            Panels::from_rows_as(&m, Precision::F16).unwrap(),
+        );
+        assert_eq!(
+            (full.bytes(), half.bytes()),
+            (2 * 3 * 64 * 4, 2 * 3 * 64 * 2)
+        );
         // a linear weight [N, K] is held as its transpose
         let w = randn((70, 3));
         let from_weight = Panels::from_linear_weight(&w).unwrap();
         let from_transpose = Panels::from_rows(&w.t().unwrap()).unwrap();
         assert_eq!(from_weight.dims(), (3, 70));
-        assert_eq!(from_weight.panel(1), from_transpose.panel(1));
+        assert_eq!(
+            panel_values(&from_weight, 1),
+            panel_values(&from_transpose, 1)
+        );
+        let half_weight = Panels::from_linear_weight_as(&w, Precision::F16).unwrap();
+        let half_transpose = Panels::from_rows_as(&w.t().unwrap(), Precision::F16).unwrap();
+        assert_eq!(
+            panel_values(&half_weight, 1),
+            panel_values(&half_transpose, 1)
+        );
     }
 
     #[test]
@@ -484,20 +700,22 @@ mod tests {
     #[test]
     fn a_rows_result_does_not_depend_on_the_rows_beside_it_or_the_threads() {
         let (lhs, m, b) = (randn((9, 100)), randn((100, 300)), randn((1, 300)));
-        let p = Panels::from_rows(&m).unwrap();
-        let all = values(&panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
-        for r in 0..9 {
-            let row = lhs.narrow(0, r, 1).unwrap();
-            let alone = values(&panel_matmul(&[(&row, &p)], &[(1.0, &b)]).unwrap());
-            assert_eq!(alone, all[r * 300..(r + 1) * 300], "row {r}");
-        }
-        for threads in [1, 3] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let pooled = pool.install(|| panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
-            assert_eq!(values(&pooled), all, "{threads} threads");
+        for precision in [Precision::F32, Precision::F16] {
+            let p = Panels::from_rows_as(&m, precision).unwrap();
+            let all = values(&panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
+            for r in 0..9 {
+                let row = lhs.narrow(0, r, 1).unwrap();
+                let alone = values(&panel_matmul(&[(&row, &p)], &[(1.0, &b)]).unwrap());
+                assert_eq!(alone, all[r * 300..(r + 1) * 300], "{precision:?} row {r}");
+            }
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let pooled = pool.install(|| panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
+                assert_eq!(values(&pooled), all, "{precision:?} {threads} threads");
+            }
         }
     }
 
@@ -519,23 +737,79 @@ mod tests {
 
     #[test]
     fn the_vector_kernel_gives_the_scalar_kernels_bits() {
-        // the same fused multiply-adds in the same order: not merely close, identical
+        // the same fused multiply-adds in the same order: not merely close, identical (f16
+        // panels widened exactly, by F16C or by `half`)
         let (k, n) = (37, 200);
-        let (lhs, m) = (randn((7, k)), Panels::from_rows(&randn((k, n))).unwrap());
+        let (lhs, matrix) = (randn((7, k)), randn((k, n)));
         let lhs_values = values(&lhs);
-        let products = [Product {
-            lhs: &lhs_values,
-            panels: &m,
-        }];
         let bias = values(&randn((1, n)));
         let biases = [(0.5, &bias[..])];
-        let scalar = task_block(Kernel::Scalar, &products, &biases, 7, n, 0..m.count());
-        let detected = task_block(Kernel::detect(), &products, &biases, 7, n, 0..m.count());
-        assert_eq!(scalar, detected, "{:?}", Kernel::detect());
-        for rows in 1..=7 {
-            let part = task_block(Kernel::detect(), &products, &biases, rows, n, 0..m.count());
-            assert_eq!(part, scalar[..rows * n], "{rows} rows");
+        for precision in [Precision::F32, Precision::F16] {
+            let m = Panels::from_rows_as(&matrix, precision).unwrap();
+            let products = [Product {
+                lhs: &lhs_values,
+                panels: &m,
+            }];
+            let block =
+                |kernel, rows| task_block(kernel, &products, &biases, rows, n, 0..m.count());
+            let scalar = block(Kernel::Scalar, 7);
+            assert_eq!(
+                scalar,
+                block(Kernel::detect(), 7),
+                "{precision:?} {:?}",
+                Kernel::detect()
+            );
+            for rows in 1..=7 {
+                let part = block(Kernel::detect(), rows);
+                assert_eq!(part, scalar[..rows * n], "{precision:?} {rows} rows");
+            }
         }
+    }
+
+    #[test]
+    fn f16_panels_multiply_the_rounded_matrix_in_f32() {
+        // the products of the f16-rounded matrix, summed in f32 (as tight as the f32 panels
+        // against the same reference), and within the rounding's bound of the exact matrix
+        for (t, k, n) in [(1, 100, 1100), (3, 37, 200), (8, 16, 513), (13, 5, 70)] {
+            let (lhs, m, b) = (randn((t, k)), randn((k, n)), randn((1, n)));
+            let half = Panels::from_rows_as(&m, Precision::F16).unwrap();
+            let got = panel_matmul(&[(&lhs, &half)], &[(1.0, &b)]).unwrap();
+            let want = reference(&[(&lhs, &rounded(&m))], &[(1.0, &b)]);
+            assert!(worst(&got, &want) < 1e-5 * k as f64, "{t}x{k}x{n}");
+            let exact = reference(&[(&lhs, &m)], &[(1.0, &b)]);
+            // |x| |m| 2^-11 summed over k bounds each output's rounding error
+            let (lhs_abs, m_abs) = (values(&lhs.abs().unwrap()), values(&m.abs().unwrap()));
+            for (i, (&g, &e)) in values(&got).iter().zip(&exact).enumerate() {
+                let (r, j) = (i / n, i % n);
+                let bound: f64 = (0..k)
+                    .map(|kk| f64::from(lhs_abs[r * k + kk]) * f64::from(m_abs[kk * n + j]))
+                    .sum::<f64>()
+                    * 2f64.powi(-11)
+                    + 1e-5 * k as f64;
+                assert!((f64::from(g) - e).abs() <= bound, "{t}x{k}x{n} at {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_value_too_large_for_f16_is_an_error_not_an_infinity() {
+        let big = Tensor::new(&[[1.0f32, 70000.0], [0.5, -2.0]], &Device::Cpu).unwrap();
+        let err = Panels::from_rows_as(&big, Precision::F16).unwrap_err();
+        assert!(err.to_string().contains("overflows F16"), "{err}");
+        assert!(Panels::from_rows(&big).is_ok());
+        let fits = Tensor::new(&[[1.0f32, 65000.0]], &Device::Cpu).unwrap();
+        assert!(Panels::from_rows_as(&fits, Precision::F16).is_ok());
+    }
+
+    #[test]
+    fn f16_panels_pay_at_every_row_count_to_sixteen_f32_ones_not_at_two_or_three() {
+        let rows = |p| (1..=40).filter(|&r| panels_pay(r, p)).collect::<Vec<_>>();
+        assert_eq!(rows(Precision::F16), (1..=16).collect::<Vec<_>>());
+        let f32_rows: Vec<usize> = std::iter::once(1).chain(4..=16).collect();
+        assert_eq!(rows(Precision::F32), f32_rows);
+        assert_eq!("f16".parse(), Ok(Precision::F16));
+        assert_eq!("f32".parse(), Ok(Precision::F32));
+        assert!("bf16".parse::<Precision>().is_err());
     }
 
     #[test]
