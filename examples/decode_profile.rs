@@ -1,7 +1,8 @@
 //! The shipped bundle's decode at several batch sizes, for profiling (`perf record`).
 //!
 //! `cargo run --release --example decode_profile [BUNDLE] [BATCH SECONDS]`: with a batch and a
-//! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16.
+//! duration it loops that batch's decode; without, it prints ms/frame at batches 1 to 16 and
+//! each one's time per frame over batch 8's, from interleaved rounds (a robust b1/b8 figure).
 //! A duration `#N` makes exactly N calls (for instruction counts under callgrind).
 //! `FC4DFS_THAWED=1` decodes with the training path (no slot-first up-sampling) to compare;
 //! `FC4DFS_PRIOR_ONLY=1` decodes with a `miad-lp`'s linear prior alone; `FC4DFS_MATMUL=1` runs a
@@ -9,6 +10,8 @@
 //! as written) as a share of the matmul's, as `fc4dfs bench` does in `interleaved`;
 //! `FC4DFS_PRIOR_F32=1` stores the frozen prior's directions as f32 panels (the default is
 //! f16: `MiadNet::with_prior_precision`), to compare the two;
+//! `FC4DFS_PANELS_F32=1` keeps the streamed matrices' panels f32 (the default is f16:
+//! `MiadNet::with_prior_precision`, `with_mlp_precision`);
 //! `FC4DFS_SPANS=1` prints the mean wall time per call of the decode's parts (its `decode.*`
 //! trace spans: the MLP, each level, the attention, the output conv, the prior).
 
@@ -33,6 +36,15 @@ fn main() -> anyhow::Result<()> {
             None => fc4dfs::nn::ops::Precision::F16,
         };
         bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(m.with_prior_precision(precision));
+    }
+    if let fc4dfs::bundle::model::Decoder::Miad(m) = bundle.decoder {
+        let f32_panels = std::env::var_os("FC4DFS_PANELS_F32").is_some();
+        bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(match f32_panels {
+            true => m
+                .with_prior_precision(fc4dfs::nn::ops::Precision::F32)
+                .with_mlp_precision(fc4dfs::nn::ops::Precision::F32),
+            false => m,
+        });
     }
     if let fc4dfs::bundle::model::Decoder::Miad(m) = &mut bundle.decoder {
         m.set_frozen(std::env::var_os("FC4DFS_THAWED").is_none());
@@ -107,18 +119,37 @@ fn main() -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    for b in [1, 2, 4, 8, 16] {
-        let d = delta(b)?;
-        decoder.decode(&features, &d, &lm0)?;
-        let mut times: Vec<f64> = (0..15)
-            .map(|_| {
-                let t = Instant::now();
-                let _ = std::hint::black_box(decoder.decode(&features, &d, &lm0));
-                t.elapsed().as_secs_f64() * 1e3 / b as f64
-            })
-            .collect();
-        times.sort_by(f64::total_cmp);
-        eprintln!("batch {b:>2}: {:.3} ms/frame (median of 15)", times[7]);
+    // rounds of one block per batch size, interleaved so that the machine's drift hits every
+    // size alike; each size's ratio to batch 8 is taken within a round
+    let batches = [1, 2, 4, 8, 16];
+    let inputs: Vec<Tensor> = batches.iter().map(|&b| delta(b)).collect::<Result<_, _>>()?;
+    for d in &inputs {
+        decoder.decode(&features, d, &lm0)?;
+    }
+    let rounds = 15;
+    let mut ms = vec![Vec::new(); batches.len()];
+    for _ in 0..rounds {
+        for (i, (&b, d)) in batches.iter().zip(&inputs).enumerate() {
+            let calls = 16 / b + 2;
+            let t = Instant::now();
+            for _ in 0..calls {
+                std::hint::black_box(decoder.decode(&features, d, &lm0)?);
+            }
+            ms[i].push(t.elapsed().as_secs_f64() * 1e3 / (calls * b) as f64);
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let eight = batches.iter().position(|&b| b == 8).unwrap_or(0);
+    for (i, b) in batches.iter().enumerate() {
+        let ratios = ms[i].iter().zip(&ms[eight]).map(|(a, e)| a / e).collect();
+        eprintln!(
+            "batch {b:>2}: {:.3} ms/frame, {:.3}x batch 8's (medians of {rounds} interleaved rounds)",
+            median(ms[i].clone()),
+            median(ratios)
+        );
     }
     Ok(())
 }
