@@ -122,7 +122,10 @@ fn main() -> anyhow::Result<()> {
     // rounds of one block per batch size, interleaved so that the machine's drift hits every
     // size alike; each size's ratio to batch 8 is taken within a round
     let batches = [1, 2, 4, 8, 16];
-    let inputs: Vec<Tensor> = batches.iter().map(|&b| delta(b)).collect::<Result<_, _>>()?;
+    let inputs: Vec<Tensor> = batches
+        .iter()
+        .map(|&b| delta(b))
+        .collect::<Result<_, _>>()?;
     for d in &inputs {
         decoder.decode(&features, d, &lm0)?;
     }
