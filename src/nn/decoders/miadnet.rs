@@ -713,7 +713,9 @@ impl LinearPrior {
         };
         let moved_panels = match &features.prior_moved_panels {
             Some(panels) => panels.clone(),
-            None => Arc::new(Panels::from_rows_as(&moved_basis, basis.precision())?),
+            None => Arc::new(panels_or_f32(basis.precision(), "prior.moved", |p| {
+                Panels::from_rows_as(&moved_basis, p)
+            })?),
         };
         Ok(panel_matmul(&[(&c, basis), (&c_t, &moved_panels)], &means)?)
     }
@@ -723,7 +725,27 @@ impl LinearPrior {
 /// in `precision`.
 fn moved_panels(moved: &Tensor, precision: Precision) -> Result<Panels> {
     let k = moved.dim(0)?.saturating_sub(1);
-    Ok(Panels::from_rows_as(&moved.narrow(0, 0, k)?, precision)?)
+    let directions = moved.narrow(0, 0, k)?;
+    panels_or_f32(precision, "prior.moved", |p| {
+        Panels::from_rows_as(&directions, p)
+    })
+}
+
+/// `make(precision)`, or `make(F32)` where a value does not fit `precision` (f16 tops out at
+/// 65,504): such a model still decodes, exactly, at the f32 panels' speed.
+fn panels_or_f32(
+    precision: Precision,
+    what: &str,
+    make: impl Fn(Precision) -> CandleResult<Panels>,
+) -> Result<Panels> {
+    match make(precision) {
+        Ok(panels) => Ok(panels),
+        Err(e) if precision != Precision::F32 => {
+            tracing::warn!(matrix = what, error = %e, "keeping these panels f32");
+            Ok(make(Precision::F32)?)
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 fn prior_err(e: LinearMapError) -> DecoderError {
@@ -918,11 +940,17 @@ impl MiadNet {
             .collect::<Result<_>>()?;
         Ok(InferenceWeights {
             levels,
-            mlp_out: Panels::from_linear_weight_as(self.mlp_m.second.weight(), self.mlp_precision)?,
+            mlp_out: panels_or_f32(self.mlp_precision, "mlp_m.1.weight", |p| {
+                Panels::from_linear_weight_as(self.mlp_m.second.weight(), p)
+            })?,
             prior_basis: self
                 .prior
                 .as_ref()
-                .map(|p| Panels::from_rows_as(&p.basis, self.prior_precision))
+                .map(|p| {
+                    panels_or_f32(self.prior_precision, "prior.basis", |precision| {
+                        Panels::from_rows_as(&p.basis, precision)
+                    })
+                })
                 .transpose()?,
         })
     }
@@ -1675,6 +1703,24 @@ mod tests {
             model.bind_landmarks(feats, &delta),
             Err(DecoderError::Input(_))
         ));
+    }
+
+    #[test]
+    fn a_matrix_too_large_for_f16_panels_keeps_f32_ones() {
+        let big = Tensor::new(&[[1.0f32, 7e4], [0.5, -2.0]], &Device::Cpu).unwrap();
+        let small = Tensor::new(&[[1.0f32, 7e3], [0.5, -2.0]], &Device::Cpu).unwrap();
+        let make = |m: &Tensor| {
+            panels_or_f32(Precision::F16, "test", |p| Panels::from_rows_as(m, p))
+                .unwrap()
+                .precision()
+        };
+        assert_eq!(make(&big), Precision::F32);
+        assert_eq!(make(&small), Precision::F16);
+        // any other failure is still an error
+        let vector = Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap();
+        assert!(
+            panels_or_f32(Precision::F16, "test", |p| Panels::from_rows_as(&vector, p)).is_err()
+        );
     }
 
     /// The largest magnitude in `t`.

@@ -11,8 +11,8 @@
 //!
 //! Every output value is its bias plus the products in term and `k` order, one fused
 //! multiply-add at a time, however many rows are computed together: a frame's result does not
-//! depend on the frames decoded beside it, nor on the thread count. (The decoder multiplies 2,
-//! 3 and more than 16 frames row-major: [`panels_pay`].)
+//! depend on the frames decoded beside it, nor on the thread count. (The decoder multiplies
+//! more than 16 frames row-major, and 2 or 3 frames too when the panels are f32: [`panels_pay`].)
 //!
 //! Panels hold f32 values or, made with [`Precision::F16`], IEEE half-precision ones, which
 //! stream in half the bytes and widen to f32 exactly before each multiply-add: the products
