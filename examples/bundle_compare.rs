@@ -17,11 +17,14 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use fc4dfs::bundle::model::{Decoder, ModelBundle};
+use fc4dfs::bundle::model::ModelBundle;
 use fc4dfs::data::{Dataset, Split};
 use fc4dfs::eval::e2e::decode_meshes;
 use fc4dfs::eval::metrics::{MeanStd, accumulate_point_errors, mm_per_unit};
-use fc4dfs::nn::ops::Precision;
+
+#[path = "support/panel_settings.rs"]
+mod panel_settings;
+use panel_settings::with_settings;
 
 type Meshes = Vec<Vec<[f32; 3]>>;
 
@@ -79,23 +82,6 @@ impl Diff {
             }
         }
     }
-}
-
-/// `b` with its decoder's panel precisions set from the environment variable `var`, if set.
-fn with_settings(mut b: ModelBundle, var: &str) -> anyhow::Result<ModelBundle> {
-    let spec = std::env::var(var).unwrap_or_default();
-    if let Decoder::Miad(mut m) = b.decoder {
-        for item in spec.split(',').filter(|s| !s.is_empty()) {
-            let parse = |v: &str| v.parse::<Precision>().map_err(anyhow::Error::msg);
-            m = match item.split_once('=') {
-                Some(("prior", v)) => m.with_prior_precision(parse(v)?),
-                Some(("mlp", v)) => m.with_mlp_precision(parse(v)?),
-                _ => anyhow::bail!("{var}: unknown setting {item}"),
-            };
-        }
-        b.decoder = Decoder::Miad(m);
-    }
-    Ok(b)
 }
 
 fn main() -> anyhow::Result<()> {

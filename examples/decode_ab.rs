@@ -10,10 +10,13 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use fc4dfs::bundle::model::{Decoder, ModelBundle};
+use fc4dfs::bundle::model::ModelBundle;
 use fc4dfs::nn::decoders::MeshDecoder;
-use fc4dfs::nn::ops::Precision;
 use fc4dfs::pipeline::BundleGenerator;
+
+#[path = "support/panel_settings.rs"]
+mod panel_settings;
+use panel_settings::with_settings;
 
 #[global_allocator]
 static ALLOCATOR: fc4dfs::alloc::LineAligned = fc4dfs::alloc::LineAligned;
@@ -21,25 +24,12 @@ static ALLOCATOR: fc4dfs::alloc::LineAligned = fc4dfs::alloc::LineAligned;
 /// Calls per block (the first two of each block untimed: they refill the caches).
 const BLOCK: usize = 12;
 
-fn precision(v: &str) -> anyhow::Result<Precision> {
-    v.parse().map_err(anyhow::Error::msg)
-}
-
 /// The bundle's generator with the settings of environment variable `var` applied.
 fn generator(dir: &std::path::Path, var: &str) -> anyhow::Result<BundleGenerator> {
-    let mut bundle = ModelBundle::load(dir)?;
-    let spec = std::env::var(var).unwrap_or_default();
-    if let Decoder::Miad(mut m) = bundle.decoder {
-        for item in spec.split(',').filter(|s| !s.is_empty()) {
-            m = match item.split_once('=') {
-                Some(("prior", v)) => m.with_prior_precision(precision(v)?),
-                Some(("mlp", v)) => m.with_mlp_precision(precision(v)?),
-                _ => anyhow::bail!("{var}: unknown setting {item}"),
-            };
-        }
-        bundle.decoder = Decoder::Miad(m);
-    }
-    Ok(BundleGenerator::new(bundle)?)
+    Ok(BundleGenerator::new(with_settings(
+        ModelBundle::load(dir)?,
+        var,
+    )?)?)
 }
 
 fn main() -> anyhow::Result<()> {

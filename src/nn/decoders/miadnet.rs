@@ -45,11 +45,12 @@ use crate::nn::ops::{
 };
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
-/// Most frames whose frozen prior (a memory-bound pass over its 16 MB of direction matrices)
-/// runs beside the network's compute-bound levels rather than after them. Alternating rounds
+/// Most frames whose frozen prior (a memory-bound pass over its direction matrices: 16 MB as
+/// f32 panels, 8 as f16) runs beside the network's compute-bound levels rather than after them. Alternating rounds
 /// of `examples/decode_profile` (2026-12-24, a 2-core AMD EPYC VM): beside took 14% less time
 /// at 1 frame (6 of 6 rounds), 6 to 10% less at 2 (9 of 9), about 3% less at 4 (7 of 9) and
-/// the same at 8, where the two passes contend for the caches.
+/// the same at 8, where the two passes contend for the caches (measured with f32 panels; with
+/// f16 ones, beside up to 16 frames was no faster at 8 or 16 in `examples/decode_ab`).
 const PRIOR_BESIDE_MAX_FRAMES: usize = 4;
 
 /// The decoder variants of the paper's ablation (section 4, table of decoders).
@@ -713,9 +714,7 @@ impl LinearPrior {
         };
         let moved_panels = match &features.prior_moved_panels {
             Some(panels) => panels.clone(),
-            None => Arc::new(panels_or_f32(basis.precision(), "prior.moved", |p| {
-                Panels::from_rows_as(&moved_basis, p)
-            })?),
+            None => Arc::new(moved_panels(&moved, basis.precision())?),
         };
         Ok(panel_matmul(&[(&c, basis), (&c_t, &moved_panels)], &means)?)
     }

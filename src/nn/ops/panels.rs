@@ -138,20 +138,15 @@ impl Panels {
         precision: Precision,
         value: impl Fn(usize, usize) -> f32,
     ) -> Result<Self> {
-        let (data, start) = match precision {
-            Precision::F32 => {
-                let (data, start) = laid_out(k, n, &value, Some);
-                (Store::F32(data), start)
-            }
-            Precision::F16 => {
-                let (data, start) = laid_out(k, n, &value, |v| {
-                    let h = f16::from_f32(v);
-                    (h.is_finite() || !v.is_finite()).then_some(h)
-                });
-                (Store::F16(data), start)
-            }
+        let laid = match precision {
+            Precision::F32 => laid_out(k, n, &value, Some).map(|(d, s)| (Store::F32(d), s)),
+            Precision::F16 => laid_out(k, n, &value, |v| {
+                let h = f16::from_f32(v);
+                (h.is_finite() || !v.is_finite()).then_some(h)
+            })
+            .map(|(d, s)| (Store::F16(d), s)),
         };
-        let Some(start) = start else {
+        let Some((data, start)) = laid else {
             candle_core::bail!("panels: a value of the [{k}, {n}] matrix overflows {precision:?}");
         };
         Ok(Self {
@@ -201,13 +196,13 @@ impl Panels {
 
 /// The values `value(row, col)` of a `[K, N]` matrix converted by `convert` and laid out as
 /// panels in a buffer with a line of slack, and the offset at which the first panel starts on
-/// a line; `None` for the offset when `convert` refused a value.
+/// a line; `None` when `convert` refused a value.
 fn laid_out<E: Copy + Default>(
     k: usize,
     n: usize,
     value: impl Fn(usize, usize) -> f32,
     convert: impl Fn(f32) -> Option<E>,
-) -> (Vec<E>, Option<usize>) {
+) -> Option<(Vec<E>, usize)> {
     let count = n.div_ceil(PANEL);
     let line = LINE_BYTES / std::mem::size_of::<E>();
     let mut data = vec![E::default(); count * k * PANEL + line];
@@ -217,14 +212,11 @@ fn laid_out<E: Copy + Default>(
         let columns = PANEL.min(n - p * PANEL);
         for (row, out) in panel.chunks_exact_mut(PANEL).enumerate() {
             for (c, o) in out[..columns].iter_mut().enumerate() {
-                match convert(value(row, p * PANEL + c)) {
-                    Some(v) => *o = v,
-                    None => return (data, None),
-                }
+                *o = convert(value(row, p * PANEL + c))?;
             }
         }
     }
-    (data, Some(start))
+    Some((data, start))
 }
 
 /// `sum_i lhs_i @ M_i + sum_j scale_j * bias_j` as a `[T, N]` tensor: each `lhs_i [T, K_i]`
