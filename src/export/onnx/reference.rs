@@ -228,7 +228,13 @@ fn decoder_case(
         .map_err(reference_err)?;
     let displacement =
         (displacement * f64::from(bundle.normalizer.scale)).map_err(reference_err)?;
-    if let Some(moved) = &features.prior_moved {
+    // a frozen encode carries the neutral's directions as panels only: the graph's inputs are
+    // the row-major ones, carried here again
+    let moved = match miad.prior_only() {
+        Some(prior) => prior.moved(&features.neutral).map_err(reference_err)?,
+        None => None,
+    };
+    if let Some(moved) = &moved {
         let k = moved.dim(0).map_err(reference_err)? - 1;
         let [basis, mean] = PRIOR_MOVED;
         tensors.push(named(

@@ -36,12 +36,11 @@ use candle_nn::{Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::linear_map::{IdentityCode, LinearMapError, identity_features};
-use super::{DecoderError, IdentityFeatures, MeshDecoder, Result};
+use super::{DecoderError, IdentityFeatures, MeshDecoder, MovedPanels, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
 use crate::nn::ops::{
-    Panels, Precision, Term, cross_attention, cross_attention_joined, panel_matmul, panels_pay,
-    wide_matmul,
+    Panels, Precision, Term, cross_attention, cross_attention_joined, panel_matmul, wide_matmul,
 };
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
@@ -696,37 +695,46 @@ impl LinearPrior {
                 None => wide_matmul(&[Term::rows(&c, &self.basis)], &mean)?,
             });
         };
-        let moved = match &features.prior_moved {
-            Some(m) => m.clone(),
-            None => map.moved(neutral)?,
+        let moved = || match &features.prior_moved {
+            Some(m) => Ok(m.clone()),
+            None => map.moved(neutral),
         };
         // (1 - b) (c B + mu_M) + (c_T [b B_T'] + [b mu_T']) in one pass over both direction
         // matrices (`moved` carries the blend b)
-        let k = map.coef.dim(1)?;
         let keep = 1.0 - map.blend;
         let c = (c * f64::from(keep))?;
         let c_t = map.coefficients(delta)?;
-        let (moved_basis, moved_mean) = (moved.narrow(0, 0, k)?, moved.narrow(0, k, 1)?);
-        let means = [(keep, &self.mesh_mean), (1.0, &moved_mean)];
         let Some(basis) = basis else {
+            let moved = moved()?;
+            let k = map.coef.dim(1)?;
+            let (moved_basis, moved_mean) = (moved.narrow(0, 0, k)?, moved.narrow(0, k, 1)?);
+            let means = [(keep, &self.mesh_mean), (1.0, &moved_mean)];
             let terms = [Term::rows(&c, &self.basis), Term::rows(&c_t, &moved_basis)];
             return Ok(wide_matmul(&terms, &means)?);
         };
-        let moved_panels = match &features.prior_moved_panels {
-            Some(panels) => panels.clone(),
-            None => Arc::new(moved_panels(&moved, basis.precision())?),
+        let carried = match &features.prior_moved_panels {
+            Some(carried) => carried.clone(),
+            None => Arc::new(moved_panels(&moved()?, basis.precision())?),
         };
-        Ok(panel_matmul(&[(&c, basis), (&c_t, &moved_panels)], &means)?)
+        let means = [(keep, &self.mesh_mean), (1.0, &carried.mean)];
+        Ok(panel_matmul(
+            &[(&c, basis), (&c_t, &carried.directions)],
+            &means,
+        )?)
     }
 }
 
-/// The output directions of carried directions `[K + 1, 3V]` (all rows but the mean) as panels
-/// in `precision`.
-fn moved_panels(moved: &Tensor, precision: Precision) -> Result<Panels> {
+/// Carried directions `[K + 1, 3V]` as a frozen decode streams them: the `K` output directions
+/// as panels in `precision`, and the mean row.
+fn moved_panels(moved: &Tensor, precision: Precision) -> Result<MovedPanels> {
     let k = moved.dim(0)?.saturating_sub(1);
     let directions = moved.narrow(0, 0, k)?;
-    panels_or_f32(precision, "prior.moved", |p| {
+    let directions = panels_or_f32(precision, "prior.moved", |p| {
         Panels::from_rows_as(&directions, p)
+    })?;
+    Ok(MovedPanels {
+        directions,
+        mean: moved.narrow(0, k, 1)?.contiguous()?,
     })
 }
 
@@ -1145,9 +1153,12 @@ impl MiadNet {
         let prior = || match &self.prior {
             Some(p) => {
                 let _span = tracing::trace_span!("decode.prior").entered();
-                let basis = inference
-                    .and_then(|w| w.prior_basis.as_ref())
-                    .filter(|b| panels_pay(frames, b.precision()));
+                // frozen, every frame count streams the panels: f16 ones were faster than
+                // row-major at every count measured (to 32 frames), f32 ones slower at 2 and 3
+                // frames (docs/performance.md), but a frozen neutral carries no row-major
+                // directions, and one kernel at every count keeps a frame's values independent
+                // of its chunk
+                let basis = inference.and_then(|w| w.prior_basis.as_ref());
                 p.forward_with(&delta, features, basis).map(Some)
             }
             None => Ok(None),
@@ -1182,10 +1193,10 @@ impl MiadNet {
         let mlp_span = tracing::trace_span!("decode.mlp").entered();
         let mut z = match self.frozen {
             true => {
-                let second = inference
-                    .map(|w| &w.mlp_out)
-                    .filter(|p| panels_pay(frames, p.precision()));
-                self.mlp_m.forward_frozen(&delta, second)?
+                // from panels at every frame count, like the prior: a frame's values do not
+                // depend on the chunk it is decoded in
+                self.mlp_m
+                    .forward_frozen(&delta, inference.map(|w| &w.mlp_out))?
             }
             false => self.mlp_m.forward(&delta)?,
         };
@@ -1448,13 +1459,18 @@ impl MeshDecoder for MiadNet {
             true => self.skip_biases(&skip_parts)?,
             false => Vec::new(),
         };
-        let prior_moved = match &self.prior {
+        let moved = match &self.prior {
             Some(p) => p.moved(&neutral)?,
             None => None,
         };
-        let prior_moved_panels = match (&prior_moved, self.frozen) {
-            (Some(moved), true) => Some(Arc::new(moved_panels(moved, self.prior_precision)?)),
-            _ => None,
+        // frozen, the panels alone: the row-major copy (8 MB for the shipped prior) would only
+        // sit in the feature caches
+        let (prior_moved, prior_moved_panels) = match (moved, self.frozen) {
+            (Some(moved), true) => (
+                None,
+                Some(Arc::new(moved_panels(&moved, self.prior_precision)?)),
+            ),
+            (moved, _) => (moved, None),
         };
         Ok(IdentityFeatures {
             neutral,
@@ -2134,8 +2150,7 @@ mod tests {
         // thawed, f16 ones (the default) within their rounding, and the same bits whether
         // carried or made
         let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        // one frame (one row per panel pass), two (f16 panels only; f32 go row-major) and four
-        // (a strip kernel)
+        // one frame (one row per panel pass), two and four (the strip kernels)
         let four = Tensor::cat(&[&delta, &delta.narrow(0, 0, 1).unwrap()], 0).unwrap();
         let inputs = [
             delta.narrow(0, 0, 1).unwrap(),
@@ -2151,9 +2166,13 @@ mod tests {
                 .frozen();
             let frozen_feats = frozen.encode(&sheared).unwrap();
             assert!(feats.prior_moved_panels.is_none());
+            // frozen, the panels and the mean row are carried, not the row-major directions
+            assert!(frozen_feats.prior_moved.is_none());
             let carried = frozen_feats.prior_moved_panels.as_ref();
-            assert_eq!(carried.map(|p| p.dims()), Some((2, nv)));
-            assert_eq!(carried.map(|p| p.precision()), Some(precision));
+            assert_eq!(carried.map(|p| p.directions.dims()), Some((2, nv)));
+            assert_eq!(carried.map(|p| p.directions.precision()), Some(precision));
+            let mean = feats.prior_moved.as_ref().unwrap().narrow(0, 2, 1).unwrap();
+            assert_eq!(bits(&carried.unwrap().mean), bits(&mean));
             let made_now = IdentityFeatures {
                 prior_moved_panels: None,
                 ..frozen_feats.clone()
@@ -2175,6 +2194,35 @@ mod tests {
                     "{precision:?} {frames} frames"
                 );
             }
+            // past 16 frames too the prior and the MLP stream the same panels: a frame's prior
+            // share is the same bits decoded alone or among 20, and its whole decode the same
+            // up to the network's float rounding (~3e-7 of the scale; an MLP switching to f32
+            // row-major past 16 frames, as before, moved it by 4e-5 to 7e-5)
+            let twenty = Tensor::cat(&[&delta; 7], 0)
+                .unwrap()
+                .narrow(0, 0, 20)
+                .unwrap();
+            let prior = frozen.prior_only().unwrap();
+            let basis = frozen.inference.get().and_then(|w| w.prior_basis.as_ref());
+            let flat = |d: &Tensor| d.reshape((d.dim(0).unwrap(), nl)).unwrap();
+            let among = prior
+                .forward_with(&flat(&twenty), &frozen_feats, basis)
+                .unwrap();
+            let alone = prior
+                .forward_with(
+                    &flat(&twenty.narrow(0, 0, 1).unwrap()),
+                    &frozen_feats,
+                    basis,
+                )
+                .unwrap();
+            assert_eq!(bits(&among.narrow(0, 0, 1).unwrap()), bits(&alone));
+            let whole = frozen.decode(&frozen_feats, &twenty, &lm0).unwrap();
+            let first = frozen.decode(&frozen_feats, &inputs[0], &lm0).unwrap();
+            let off = max_abs_diff(&whole.narrow(0, 0, 1).unwrap(), &first);
+            assert!(
+                off < 2e-6 * largest(&first).max(1.0),
+                "{precision:?}: {off}"
+            );
             let made = frozen
                 .inference
                 .get()

@@ -47,13 +47,24 @@ pub struct IdentityFeatures {
     /// [`MeshDecoder::bind_landmarks`], used by `decode` only for that same `lm0`.
     pub landmark_part: Option<(Tensor, Tensor)>,
     /// A transferred prior's output directions carried onto this neutral (`[K + 1, 3V]`,
-    /// scaled by its blend; `miadnet::TransferredMap`), made by `encode`; `None` without such
-    /// a prior, or "carry them in decode".
+    /// scaled by its blend; `miadnet::TransferredMap`), made by a thawed model's `encode`;
+    /// `None` without such a prior, for a frozen model's (which carries
+    /// `prior_moved_panels` instead), or "carry them in decode".
     pub prior_moved: Option<Tensor>,
-    /// Frozen inference only: `prior_moved`'s output directions (all its rows but the last)
-    /// as column panels, made by a frozen model's `encode` so that a decode streams them in
-    /// order; `None` means "make them in decode".
-    pub prior_moved_panels: Option<std::sync::Arc<crate::nn::ops::Panels>>,
+    /// Frozen inference only: the same carried directions as a frozen decode streams them
+    /// (column panels and the mean row), made by a frozen model's `encode` in place of
+    /// `prior_moved` (a third of its bytes with f16 panels); `None` means "make them in
+    /// decode".
+    pub prior_moved_panels: Option<std::sync::Arc<MovedPanels>>,
+}
+
+/// A transferred prior's directions carried onto one neutral, as a frozen decode streams them.
+#[derive(Debug)]
+pub struct MovedPanels {
+    /// The `K` output directions `[K, 3V]` as column panels.
+    pub directions: crate::nn::ops::Panels,
+    /// The carried mean `[1, 3V]`.
+    pub mean: Tensor,
 }
 
 impl IdentityFeatures {

@@ -41,7 +41,7 @@ pub mod wide;
 pub use attention::{cross_attention, cross_attention_joined};
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
 pub use gather_linear::{Activation, GatherLinear, transposed_weight};
-pub use panels::{Panels, Precision, panel_matmul, panels_pay};
+pub use panels::{Panels, Precision, panel_matmul};
 pub use softmax::softmax_last_dim;
 pub use wide::{Term, wide_matmul};
 

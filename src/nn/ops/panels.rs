@@ -11,8 +11,9 @@
 //!
 //! Every output value is its bias plus the products in term and `k` order, one fused
 //! multiply-add at a time, however many rows are computed together: a frame's result does not
-//! depend on the frames decoded beside it, nor on the thread count. (The decoder multiplies
-//! more than 16 frames row-major, and 2 or 3 frames too when the panels are f32: [`panels_pay`].)
+//! depend on the frames decoded beside it, nor on the thread count. A frozen decoder multiplies
+//! every frame count from its panels, so a frame's values do not depend on the chunk it is
+//! decoded in either.
 //!
 //! Panels hold f32 values or, made with [`Precision::F16`], IEEE half-precision ones, which
 //! stream in half the bytes and widen to f32 exactly before each multiply-add: the products
@@ -35,20 +36,6 @@ const PANELS_PER_TASK: usize = 8;
 const ROW_GROUP: usize = 6;
 /// A cache line, in bytes: the panels start on one.
 const LINE_BYTES: usize = 64;
-
-/// Whether `rows` rows multiply faster from panels stored in `precision` than row-major (f32)
-/// through [`super::wide_matmul`]. f32 panels: 1 row, and 4 to 16; at 2 and 3 rows the
-/// row-major unpacked kernel streamed the shipped prior's directions faster
-/// (`examples/panel_bench`, matrices from memory: 0.84 to 0.94 ms against 0.91 to 1.06 at 2
-/// rows). f16 panels, half the bytes: 1 to 16 rows. Past 16 `wide_matmul` runs the packed
-/// GEMM, and a 32-frame decode was slower from f32 panels (`fc4dfs bench --quick`, six
-/// alternating runs: a median 9% more time per frame).
-pub fn panels_pay(rows: usize, precision: Precision) -> bool {
-    match precision {
-        Precision::F32 => rows == 1 || (4..=16).contains(&rows),
-        Precision::F16 => (1..=16).contains(&rows),
-    }
-}
 
 /// How [`Panels`] store their values.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -794,11 +781,7 @@ mod tests {
     }
 
     #[test]
-    fn f16_panels_pay_at_every_row_count_to_sixteen_f32_ones_not_at_two_or_three() {
-        let rows = |p| (1..=40).filter(|&r| panels_pay(r, p)).collect::<Vec<_>>();
-        assert_eq!(rows(Precision::F16), (1..=16).collect::<Vec<_>>());
-        let f32_rows: Vec<usize> = std::iter::once(1).chain(4..=16).collect();
-        assert_eq!(rows(Precision::F32), f32_rows);
+    fn precisions_parse_by_name() {
         assert_eq!("f16".parse(), Ok(Precision::F16));
         assert_eq!("f32".parse(), Ok(Precision::F32));
         assert!("bf16".parse::<Precision>().is_err());
