@@ -434,6 +434,65 @@ fn generate_writes_every_format_and_each_reads_back() {
 }
 
 #[test]
+fn generate_decodes_from_the_stored_f32_weights_when_asked() {
+    let f32_generator = BundleGenerator::new(
+        ModelBundle::load(bundle_dir())
+            .unwrap()
+            .with_decode_precision(fc4dfs::nn::ops::Precision::F32),
+    )
+    .unwrap();
+    let exact = f32_generator.generate_all(&params(5)).unwrap();
+    let rounded = generator().generate_all(&params(5)).unwrap();
+    // the default streams f16 copies: the meshes move, by little
+    let off = exact
+        .iter()
+        .zip(&rounded)
+        .flat_map(|(a, b)| a.values.iter().zip(&b.values))
+        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+        .fold(0f32, f32::max);
+    assert!(off > 0.0 && off < 1e-3, "{off}");
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("exact.fc4d");
+    let model = bundle_dir().to_str().unwrap();
+    let o = run_generate(&[
+        "generate",
+        "--model",
+        model,
+        "--label",
+        "high_smile",
+        "--frames",
+        "5",
+        "--fps",
+        "30",
+        "--decode-precision",
+        "f32",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stream = fc4dfs::export::fc4d::read_stream(std::fs::File::open(&out).unwrap()).unwrap();
+    assert_eq!(stream.frames.len(), 5);
+    for (got, want) in stream.frames.iter().zip(&exact) {
+        assert_eq!(got.values, want.values);
+    }
+    let o = run_generate(&[
+        "generate",
+        "--model",
+        model,
+        "--label",
+        "high_smile",
+        "--frames",
+        "5",
+        "--decode-precision",
+        "f64",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("f64"));
+}
+
+#[test]
 fn generate_rejects_bad_input_with_one_line_and_status_1() {
     let model = bundle_dir().to_str().unwrap();
     let tmp = tempfile::tempdir().unwrap();

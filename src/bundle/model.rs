@@ -10,6 +10,7 @@ use crate::nn::decoders::miadnet::{MiadConfig, MiadNet, Variant as DecoderVarian
 use crate::nn::decoders::pca::PcaDecoder;
 use crate::nn::landmarks::fc_lstm::LandmarkNormalizer;
 use crate::nn::landmarks::{LandmarkGenerator, LandmarkModel, ModelSpec};
+use crate::nn::ops::Precision;
 use crate::nn::spiral_conv::{LevelSpec, MeshHierarchy, TransitionSpec};
 use candle_core::{DType, Device};
 use serde::{Deserialize, Serialize};
@@ -88,6 +89,20 @@ impl Decoder {
             Decoder::Pca(p) => p,
         }
     }
+
+    /// A MIADNet streaming the linear prior's and the landmark MLP's matrices in `precision`
+    /// (f16 by default; f32: the weights as stored; the model card's *Inference precision*).
+    /// Set it before the decoder decodes or encodes anything: operands already made keep
+    /// theirs. The `pca` decoder has no such matrices and is returned as it is.
+    pub fn with_decode_precision(self, precision: Precision) -> Self {
+        match self {
+            Decoder::Miad(m) => Decoder::Miad(
+                m.with_prior_precision(precision)
+                    .with_mlp_precision(precision),
+            ),
+            pca => pca,
+        }
+    }
 }
 
 /// Everything inference needs, loaded and checked.
@@ -112,6 +127,13 @@ impl ModelBundle {
             Decoder::Miad(m) => m.config().variant.as_str(),
             Decoder::Pca(_) => DecoderVariant::Pca.as_str(),
         }
+    }
+
+    /// The bundle with its decoder's [`Decoder::with_decode_precision`]; before
+    /// [`crate::pipeline::BundleGenerator::new`], which encodes the template.
+    pub fn with_decode_precision(mut self, precision: Precision) -> Self {
+        self.decoder = self.decoder.with_decode_precision(precision);
+        self
     }
 
     /// Load `dir`: manifest, every file's sha256, topology, networks, finite weights.

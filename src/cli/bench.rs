@@ -90,7 +90,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         None
     };
     let fit = if args.fit {
-        let generator = super::serve::load_generator(&args.bundle)?;
+        let generator =
+            super::serve::load_generator(&args.bundle, super::DecodePrecision::default())?;
         let runs = if args.quick { 1 } else { 3 };
         Some(fc4dfs::bench_fit::run(
             &args.face_model,
@@ -222,7 +223,7 @@ fn fit_table(fit: &fc4dfs::bench_fit::FitBench) -> String {
 
 /// `--fit-only`: the fit section alone, as JSON or a table.
 fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
-    let generator = super::serve::load_generator(&args.bundle)?;
+    let generator = super::serve::load_generator(&args.bundle, super::DecodePrecision::default())?;
     let runs = if args.quick { 1 } else { 3 };
     let fit = fc4dfs::bench_fit::run(
         &args.face_model,

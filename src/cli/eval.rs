@@ -40,6 +40,10 @@ pub struct EvalArgs {
     /// The bundle; ablation models are read from its `ablations/` folder.
     #[arg(long, default_value = "models/default", env = "FC4DFS_BUNDLE")]
     pub bundle: PathBuf,
+    /// The copies every evaluated decoder (the bundle's and the ablations') streams its linear
+    /// prior and landmark MLP from: f16 (the default) or f32 (the stored weights as they are).
+    #[arg(long, value_enum, default_value_t, env = "FC4DFS_DECODE_PRECISION")]
+    pub decode_precision: super::DecodePrecision,
     #[arg(long, default_value = "reports", env = "FC4DFS_REPORTS")]
     pub out: PathBuf,
     /// Which tables to write.
@@ -89,8 +93,7 @@ pub struct EvalArgs {
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let ds = Dataset::open(&args.data)
         .with_context(|| format!("cannot open dataset {}", args.data.display()))?;
-    let generator = BundleGenerator::load(&args.bundle)
-        .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", args.bundle.display()))?;
+    let generator = super::load_bundle_generator(&args.bundle, args.decode_precision)?;
     std::fs::create_dir_all(&args.out)?;
     provenance(&args, &ds);
     if args.tables.contains(&Table::Lstm) {
@@ -152,6 +155,7 @@ fn read_provenance(args: &EvalArgs, ds: &Dataset) -> serde_json::Value {
         "git_dirty": dirty,
         "bundle": args.bundle.display().to_string(),
         "bundle_manifest_sha256": sha(&args.bundle.join("manifest.json")),
+        "decode_precision": args.decode_precision.as_str(),
         "dataset": {
             "dir": args.data.display().to_string(),
             "manifest_sha256": sha(&args.data.join("manifest.json")),
@@ -431,13 +435,15 @@ fn decoder_files(bundle: &Path) -> Vec<(String, usize, PathBuf)> {
 fn load_ablation_decoder(
     path: &Path,
     bundle: &ModelBundle,
+    precision: super::DecodePrecision,
 ) -> anyhow::Result<fc4dfs::bundle::model::Decoder> {
     let spec_path = path.with_extension("json");
     let text = std::fs::read_to_string(&spec_path)
         .with_context(|| format!("cannot read {}", spec_path.display()))?;
     let section: DecoderSection = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a decoder spec", spec_path.display()))?;
-    Ok(load_decoder_file(path, &section, &bundle.topology)?)
+    let decoder = load_decoder_file(path, &section, &bundle.topology)?;
+    Ok(decoder.with_decode_precision(precision.into()))
 }
 
 fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow::Result<()> {
@@ -460,7 +466,7 @@ fn decoder_table(args: &EvalArgs, ds: &Dataset, bundle: &ModelBundle) -> anyhow:
     let heat_frame = 10;
     let mut panels = Vec::new();
     for (variant, fold, path) in &files {
-        let decoder = load_ablation_decoder(path, bundle)?;
+        let decoder = load_ablation_decoder(path, bundle, args.decode_precision)?;
         let t = std::time::Instant::now();
         let result = evaluate_fold(ds, &bundle.normalizer, mm, decoder.as_dyn(), *fold, &cfg)?;
         tracing::info!(%variant, fold, mean = result.stats.mean(), seconds = t.elapsed().as_secs_f64(), "decoder fold evaluated");
@@ -752,7 +758,7 @@ fn e2e_table(args: &EvalArgs, ds: &Dataset, generator: &BundleGenerator) -> anyh
         .transpose()?;
     let s2d = s2d_path
         .exists()
-        .then(|| load_ablation_decoder(&s2d_path, bundle))
+        .then(|| load_ablation_decoder(&s2d_path, bundle, args.decode_precision))
         .transpose()?;
     let mut pipelines = bundle_pipelines(bundle);
     let main = pipelines.pop();

@@ -99,6 +99,10 @@ pub struct GenerateArgs {
     /// Model bundle directory.
     #[arg(long, default_value = "models/default", env = "FC4DFS_MODEL")]
     pub model: PathBuf,
+    /// The copies the decoder streams its linear prior and landmark MLP from: f16 (the
+    /// default, half the bytes) or f32 (the stored weights as they are).
+    #[arg(long, value_enum, default_value_t, env = "FC4DFS_DECODE_PRECISION")]
+    pub decode_precision: super::DecodePrecision,
     #[command(flatten)]
     pub fit: super::fit::FitSource,
 }
@@ -150,8 +154,7 @@ fn format_of(args: &GenerateArgs) -> FormatArg {
 
 /// Runs `fc4dfs generate`.
 pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
-    let generator = BundleGenerator::load(&args.model)
-        .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", args.model.display()))?;
+    let generator = super::load_bundle_generator(&args.model, args.decode_precision)?;
     let format = format_of(&args);
     let (neutral, retarget) = neutral_of(&args, &generator)?;
     let curves =

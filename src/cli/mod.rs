@@ -12,3 +12,46 @@ pub mod serve;
 pub mod template;
 pub mod train;
 pub mod train_decoder;
+
+/// `--decode-precision`: the copies a frozen MIADNet streams the linear prior's and the
+/// landmark MLP's matrices from (`ModelBundle::with_decode_precision`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecodePrecision {
+    /// Rounded to f16 (11 significant bits; sums in f32): half the bytes, the default.
+    #[default]
+    F16,
+    /// The stored f32 weights as they are.
+    F32,
+}
+
+impl DecodePrecision {
+    /// `f16` or `f32`, as the flag spells it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::F16 => "f16",
+            Self::F32 => "f32",
+        }
+    }
+}
+
+impl From<DecodePrecision> for fc4dfs::nn::ops::Precision {
+    fn from(p: DecodePrecision) -> Self {
+        match p {
+            DecodePrecision::F16 => Self::F16,
+            DecodePrecision::F32 => Self::F32,
+        }
+    }
+}
+
+/// The bundle at `dir` in the generation pipeline, decoding in `precision`; a refusal names the
+/// directory.
+pub fn load_bundle_generator(
+    dir: &std::path::Path,
+    precision: DecodePrecision,
+) -> anyhow::Result<fc4dfs::pipeline::BundleGenerator> {
+    let refused = |e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display());
+    let bundle = fc4dfs::bundle::model::ModelBundle::load(dir).map_err(refused)?;
+    let bundle = bundle.with_decode_precision(precision.into());
+    tracing::info!(precision = precision.as_str(), "decode precision");
+    fc4dfs::pipeline::BundleGenerator::new(bundle).map_err(refused)
+}

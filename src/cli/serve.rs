@@ -71,6 +71,10 @@ pub struct ServeArgs {
     /// Fits of `neutral.mesh` requests kept, by a hash of the mesh.
     #[arg(long, env = "FC4DFS_FIT_CACHE", default_value_t = fc4dfs::server::fitting::DEFAULT_FIT_CACHE)]
     pub fit_cache: usize,
+    /// The copies the decoder streams its linear prior and landmark MLP from: f16 (the
+    /// default, half the bytes) or f32 (the stored weights as they are).
+    #[arg(long, value_enum, default_value_t, env = "FC4DFS_DECODE_PRECISION")]
+    pub decode_precision: super::DecodePrecision,
 }
 
 impl ServeArgs {
@@ -114,10 +118,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         .thread_name("fc4dfs-http")
         .build()
         .map_err(|e| anyhow::anyhow!("cannot start the async runtime: {e}"))?;
-    let model = args.model.clone();
+    let (model, precision) = (args.model.clone(), args.decode_precision);
     runtime.block_on(server::run_with_fitting_loader(
         config,
-        move || load_generator(&model),
+        move || load_generator(&model, precision),
         move |generator| load_fitting(&args, generator),
     ))
 }
@@ -149,7 +153,10 @@ fn load_fitting(
 
 /// Loads the bundle and wraps it in the generation pipeline. Called on a blocking thread after
 /// the listener is bound; an error stops the server with its one-line message naming the file.
-pub fn load_generator(dir: &Path) -> anyhow::Result<Arc<dyn Generator>> {
+pub fn load_generator(
+    dir: &Path,
+    precision: super::DecodePrecision,
+) -> anyhow::Result<Arc<dyn Generator>> {
     let manifest = dir.join("manifest.json");
     if !manifest.is_file() {
         anyhow::bail!(
@@ -158,9 +165,7 @@ pub fn load_generator(dir: &Path) -> anyhow::Result<Arc<dyn Generator>> {
             manifest.display()
         );
     }
-    let generator = fc4dfs::pipeline::BundleGenerator::load(dir)
-        .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display()))?;
-    Ok(Arc::new(generator))
+    Ok(Arc::new(super::load_bundle_generator(dir, precision)?))
 }
 
 #[cfg(test)]
@@ -178,6 +183,18 @@ mod tests {
         let cli = Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))
             .expect("the flags parse");
         cli.serve.config().expect("a config")
+    }
+
+    #[test]
+    fn the_decode_precision_is_f16_unless_f32_is_asked_for() {
+        let parse = |args: &[&str]| {
+            Cli::try_parse_from(std::iter::once("serve").chain(args.iter().copied()))
+                .map(|c| c.serve.decode_precision)
+        };
+        assert_eq!(parse(&[]).unwrap(), super::super::DecodePrecision::F16);
+        let f32 = parse(&["--decode-precision", "f32"]).unwrap();
+        assert_eq!(f32, super::super::DecodePrecision::F32);
+        assert!(parse(&["--decode-precision", "f64"]).is_err());
     }
 
     #[test]
