@@ -52,6 +52,6 @@ pub fn load_bundle_generator(
     let refused = |e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display());
     let bundle = fc4dfs::bundle::model::ModelBundle::load(dir).map_err(refused)?;
     let bundle = bundle.with_decode_precision(precision.into());
-    tracing::info!(precision = precision.as_str(), "decode precision");
+    tracing::debug!(precision = precision.as_str(), "decode precision");
     fc4dfs::pipeline::BundleGenerator::new(bundle).map_err(refused)
 }

@@ -165,7 +165,9 @@ pub fn load_generator(
             manifest.display()
         );
     }
-    Ok(Arc::new(super::load_bundle_generator(dir, precision)?))
+    let generator = super::load_bundle_generator(dir, precision)?;
+    tracing::info!(precision = precision.as_str(), "decode precision");
+    Ok(Arc::new(generator))
 }
 
 #[cfg(test)]
