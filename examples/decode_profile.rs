@@ -30,21 +30,15 @@ fn main() -> anyhow::Result<()> {
     let dir = args.first().map_or("models/default", String::as_str);
     let mut bundle = fc4dfs::bundle::model::ModelBundle::load(std::path::Path::new(dir))?;
     let mut dense_flops = 0;
-    if let fc4dfs::bundle::model::Decoder::Miad(m) = bundle.decoder {
-        let precision = match std::env::var_os("FC4DFS_PRIOR_F32") {
-            Some(_) => fc4dfs::nn::ops::Precision::F32,
-            None => fc4dfs::nn::ops::Precision::F16,
-        };
-        bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(m.with_prior_precision(precision));
-    }
-    if let fc4dfs::bundle::model::Decoder::Miad(m) = bundle.decoder {
-        let f32_panels = std::env::var_os("FC4DFS_PANELS_F32").is_some();
-        bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(match f32_panels {
-            true => m
-                .with_prior_precision(fc4dfs::nn::ops::Precision::F32)
-                .with_mlp_precision(fc4dfs::nn::ops::Precision::F32),
-            false => m,
-        });
+    if std::env::var_os("FC4DFS_PANELS_F32").is_some() {
+        bundle = bundle.with_decode_precision(fc4dfs::nn::ops::Precision::F32);
+    } else if std::env::var_os("FC4DFS_PRIOR_F32").is_some()
+        && let fc4dfs::bundle::model::Decoder::Miad(m) = &bundle.decoder
+    {
+        let m = m
+            .clone()
+            .with_prior_precision(fc4dfs::nn::ops::Precision::F32);
+        bundle.decoder = fc4dfs::bundle::model::Decoder::Miad(m);
     }
     if let fc4dfs::bundle::model::Decoder::Miad(m) = &mut bundle.decoder {
         m.set_frozen(std::env::var_os("FC4DFS_THAWED").is_none());

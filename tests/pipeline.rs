@@ -346,6 +346,22 @@ fn run_generate(args: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
+/// `generate` of 5 `high_smile` frames at 30 fps from `model`, then `extra`.
+fn smile_args<'a>(model: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let base = [
+        "generate",
+        "--model",
+        model,
+        "--label",
+        "high_smile",
+        "--frames",
+        "5",
+        "--fps",
+        "30",
+    ];
+    base.iter().chain(extra).copied().collect()
+}
+
 fn out_path(dir: &Path, name: &str) -> PathBuf {
     dir.join(name)
 }
@@ -361,18 +377,7 @@ fn generate_writes_every_format_and_each_reads_back() {
         .unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let model = bundle_dir().to_str().unwrap();
-    let base = [
-        "generate",
-        "--model",
-        model,
-        "--label",
-        "high_smile",
-        "--frames",
-        "5",
-        "--fps",
-        "30",
-        "--out",
-    ];
+    let base = smile_args(model, &["--out"]);
     let go = |name: &str| {
         let out = out_path(tmp.path(), name);
         let mut args: Vec<&str> = base.to_vec();
@@ -454,40 +459,21 @@ fn generate_decodes_from_the_stored_f32_weights_when_asked() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("exact.fc4d");
     let model = bundle_dir().to_str().unwrap();
-    let o = run_generate(&[
-        "generate",
-        "--model",
+    let out_arg = out.to_str().unwrap();
+    let o = run_generate(&smile_args(
         model,
-        "--label",
-        "high_smile",
-        "--frames",
-        "5",
-        "--fps",
-        "30",
-        "--decode-precision",
-        "f32",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &["--decode-precision", "f32", "--out", out_arg],
+    ));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stream = fc4dfs::export::fc4d::read_stream(std::fs::File::open(&out).unwrap()).unwrap();
     assert_eq!(stream.frames.len(), 5);
     for (got, want) in stream.frames.iter().zip(&exact) {
         assert_eq!(got.values, want.values);
     }
-    let o = run_generate(&[
-        "generate",
-        "--model",
+    let o = run_generate(&smile_args(
         model,
-        "--label",
-        "high_smile",
-        "--frames",
-        "5",
-        "--decode-precision",
-        "f64",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &["--decode-precision", "f64", "--out", out_arg],
+    ));
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("f64"));
 }

@@ -96,10 +96,7 @@ impl Decoder {
     /// theirs. The `pca` decoder has no such matrices and is returned as it is.
     pub fn with_decode_precision(self, precision: Precision) -> Self {
         match self {
-            Decoder::Miad(m) => Decoder::Miad(
-                m.with_prior_precision(precision)
-                    .with_mlp_precision(precision),
-            ),
+            Decoder::Miad(m) => Decoder::Miad(m.with_decode_precision(precision)),
             pca => pca,
         }
     }

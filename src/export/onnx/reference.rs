@@ -101,10 +101,7 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
     };
     // the graphs hold the weights as they are: the reference is Candle's decode with its
     // streamed matrices kept f32, not the default f16 panels (which round them)
-    let exact = miad
-        .clone()
-        .with_prior_precision(Precision::F32)
-        .with_mlp_precision(Precision::F32);
+    let exact = miad.clone().with_decode_precision(Precision::F32);
     let miad = &exact;
     let template = bundle.topology.template.vertices.clone();
     let label = bundle

@@ -281,14 +281,11 @@ impl Mlp {
     }
 
     /// [`Self::forward`] with the wide output layer split across the threads, from its weight
-    /// as panels when `second` holds them ([`Panels::from_linear_weight`]); no gradient.
-    fn forward_frozen(&self, x: &Tensor, second: Option<&Panels>) -> CandleResult<Tensor> {
+    /// as panels `second` ([`Panels::from_linear_weight_as`]); no gradient.
+    fn forward_frozen(&self, x: &Tensor, second: &Panels) -> CandleResult<Tensor> {
         let h = self.first.forward(x)?.elu(1.0)?;
         let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
-        match second {
-            Some(panels) => panel_matmul(&[(&h, panels)], &bias),
-            None => wide_matmul(&[Term::linear(&h, self.second.weight())], &bias),
-        }
+        panel_matmul(&[(&h, second)], &bias)
     }
 }
 
@@ -888,6 +885,13 @@ impl MiadNet {
         }
     }
 
+    /// [`Self::with_prior_precision`] and [`Self::with_mlp_precision`] both in `precision`:
+    /// every matrix a frozen decode streams.
+    pub fn with_decode_precision(self, precision: Precision) -> Self {
+        self.with_prior_precision(precision)
+            .with_mlp_precision(precision)
+    }
+
     /// How a frozen decode stores the prior's directions.
     pub fn prior_precision(&self) -> Precision {
         self.prior_precision
@@ -1191,14 +1195,11 @@ impl MiadNet {
         let frames = delta.dim(0)?;
         let delta = scaled(delta.clone(), 1.0 / f64::from(self.config.input_scale))?;
         let mlp_span = tracing::trace_span!("decode.mlp").entered();
-        let mut z = match self.frozen {
-            true => {
-                // from panels at every frame count, like the prior: a frame's values do not
-                // depend on the chunk it is decoded in
-                self.mlp_m
-                    .forward_frozen(&delta, inference.map(|w| &w.mlp_out))?
-            }
-            false => self.mlp_m.forward(&delta)?,
+        // frozen, from panels at every frame count, like the prior: a frame's values do not
+        // depend on the chunk it is decoded in
+        let mut z = match inference {
+            Some(w) => self.mlp_m.forward_frozen(&delta, &w.mlp_out)?,
+            None => self.mlp_m.forward(&delta)?,
         };
         if let Some(part) = self.landmark_part(features, lm0)? {
             z = z.broadcast_add(&part)?;
@@ -1750,11 +1751,7 @@ mod tests {
 
     /// `model` frozen with its streamed matrices kept f32 (the default f16 panels round them).
     fn frozen_exact(model: &MiadNet) -> MiadNet {
-        model
-            .clone()
-            .with_prior_precision(Precision::F32)
-            .with_mlp_precision(Precision::F32)
-            .frozen()
+        model.clone().with_decode_precision(Precision::F32).frozen()
     }
 
     #[test]
@@ -2159,11 +2156,7 @@ mod tests {
         ];
         assert_eq!(model.prior_precision(), Precision::F16, "the default");
         for (precision, tolerance) in [(Precision::F32, 1e-6), (Precision::F16, 1e-3)] {
-            let frozen = model
-                .clone()
-                .with_prior_precision(precision)
-                .with_mlp_precision(precision)
-                .frozen();
+            let frozen = model.clone().with_decode_precision(precision).frozen();
             let frozen_feats = frozen.encode(&sheared).unwrap();
             assert!(feats.prior_moved_panels.is_none());
             // frozen, the panels and the mean row are carried, not the row-major directions
