@@ -51,13 +51,22 @@ const FLOATS_PER_TASK: usize = 32 * 1024;
 /// Number of independent partial sums of a weight gradient (fixed, for determinism).
 const GRAD_GROUPS: usize = 16;
 
-/// Rows per tile of a forward pass over `total` rows: `preferred`, but no more than a share of
-/// the rows per thread (at least 8), so that a level of a few dozen rows (a coarse level at
-/// batch 1) still runs on every thread. Only forward passes use it: the gradients' grouped sums
-/// keep tiles that do not depend on the thread count.
+/// Rows per tile of a forward pass over `total` rows: about `preferred`, in a number of tiles
+/// that is a multiple of the thread count and of near-equal sizes (at least 8 rows), so that a
+/// level of a few dozen rows (a coarse level at batch 1) still runs on every thread and the
+/// threads finish together. Only forward passes use it: the gradients' grouped sums keep tiles
+/// that do not depend on the thread count.
 fn forward_tile_rows(preferred: usize, total: usize) -> usize {
-    let threads = rayon::current_num_threads().max(1);
-    preferred.min(total.div_ceil(threads).max(8)).max(1)
+    balanced_tile_rows(preferred, total, rayon::current_num_threads())
+}
+
+/// [`forward_tile_rows`] for `threads` threads. Tiles of `preferred` rows left the threads
+/// uneven where the rows were a few tiles' worth: level 2's attention at batch 1 (420 query
+/// rows in blocks of 128) ran 256 rows on one thread and 164 on the other.
+fn balanced_tile_rows(preferred: usize, total: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    let tiles = total.div_ceil(preferred.max(1)).next_multiple_of(threads);
+    total.div_ceil(tiles.max(1)).max(8)
 }
 
 /// The `[rows, sum of widths]` matrix whose rows are the column blocks' rows side by side, in
@@ -147,6 +156,32 @@ pub(super) fn transposed(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
+    use super::balanced_tile_rows;
+
+    #[test]
+    fn forward_tiles_split_the_rows_evenly_over_the_threads() {
+        // level 2's attention at batch 1: 4 blocks of 105 rows, not 128, 128, 128 and 36
+        assert_eq!(balanced_tile_rows(128, 420, 2), 105);
+        // 27 tiles' worth on 2 threads: 28 tiles of 120
+        assert_eq!(balanced_tile_rows(128, 3360, 2), 120);
+        // few rows: one tile per thread, but no tile under 8 rows
+        assert_eq!(balanced_tile_rows(128, 27, 2), 14);
+        assert_eq!(balanced_tile_rows(128, 9, 2), 8);
+        // one thread: tiles of at most `preferred`, as even as they go
+        assert_eq!(balanced_tile_rows(128, 300, 1), 100);
+        assert_eq!(balanced_tile_rows(128, 128, 1), 128);
+        for (preferred, total, threads) in [(128, 420, 2), (56, 6706, 2), (73, 1677, 3), (1, 5, 4)]
+        {
+            let rows = balanced_tile_rows(preferred, total, threads);
+            let tiles = total.div_ceil(rows);
+            assert!(
+                rows <= preferred.max(8),
+                "{preferred} {total} {threads}: {rows}"
+            );
+            assert!(tiles * rows >= total && (tiles - 1) * rows < total);
+        }
+    }
+
     use super::transposed;
 
     #[test]
