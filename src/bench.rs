@@ -7,10 +7,11 @@
 //! The server is the library's own ([`crate::server::AppState`] + [`crate::server::serve`]) on
 //! `127.0.0.1:0`; nothing here is a second server.
 
-use crate::bundle::model::{BundleError, Decoder};
+use crate::bundle::model::{BundleError, Decoder, ModelBundle};
 use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::decoders::IdentityFeatures;
+use crate::nn::ops::Precision;
 use crate::pipeline::{BundleGenerator, ChunkPlan, DECODE_CHUNK};
 use crate::server::{
     self, AppState, Chunk, Document, EncodeError, Format, Prepared, RequestFields, ServerConfig,
@@ -135,6 +136,8 @@ pub struct BenchConfig {
     pub bundle: PathBuf,
     pub quick: bool,
     pub plan: BenchPlan,
+    /// What the decoder streams its large matrices in ([`ModelBundle::with_decode_precision`]).
+    pub decode_precision: Precision,
 }
 
 impl BenchConfig {
@@ -147,6 +150,15 @@ impl BenchConfig {
             } else {
                 BenchPlan::full()
             },
+            decode_precision: Precision::F16,
+        }
+    }
+
+    /// The same bench decoding in `precision` (f16 by default, as `fc4dfs serve` does).
+    pub fn with_decode_precision(self, precision: Precision) -> Self {
+        Self {
+            decode_precision: precision,
+            ..self
         }
     }
 }
@@ -205,6 +217,9 @@ pub struct Meta {
     pub vertex_count: usize,
     pub landmark_count: usize,
     pub decoder_variant: String,
+    /// What the decoder streamed its large matrices in: `f16` (the default) or `f32`
+    /// (`--decode-precision`).
+    pub decode_precision: String,
     pub label: String,
     pub threads: Threads,
     pub cpus: usize,
@@ -432,13 +447,15 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
     let load_average_1m = load_average();
     let cpus = std::thread::available_parallelism().map_or(1, usize::from);
     let plan = &config.plan;
-    let generator =
-        Arc::new(
-            BundleGenerator::load(&config.bundle).map_err(|source| BenchError::Bundle {
-                dir: config.bundle.clone(),
-                source,
-            })?,
-        );
+    let bundle_err = |source| BenchError::Bundle {
+        dir: config.bundle.clone(),
+        source,
+    };
+    let bundle = ModelBundle::load(&config.bundle).map_err(bundle_err)?;
+    let generator = Arc::new(
+        BundleGenerator::new(bundle.with_decode_precision(config.decode_precision))
+            .map_err(bundle_err)?,
+    );
     let label = pick_label(generator.info().labels.as_slice())?;
     tracing::info!(bundle = %config.bundle.display(), quick = config.quick, "bench: starting");
 
@@ -542,6 +559,7 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         vertex_count: generator.info().vertex_count,
         landmark_count: generator.info().landmark_count,
         decoder_variant: bundle.decoder_variant_name().to_string(),
+        decode_precision: bundle.decoder.decode_precision().as_str().to_string(),
         label,
         threads: Threads {
             rayon: rayon::current_num_threads(),

@@ -85,6 +85,7 @@ impl BundleGenerator {
             fps_min: bundle.limits.fps_min,
             fps_max: bundle.limits.fps_max,
             max_frames: bundle.limits.max_frames,
+            decode_precision: bundle.decoder.decode_precision().as_str().to_string(),
             controls: bundle
                 .landmarks
                 .config()

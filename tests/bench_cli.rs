@@ -60,6 +60,10 @@ fn quick_bench_reports_every_figure() {
     assert_eq!(report["meta"]["bundle"], "random-untrained");
     assert_eq!(report["meta"]["vertex_count"], 6706);
     assert_eq!(report["meta"]["quick"], true);
+    assert_eq!(
+        report["meta"]["decode_precision"], "f16",
+        "the default, as serve's"
+    );
     assert!(
         ["debug", "release"].contains(&report["meta"]["build_profile"].as_str().unwrap()),
         "build_profile"

@@ -448,6 +448,9 @@ fn generate_decodes_from_the_stored_f32_weights_when_asked() {
     .unwrap();
     let exact = f32_generator.generate_all(&params(5)).unwrap();
     let rounded = generator().generate_all(&params(5)).unwrap();
+    // what `/v1/model` reports
+    assert_eq!(f32_generator.info().decode_precision, "f32");
+    assert_eq!(generator().info().decode_precision, "f16");
     // the default streams f16 copies: the meshes move, by little
     let off = exact
         .iter()

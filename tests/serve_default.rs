@@ -58,6 +58,10 @@ async fn serve_default_bundle_streams_the_pipelines_frames() {
         .await
         .unwrap();
     assert_eq!(model["vertex_count"], serde_json::json!(6706));
+    assert_eq!(
+        model["decode_precision"], "f16",
+        "the default decode precision"
+    );
     let body =
         serde_json::json!({"label": "high_smile", "frames": 10, "fps": 30, "format": "ndjson"});
     let resp = client

@@ -24,6 +24,7 @@ async fn health_model_template_and_metrics() {
     assert_eq!(model["vertex_count"], 256);
     assert_eq!(model["landmark_count"], 68);
     assert_eq!(model["units"], "cm");
+    assert_eq!(model["decode_precision"], "f32", "the generator's own");
     assert_eq!(
         model["max_frames"], 120,
         "the server's limit is below the model's 500"

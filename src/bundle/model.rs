@@ -100,6 +100,15 @@ impl Decoder {
             pca => pca,
         }
     }
+
+    /// What [`Self::with_decode_precision`] set ([`MiadNet::decode_precision`]); the `pca`
+    /// decoder multiplies its stored f32 weights.
+    pub fn decode_precision(&self) -> Precision {
+        match self {
+            Decoder::Miad(m) => m.decode_precision(),
+            Decoder::Pca(_) => Precision::F32,
+        }
+    }
 }
 
 /// Everything inference needs, loaded and checked.

@@ -49,6 +49,10 @@ pub struct BenchArgs {
     pub fit_meshes: Option<PathBuf>,
     #[arg(long, env = "FC4DFS_FACE_MODEL", default_value = fc4dfs::DEFAULT_FACE_MODEL)]
     pub face_model: PathBuf,
+    /// The copies the decoder streams its linear prior and landmark MLP from, as `serve`'s
+    /// flag: f16 (the default) or f32 (the stored weights); the report's `meta` says which.
+    #[arg(long, value_enum, default_value_t, env = "FC4DFS_DECODE_PRECISION")]
+    pub decode_precision: super::DecodePrecision,
 }
 
 /// The report with the peer's keys, the hostile-load and the fit figures after its own, in order.
@@ -68,7 +72,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     if args.fit_only {
         return run_fit_only(&args);
     }
-    let config = BenchConfig::new(&args.bundle, args.quick);
+    let config = BenchConfig::new(&args.bundle, args.quick)
+        .with_decode_precision(args.decode_precision.into());
     let report = bench::run(&config)?;
     let ort = OrtKeys::from(ort_peer(
         &OrtPeerRequest {
@@ -90,8 +95,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         None
     };
     let fit = if args.fit {
-        let generator =
-            super::serve::load_generator(&args.bundle, super::DecodePrecision::default())?;
+        let generator = super::serve::load_generator(&args.bundle, args.decode_precision)?;
         let runs = if args.quick { 1 } else { 3 };
         Some(fc4dfs::bench_fit::run(
             &args.face_model,
@@ -223,7 +227,7 @@ fn fit_table(fit: &fc4dfs::bench_fit::FitBench) -> String {
 
 /// `--fit-only`: the fit section alone, as JSON or a table.
 fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
-    let generator = super::serve::load_generator(&args.bundle, super::DecodePrecision::default())?;
+    let generator = super::serve::load_generator(&args.bundle, args.decode_precision)?;
     let runs = if args.quick { 1 } else { 3 };
     let fit = fc4dfs::bench_fit::run(
         &args.face_model,
@@ -243,4 +247,29 @@ fn run_fit_only(args: &BenchArgs) -> anyhow::Result<()> {
         print!("{}", fit_table(&fit));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::DecodePrecision;
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        bench: BenchArgs,
+    }
+
+    #[test]
+    fn the_bench_decodes_in_f16_unless_f32_is_asked_for() {
+        let parse = |args: &[&str]| {
+            Cli::try_parse_from(std::iter::once("bench").chain(args.iter().copied()))
+                .map(|c| c.bench.decode_precision)
+        };
+        assert_eq!(parse(&[]).unwrap(), DecodePrecision::F16);
+        let f32 = parse(&["--decode-precision", "f32"]).unwrap();
+        assert_eq!(f32, DecodePrecision::F32);
+        assert!(parse(&["--decode-precision", "f64"]).is_err());
+    }
 }

@@ -179,6 +179,9 @@ pub struct ModelInfo {
     pub fps_min: f32,
     pub fps_max: f32,
     pub max_frames: usize,
+    /// The precision the decoder streams its large matrices in: `f16` (the default) or `f32`
+    /// (`--decode-precision`; the model card's *Inference precision*).
+    pub decode_precision: String,
     /// The controls the landmark generator is conditioned on; `None`: label and profile only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub controls: Option<ControlsInfo>,

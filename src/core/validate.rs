@@ -385,6 +385,7 @@ mod tests {
             fps_min: 1.0,
             fps_max: 240.0,
             max_frames: 100,
+            decode_precision: "f32".into(),
             controls: None,
         }
     }

@@ -93,6 +93,7 @@ pub async fn model(State(state): State<AppState>) -> Result<Json<ModelResponse>,
         fps_min,
         fps_max,
         max_frames: info.max_frames.min(config.max_frames),
+        decode_precision: info.decode_precision.clone(),
         // the curve formats only where the model has the ARKit rig that they need
         formats: Format::ALL
             .iter()

@@ -64,6 +64,11 @@ pub struct ModelResponse {
     pub fps_min: f32,
     pub fps_max: f32,
     pub max_frames: usize,
+    /// The precision the decoder streams its large matrices in (the linear prior's directions,
+    /// the landmark MLP's output layer): `f16` (the default: each weight rounded to 11
+    /// significant bits, products summed in f32) or `f32` (the stored weights, `fc4dfs serve
+    /// --decode-precision f32`).
+    pub decode_precision: String,
     /// Response formats of `/v1/generate`.
     pub formats: Vec<String>,
     pub outputs: Vec<String>,

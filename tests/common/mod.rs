@@ -79,6 +79,7 @@ impl TestGenerator {
             fps_min: 1.0,
             fps_max: 240.0,
             max_frames: 500,
+            decode_precision: "f32".into(),
             controls: None,
         };
         Self {

@@ -902,6 +902,15 @@ impl MiadNet {
         self.mlp_precision
     }
 
+    /// The coarsest precision a frozen decode streams a matrix in: [`Precision::F16`] if the
+    /// prior's directions or the MLP's output layer are f16 panels, else [`Precision::F32`].
+    pub fn decode_precision(&self) -> Precision {
+        match (self.prior_precision, self.mlp_precision) {
+            (Precision::F32, Precision::F32) => Precision::F32,
+            _ => Precision::F16,
+        }
+    }
+
     /// Whether the model is [`Self::frozen`].
     pub fn is_frozen(&self) -> bool {
         self.frozen

@@ -47,6 +47,16 @@ pub enum Precision {
     F16,
 }
 
+impl Precision {
+    /// `f32` or `f16`, as [`std::str::FromStr`] reads it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::F16 => "f16",
+        }
+    }
+}
+
 impl std::str::FromStr for Precision {
     type Err = String;
 
