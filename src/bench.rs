@@ -321,6 +321,8 @@ pub struct DecoderReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct DecodeBatch {
     pub batch: usize,
+    /// Median of calls made back to back, after 3 untimed ones (as the ONNX Runtime peer is
+    /// timed); `interleaved.ms_per_frame` has the same decode from cold calls.
     pub ms_per_call: f64,
     pub ms_per_frame: f64,
     pub frames_per_s: f64,
@@ -343,6 +345,10 @@ pub struct DecodeBatch {
 pub struct InterleavedRoofline {
     /// Decode-call and matmul pairs.
     pub pairs: usize,
+    /// Median ms per frame of these decode calls: each starts right after a 2048^3 matmul,
+    /// with the caches holding the matmul's operands, not the decoder's weights (a cold call;
+    /// the batch's `ms_per_frame` is timed back to back).
+    pub ms_per_frame: f64,
     /// Median GFLOP/s of the interleaved matmuls.
     pub matmul_gflops: f64,
     /// Median over the pairs of (decode GFLOP/s as run) / (that pair's matmul GFLOP/s).
@@ -790,6 +796,28 @@ fn bench_matmul(probe: &MatmulProbe, runs: usize) -> Result<Matmul, BenchError> 
 
 /// `runs` timed calls of `f`, each followed by a timed matmul: the per-call times and each
 /// pair's matmul GFLOP/s (after one untimed warm-up of each).
+/// Untimed calls of `f` before [`back_to_back`]'s timed ones, as `scripts/ort_bench.py`'s
+/// `--warmup` for the peer.
+const WARMUP_CALLS: usize = 3;
+
+/// Milliseconds of `runs` calls of `f` made one after another, after [`WARMUP_CALLS`] untimed
+/// ones: how a streaming decode runs its chunks, and how the ONNX Runtime peer is timed.
+fn back_to_back(
+    runs: usize,
+    mut f: impl FnMut() -> Result<(), BenchError>,
+) -> Result<Vec<f64>, BenchError> {
+    for _ in 0..WARMUP_CALLS {
+        f()?;
+    }
+    (0..runs.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f()?;
+            Ok(ms(t.elapsed()))
+        })
+        .collect()
+}
+
 fn interleaved_with_matmul(
     probe: &MatmulProbe,
     runs: usize,
@@ -814,6 +842,7 @@ fn interleaved_with_matmul(
 fn interleaved_roofline(
     calls: &[f64],
     matmuls: &[f64],
+    batch: usize,
     flops: f64,
     dense: f64,
 ) -> InterleavedRoofline {
@@ -827,6 +856,7 @@ fn interleaved_roofline(
     };
     InterleavedRoofline {
         pairs: calls.len().min(matmuls.len()),
+        ms_per_frame: median(calls) / batch.max(1) as f64,
         matmul_gflops: median(matmuls),
         fraction_of_matmul: fraction(flops),
         dense_fraction_of_matmul: fraction(dense),
@@ -975,12 +1005,13 @@ impl<'a> Components<'a> {
         };
         let mut batches = Vec::new();
         for batch in DECODE_BATCHES {
-            let (calls, matmuls) =
-                interleaved_with_matmul(probe, runs, || self.decode(&features, &rolled, 1, batch))?;
+            let call = || self.decode(&features, &rolled, 1, batch);
+            let calls = back_to_back(runs, call)?;
+            let (cold_calls, matmuls) = interleaved_with_matmul(probe, runs, call)?;
             let ms_per_call = median(&calls);
             let interleaved = flops.zip(dense_flops).map(|(f, d)| {
                 let per_call = |count: u64| count as f64 * batch as f64;
-                interleaved_roofline(&calls, &matmuls, per_call(f), per_call(d))
+                interleaved_roofline(&cold_calls, &matmuls, batch, per_call(f), per_call(d))
             });
             let ms_per_frame = ms_per_call / batch as f64;
             let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
@@ -1749,12 +1780,36 @@ mod tests {
         // 1 GFLOP per call: 100, 25 and 40 GFLOP/s against matmuls of 200, 50 and 40
         let calls = [10.0, 40.0, 25.0];
         let matmuls = [200.0, 50.0, 40.0];
-        let r = interleaved_roofline(&calls, &matmuls, 1e9, 2e9);
+        let r = interleaved_roofline(&calls, &matmuls, 2, 1e9, 2e9);
         assert_eq!(r.pairs, 3);
         assert_eq!(r.matmul_gflops, 50.0);
+        // the calls' median (25 ms) over the batch's 2 frames
+        assert_eq!(r.ms_per_frame, 12.5);
         // pairwise 0.5, 0.5, 1.0 (the medians apart would give 40 / 50 = 0.8)
         assert!((r.fraction_of_matmul - 0.5).abs() < 1e-12);
         assert!((r.dense_fraction_of_matmul - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn back_to_back_times_every_run_after_the_warmup_and_stops_at_an_error() {
+        let mut calls = 0;
+        let times = back_to_back(5, || {
+            calls += 1;
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!((times.len(), calls), (5, 5 + WARMUP_CALLS));
+        assert!(times.iter().all(|t| t.is_finite() && *t >= 0.0));
+        let mut calls = 0;
+        let failed = back_to_back(5, || {
+            calls += 1;
+            match calls > WARMUP_CALLS + 1 {
+                true => Err(model_err("decode")("broken")),
+                false => Ok(()),
+            }
+        });
+        assert!(failed.is_err());
+        assert_eq!(calls, WARMUP_CALLS + 2, "no call after the failed one");
     }
 
     #[test]

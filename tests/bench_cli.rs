@@ -145,9 +145,11 @@ fn quick_bench_reports_every_figure() {
         ] {
             positive(&report, &format!("/decoder/batches/{i}/{key}"));
         }
-        // the roofline beside the batch: one matmul after each timed call
+        // the roofline beside the batch: one matmul after each timed call (those calls cold,
+        // timed apart from the batch's back-to-back `ms_per_frame`)
         for key in [
             "pairs",
+            "ms_per_frame",
             "matmul_gflops",
             "fraction_of_matmul",
             "dense_fraction_of_matmul",
