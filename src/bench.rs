@@ -299,8 +299,8 @@ pub struct DecoderReport {
     /// do; the frozen decoder's slot-first up-sampling does `decode_flops_per_frame`.
     pub dense_decode_flops_per_frame: Option<u64>,
     pub runs: usize,
-    /// `encode` of one new neutral (once per neutral: the template's and recent custom
-    /// neutrals' features are cached).
+    /// `encode` and `bind_landmarks` of one new neutral, as the pipeline makes its features
+    /// (once per neutral: the template's and recent custom neutrals' features are cached).
     pub encode_ms: f64,
     pub batches: Vec<DecodeBatch>,
     /// Frames per `decode` call in the pipeline: 1, then doubling up to this (`DECODE_CHUNK`).
@@ -946,6 +946,18 @@ impl<'a> Components<'a> {
         })
     }
 
+    /// The template's identity features as the pipeline makes a neutral's: encoded and bound to
+    /// its landmarks (`lambda MLP_n(lm0)` computed once, counted in `encode_flops`). Unbound,
+    /// every decode call recomputed that share, streaming MLP_n's 3.5 MB output layer: about
+    /// 0.4 ms per batch-1 call that no request pays.
+    fn features(&self) -> Result<IdentityFeatures, BenchError> {
+        let decoder = self.generator.bundle().decoder.as_dyn();
+        let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
+        decoder
+            .bind_landmarks(features, &self.lm0_flat)
+            .map_err(model_err("encode"))
+    }
+
     fn decode(
         &self,
         features: &IdentityFeatures,
@@ -987,12 +999,11 @@ impl<'a> Components<'a> {
         matmul_gflops: f64,
     ) -> Result<DecoderReport, BenchError> {
         let bundle = self.generator.bundle();
-        let decoder = bundle.decoder.as_dyn();
         let encode_ms = median_ms(runs, || {
-            std::hint::black_box(decoder.encode(&self.neutral).map_err(model_err("encode"))?);
+            std::hint::black_box(self.features()?);
             Ok(())
         })?;
-        let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
+        let features = self.features()?;
         let longest = DECODE_BATCHES.iter().copied().max().unwrap_or(1);
         let rolled = self.rollout(longest.max(REQUEST_FRAMES) + 1)?;
         let (flops, encode_flops, dense_flops) = match &bundle.decoder {
