@@ -796,26 +796,35 @@ fn bench_matmul(probe: &MatmulProbe, runs: usize) -> Result<Matmul, BenchError> 
 
 /// `runs` timed calls of `f`, each followed by a timed matmul: the per-call times and each
 /// pair's matmul GFLOP/s (after one untimed warm-up of each).
-/// Untimed calls of `f` before [`back_to_back`]'s timed ones, as `scripts/ort_bench.py`'s
-/// `--warmup` for the peer.
+/// Untimed calls of each batch size before [`back_to_back_rounds`]' timed ones, as
+/// `scripts/ort_bench.py`'s `--warmup` for the peer.
 const WARMUP_CALLS: usize = 3;
 
-/// Milliseconds of `runs` calls of `f` made one after another, after [`WARMUP_CALLS`] untimed
-/// ones: how a streaming decode runs its chunks, and how the ONNX Runtime peer is timed.
-fn back_to_back(
+/// Milliseconds of `runs` calls of `f(batch)` per batch size, after [`WARMUP_CALLS`] untimed
+/// ones of each: in rounds of one call per size, the calls following one another with nothing
+/// between (how a streaming decode runs its chunks, and how the ONNX Runtime peer is timed;
+/// every size streams the same weights). Rounds, because each size timed in a block of its own
+/// saw another moment of the VM (the bench's batch 1 over batch 8 read 1.36 to 1.68 from run
+/// to run, with the same decoder).
+fn back_to_back_rounds(
     runs: usize,
-    mut f: impl FnMut() -> Result<(), BenchError>,
-) -> Result<Vec<f64>, BenchError> {
-    for _ in 0..WARMUP_CALLS {
-        f()?;
+    batches: &[usize],
+    mut f: impl FnMut(usize) -> Result<(), BenchError>,
+) -> Result<Vec<Vec<f64>>, BenchError> {
+    for &batch in batches {
+        for _ in 0..WARMUP_CALLS {
+            f(batch)?;
+        }
     }
-    (0..runs.max(1))
-        .map(|_| {
+    let mut times = vec![Vec::with_capacity(runs.max(1)); batches.len()];
+    for _ in 0..runs.max(1) {
+        for (&batch, times) in batches.iter().zip(&mut times) {
             let t = Instant::now();
-            f()?;
-            Ok(ms(t.elapsed()))
-        })
-        .collect()
+            f(batch)?;
+            times.push(ms(t.elapsed()));
+        }
+    }
+    Ok(times)
 }
 
 fn interleaved_with_matmul(
@@ -1015,9 +1024,11 @@ impl<'a> Components<'a> {
             Decoder::Pca(_) => (None, None, None),
         };
         let mut batches = Vec::new();
-        for batch in DECODE_BATCHES {
+        let warm = back_to_back_rounds(runs, &DECODE_BATCHES, |batch| {
+            self.decode(&features, &rolled, 1, batch)
+        })?;
+        for (batch, calls) in DECODE_BATCHES.into_iter().zip(warm) {
             let call = || self.decode(&features, &rolled, 1, batch);
-            let calls = back_to_back(runs, call)?;
             let (cold_calls, matmuls) = interleaved_with_matmul(probe, runs, call)?;
             let ms_per_call = median(&calls);
             let interleaved = flops.zip(dense_flops).map(|(f, d)| {
@@ -1802,25 +1813,36 @@ mod tests {
     }
 
     #[test]
-    fn back_to_back_times_every_run_after_the_warmup_and_stops_at_an_error() {
-        let mut calls = 0;
-        let times = back_to_back(5, || {
-            calls += 1;
+    fn back_to_back_rounds_warm_every_size_then_time_one_call_of_each_per_round() {
+        let mut order = Vec::new();
+        let times = back_to_back_rounds(4, &[1, 8, 32], |batch| {
+            order.push(batch);
             Ok(())
         })
         .unwrap();
-        assert_eq!((times.len(), calls), (5, 5 + WARMUP_CALLS));
-        assert!(times.iter().all(|t| t.is_finite() && *t >= 0.0));
+        assert_eq!(times.len(), 3);
+        assert!(times.iter().all(|t| t.len() == 4));
+        assert!(times.iter().flatten().all(|t| t.is_finite() && *t >= 0.0));
+        let warmup: Vec<usize> = [1, 8, 32]
+            .iter()
+            .flat_map(|&b| std::iter::repeat_n(b, WARMUP_CALLS))
+            .collect();
+        assert_eq!(order[..warmup.len()], warmup[..]);
+        assert_eq!(
+            order[warmup.len()..],
+            [1, 8, 32].repeat(4)[..],
+            "rounds, not blocks"
+        );
         let mut calls = 0;
-        let failed = back_to_back(5, || {
+        let failed = back_to_back_rounds(5, &[1, 8], |_| {
             calls += 1;
-            match calls > WARMUP_CALLS + 1 {
+            match calls > 2 * WARMUP_CALLS + 1 {
                 true => Err(model_err("decode")("broken")),
                 false => Ok(()),
             }
         });
         assert!(failed.is_err());
-        assert_eq!(calls, WARMUP_CALLS + 2, "no call after the failed one");
+        assert_eq!(calls, 2 * WARMUP_CALLS + 2, "no call after the failed one");
     }
 
     #[test]
