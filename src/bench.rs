@@ -801,11 +801,12 @@ fn bench_matmul(probe: &MatmulProbe, runs: usize) -> Result<Matmul, BenchError> 
 const WARMUP_CALLS: usize = 3;
 
 /// Milliseconds of `runs` calls of `f(batch)` per batch size, after [`WARMUP_CALLS`] untimed
-/// ones of each: in rounds of one call per size, the calls following one another with nothing
-/// between (how a streaming decode runs its chunks, and how the ONNX Runtime peer is timed;
-/// every size streams the same weights). Rounds, because each size timed in a block of its own
-/// saw another moment of the VM (the bench's batch 1 over batch 8 read 1.36 to 1.68 from run
-/// to run, with the same decoder).
+/// ones of each: in rounds, each size's timed call right after an untimed one of the same size,
+/// so that it finds the caches as a streaming decode's next chunk does, and as the ONNX Runtime
+/// peer is timed, back to back (timed right after a 32-frame call, batch 1 read 1.78 and 1.74
+/// times batch 8 in two runs, against 1.36 to 1.49 back to back, though the VM was slower). Rounds, because each size timed in a block of its own saw another
+/// moment of the VM (the bench's batch 1 over batch 8 read 1.36 to 1.68 from run to run, with
+/// the same decoder).
 fn back_to_back_rounds(
     runs: usize,
     batches: &[usize],
@@ -819,6 +820,7 @@ fn back_to_back_rounds(
     let mut times = vec![Vec::with_capacity(runs.max(1)); batches.len()];
     for _ in 0..runs.max(1) {
         for (&batch, times) in batches.iter().zip(&mut times) {
+            f(batch)?;
             let t = Instant::now();
             f(batch)?;
             times.push(ms(t.elapsed()));
@@ -1813,7 +1815,7 @@ mod tests {
     }
 
     #[test]
-    fn back_to_back_rounds_warm_every_size_then_time_one_call_of_each_per_round() {
+    fn back_to_back_rounds_warm_every_size_then_time_a_second_call_of_each_per_round() {
         let mut order = Vec::new();
         let times = back_to_back_rounds(4, &[1, 8, 32], |batch| {
             order.push(batch);
@@ -1828,21 +1830,22 @@ mod tests {
             .flat_map(|&b| std::iter::repeat_n(b, WARMUP_CALLS))
             .collect();
         assert_eq!(order[..warmup.len()], warmup[..]);
+        let rounds = [1, 1, 8, 8, 32, 32].repeat(4);
         assert_eq!(
             order[warmup.len()..],
-            [1, 8, 32].repeat(4)[..],
-            "rounds, not blocks"
+            rounds[..],
+            "rounds of two calls per size"
         );
         let mut calls = 0;
         let failed = back_to_back_rounds(5, &[1, 8], |_| {
             calls += 1;
-            match calls > 2 * WARMUP_CALLS + 1 {
+            match calls > 2 * WARMUP_CALLS + 3 {
                 true => Err(model_err("decode")("broken")),
                 false => Ok(()),
             }
         });
         assert!(failed.is_err());
-        assert_eq!(calls, 2 * WARMUP_CALLS + 2, "no call after the failed one");
+        assert_eq!(calls, 2 * WARMUP_CALLS + 4, "no call after the failed one");
     }
 
     #[test]
