@@ -321,8 +321,9 @@ pub struct DecoderReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct DecodeBatch {
     pub batch: usize,
-    /// Median of calls made back to back, after 3 untimed ones (as the ONNX Runtime peer is
-    /// timed); `interleaved.ms_per_frame` has the same decode from cold calls.
+    /// Median of calls made back to back ([`back_to_back_rounds`]: each after an untimed call
+    /// of the same size, as the ONNX Runtime peer is timed); `interleaved.ms_per_frame` has the
+    /// same decode from cold calls.
     pub ms_per_call: f64,
     pub ms_per_frame: f64,
     pub frames_per_s: f64,
@@ -794,19 +795,16 @@ fn bench_matmul(probe: &MatmulProbe, runs: usize) -> Result<Matmul, BenchError> 
     })
 }
 
-/// `runs` timed calls of `f`, each followed by a timed matmul: the per-call times and each
-/// pair's matmul GFLOP/s (after one untimed warm-up of each).
 /// Untimed calls of each batch size before [`back_to_back_rounds`]' timed ones, as
 /// `scripts/ort_bench.py`'s `--warmup` for the peer.
 const WARMUP_CALLS: usize = 3;
 
 /// Milliseconds of `runs` calls of `f(batch)` per batch size, after [`WARMUP_CALLS`] untimed
-/// ones of each: in rounds, each size's timed call right after an untimed one of the same size,
-/// so that it finds the caches as a streaming decode's next chunk does, and as the ONNX Runtime
-/// peer is timed, back to back (timed right after a 32-frame call, batch 1 read 1.78 and 1.74
-/// times batch 8 in two runs, against 1.36 to 1.49 back to back, though the VM was slower). Rounds, because each size timed in a block of its own saw another
-/// moment of the VM (the bench's batch 1 over batch 8 read 1.36 to 1.68 from run to run, with
-/// the same decoder).
+/// ones of each. In rounds of every size, so that the VM's drift hits them alike (each size in a
+/// block of its own, the bench's batch 1 over batch 8 read 1.36 to 1.68 from run to run); each
+/// timed call right after an untimed one of its own size, as a streaming decode's next chunk
+/// follows the last and as the ONNX Runtime peer is timed (right after a 32-frame call, batch 1
+/// read 1.78 and 1.74 times batch 8 in two runs).
 fn back_to_back_rounds(
     runs: usize,
     batches: &[usize],
@@ -829,6 +827,8 @@ fn back_to_back_rounds(
     Ok(times)
 }
 
+/// `runs` timed calls of `f`, each followed by a timed matmul: the per-call times and each
+/// pair's matmul GFLOP/s (after one untimed warm-up of each).
 fn interleaved_with_matmul(
     probe: &MatmulProbe,
     runs: usize,

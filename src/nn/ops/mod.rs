@@ -156,7 +156,7 @@ pub(super) fn transposed(m: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
-    use super::balanced_tile_rows;
+    use super::{balanced_tile_rows, transposed};
 
     #[test]
     fn forward_tiles_split_the_rows_evenly_over_the_threads() {
@@ -181,8 +181,6 @@ mod tests {
             assert!(tiles * rows >= total && (tiles - 1) * rows < total);
         }
     }
-
-    use super::transposed;
 
     #[test]
     fn transposed_swaps_rows_and_columns_across_blocks_of_rows() {
