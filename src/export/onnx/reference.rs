@@ -171,12 +171,14 @@ pub fn write_reference(bundle: &ModelBundle, out: &Path) -> Result<(), OnnxExpor
     })
 }
 
-/// The encoder's outputs the decoder reads, by name, from Candle's features.
+/// The encoder's outputs the decoder reads, by name, from Candle's features (a skip join's
+/// identity share made from them: a frozen encode keeps only the whole bias).
 fn identity_tensors(
     bundle: &ModelBundle,
     miad: &MiadNet,
     features: &IdentityFeatures,
 ) -> Result<Vec<(String, Tensor)>, OnnxExportError> {
+    let shares = miad.skip_shares(features).map_err(reference_err)?;
     let mut identity = Vec::new();
     for level in 0..features.levels.len() {
         let join = join_of(miad.config(), bundle.topology.levels[level].vertex_count);
@@ -184,8 +186,7 @@ fn identity_tensors(
             continue;
         };
         let value = match join {
-            Join::Skip => features
-                .skip_parts
+            Join::Skip => shares
                 .get(level)
                 .cloned()
                 .flatten()

@@ -1402,6 +1402,25 @@ impl MiadNet {
             .collect()
     }
 
+    /// The skip shares a frozen decode reads as they are: the top level's (its conv runs per
+    /// call, [`LevelWeights::PerCall`]); every other skip level reads its whole bias. Keeping
+    /// the rest was 0.64 MB per cached neutral of the shipped model.
+    fn per_call_skip_parts(&self, parts: Vec<Option<Tensor>>) -> Vec<Option<Tensor>> {
+        let top = self.hierarchy.level_count() - 1;
+        parts
+            .into_iter()
+            .enumerate()
+            .map(|(level, part)| part.filter(|_| level == top))
+            .collect()
+    }
+
+    /// Each skip-joined conv's identity share for `features` (`[1, V_i, C_out]` at a skip
+    /// level, `None` elsewhere), from its encoder maps: what a thawed `encode` carries in
+    /// [`IdentityFeatures::skip_parts`] (a frozen one keeps the whole biases instead).
+    pub fn skip_shares(&self, features: &IdentityFeatures) -> Result<Vec<Option<Tensor>>> {
+        self.skip_parts(&features.levels)
+    }
+
     /// Each skip share plus its conv's bias ([`IdentityFeatures::skip_biases`]).
     fn skip_biases(&self, skip_parts: &[Option<Tensor>]) -> Result<Vec<Option<Tensor>>> {
         skip_parts
@@ -1465,9 +1484,14 @@ impl MeshDecoder for MiadNet {
             }
         }
         let skip_parts = self.skip_parts(&levels)?;
-        let skip_biases = match self.frozen {
-            true => self.skip_biases(&skip_parts)?,
-            false => Vec::new(),
+        // frozen, a skip join's decode reads its whole bias; its identity share alone only
+        // where the level is made per call (a skip join at the top level)
+        let (skip_parts, skip_biases) = match self.frozen {
+            true => {
+                let biases = self.skip_biases(&skip_parts)?;
+                (self.per_call_skip_parts(skip_parts), biases)
+            }
+            false => (skip_parts, Vec::new()),
         };
         let moved = match &self.prior {
             Some(p) => p.moved(&neutral)?,
@@ -1780,6 +1804,45 @@ mod tests {
                 "{variant}: {}",
                 max_abs_diff(&a, &b)
             );
+            // a frozen encode keeps each skip join's whole bias, not its share beside it, and
+            // decodes the same bits as from the thawed features (whose biases it adds per call)
+            let frozen_feats = frozen.encode(&neutral).unwrap();
+            let shares = model.skip_shares(&feats).unwrap();
+            assert_eq!(
+                shares.iter().flatten().count(),
+                variant.uses_identity() as usize
+            );
+            assert!(
+                frozen_feats.skip_parts.iter().all(Option::is_none),
+                "{variant}"
+            );
+            assert_eq!(
+                frozen_feats.skip_biases.iter().flatten().count(),
+                shares.iter().flatten().count()
+            );
+            let b2 = frozen.decode(&frozen_feats, &delta, &lm0).unwrap();
+            assert_eq!(max_abs_diff(&b, &b2), 0.0, "{variant}");
+            if variant.uses_identity() {
+                // no attention: every level a skip join, the top one's conv made per call,
+                // whose share alone a frozen encode keeps
+                let config = MiadConfig {
+                    attention_max_vertices: 0,
+                    ..small_config(variant)
+                };
+                let (skips, _vars) = MiadNet::fresh(config, h.clone()).unwrap();
+                let top = h.level_count() - 1;
+                let thawed_feats = skips.encode(&neutral).unwrap();
+                let frozen_skips = frozen_exact(&skips);
+                let kept = frozen_skips.encode(&neutral).unwrap();
+                let levels: Vec<usize> = (0..=top)
+                    .filter(|&l| kept.skip_parts.get(l).is_some_and(Option::is_some))
+                    .collect();
+                assert_eq!(levels, [top]);
+                assert_eq!(thawed_feats.skip_parts.iter().flatten().count(), top + 1);
+                let want = skips.decode(&thawed_feats, &delta, &lm0).unwrap();
+                let got = frozen_skips.decode(&kept, &delta, &lm0).unwrap();
+                assert!(max_abs_diff(&want, &got) <= 1e-5 * (1.0 + largest(&want)));
+            }
             // the default: the MLP's output layer streamed as f16 panels, within its rounding
             let half = model.clone().frozen();
             assert_eq!(half.mlp_precision(), Precision::F16);

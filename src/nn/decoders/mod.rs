@@ -35,7 +35,9 @@ pub struct IdentityFeatures {
     /// Per level, the frame-independent share of a skip-joined decoder conv
     /// (`conv.linear_part(F_en^i)`, `[1, V_i, C_out]`), precomputed by `encode` so chunked
     /// decoding pays it once per sequence. Tied to the weights at encode time; `None` (or an
-    /// empty vector) means "compute it in decode".
+    /// empty vector) means "compute it in decode". A frozen model's `encode` keeps it only
+    /// where its decode reads it (`skip_biases` serve the rest; `MiadNet::skip_shares` makes
+    /// them all).
     pub skip_parts: Vec<Option<Tensor>>,
     /// Frozen inference only: per level, a skip-joined conv's whole per-vertex bias (its
     /// `skip_parts` share plus the conv's own bias, `[V_i, C_out]`), made by a frozen model's
