@@ -7,7 +7,7 @@
 //! The server is the library's own ([`crate::server::AppState`] + [`crate::server::serve`]) on
 //! `127.0.0.1:0`; nothing here is a second server.
 
-use crate::bundle::model::{BundleError, Decoder, ModelBundle};
+use crate::bundle::model::{BundleError, Decoder};
 use crate::core::{Frame, GenerateParams, Generator, OutputKind, Profile, RequestSpec};
 use crate::export::fc4d::{self, Fc4dHeader};
 use crate::nn::decoders::IdentityFeatures;
@@ -454,14 +454,12 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
     let load_average_1m = load_average();
     let cpus = std::thread::available_parallelism().map_or(1, usize::from);
     let plan = &config.plan;
-    let bundle_err = |source| BenchError::Bundle {
-        dir: config.bundle.clone(),
-        source,
-    };
-    let bundle = ModelBundle::load(&config.bundle).map_err(bundle_err)?;
     let generator = Arc::new(
-        BundleGenerator::new(bundle.with_decode_precision(config.decode_precision))
-            .map_err(bundle_err)?,
+        BundleGenerator::load_with_decode_precision(&config.bundle, config.decode_precision)
+            .map_err(|source| BenchError::Bundle {
+                dir: config.bundle.clone(),
+                source,
+            })?,
     );
     let label = pick_label(generator.info().labels.as_slice())?;
     tracing::info!(bundle = %config.bundle.display(), quick = config.quick, "bench: starting");
@@ -566,7 +564,7 @@ pub fn run(config: &BenchConfig) -> Result<BenchReport, BenchError> {
         vertex_count: generator.info().vertex_count,
         landmark_count: generator.info().landmark_count,
         decoder_variant: bundle.decoder_variant_name().to_string(),
-        decode_precision: bundle.decoder.decode_precision().as_str().to_string(),
+        decode_precision: generator.info().decode_precision.clone(),
         label,
         threads: Threads {
             rayon: rayon::current_num_threads(),
@@ -880,7 +878,6 @@ struct Components<'a> {
     label: u32,
     lm0: Tensor,
     lm0_flat: Tensor,
-    neutral: Tensor,
 }
 
 impl<'a> Components<'a> {
@@ -899,19 +896,12 @@ impl<'a> Components<'a> {
         let norm = &bundle.normalizer;
         let lm0 = Tensor::from_vec(norm.normalize_flat(&lms), (1, lms.len(), 3), &Device::Cpu)
             .map_err(model_err("inputs"))?;
-        let neutral = Tensor::from_vec(
-            norm.normalize_flat(template),
-            (1, template.len(), 3),
-            &Device::Cpu,
-        )
-        .map_err(model_err("inputs"))?;
         let lm0_flat = lm0.squeeze(0).map_err(model_err("inputs"))?;
         Ok(Self {
             generator,
             label,
             lm0,
             lm0_flat,
-            neutral,
         })
     }
 
@@ -957,15 +947,14 @@ impl<'a> Components<'a> {
         })
     }
 
-    /// The template's identity features as the pipeline makes a neutral's: encoded and bound to
-    /// its landmarks (`lambda MLP_n(lm0)` computed once, counted in `encode_flops`). Unbound,
-    /// every decode call recomputed that share, streaming MLP_n's 3.5 MB output layer: about
-    /// 0.4 ms per batch-1 call that no request pays.
+    /// The template's identity features made afresh as the pipeline makes a neutral's
+    /// ([`crate::pipeline::encode_neutral`]: encoded and bound to its landmarks, `lambda
+    /// MLP_n(lm0)` computed once, counted in `encode_flops`). Unbound, every decode call
+    /// recomputed that share, streaming MLP_n's 3.5 MB output layer: about 0.4 ms per batch-1
+    /// call that no request pays.
     fn features(&self) -> Result<IdentityFeatures, BenchError> {
-        let decoder = self.generator.bundle().decoder.as_dyn();
-        let features = decoder.encode(&self.neutral).map_err(model_err("encode"))?;
-        decoder
-            .bind_landmarks(features, &self.lm0_flat)
+        let bundle = self.generator.bundle();
+        crate::pipeline::encode_neutral(bundle, &bundle.topology.template.vertices)
             .map_err(model_err("encode"))
     }
 

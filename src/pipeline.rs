@@ -114,6 +114,16 @@ impl BundleGenerator {
         Self::new(crate::bundle::model::ModelBundle::load(dir)?)
     }
 
+    /// [`Self::load`] with the decoder streaming its large matrices in `precision`
+    /// ([`crate::bundle::model::ModelBundle::with_decode_precision`]).
+    pub fn load_with_decode_precision(
+        dir: &std::path::Path,
+        precision: crate::nn::ops::Precision,
+    ) -> Result<Self, crate::bundle::model::BundleError> {
+        let bundle = crate::bundle::model::ModelBundle::load(dir)?;
+        Self::new(bundle.with_decode_precision(precision))
+    }
+
     /// The ARKit basis, when the bundle ships one.
     pub fn arkit(&self) -> Option<&Arc<ArkitBasis>> {
         self.arkit.as_ref()
@@ -189,7 +199,9 @@ fn arkit_basis_of(
 
 /// The decoder's identity features of `neutral` (model units, normalised here), bound to its
 /// landmarks.
-fn encode_neutral(
+/// A neutral's identity features as the pipeline caches them: encoded and bound to its
+/// landmarks.
+pub(crate) fn encode_neutral(
     bundle: &crate::bundle::model::ModelBundle,
     neutral: &[[f32; 3]],
 ) -> Result<IdentityFeatures, GenerateError> {

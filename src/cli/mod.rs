@@ -27,10 +27,7 @@ pub enum DecodePrecision {
 impl DecodePrecision {
     /// `f16` or `f32`, as the flag spells it.
     pub fn as_str(self) -> &'static str {
-        match self {
-            Self::F16 => "f16",
-            Self::F32 => "f32",
-        }
+        fc4dfs::nn::ops::Precision::from(self).as_str()
     }
 }
 
@@ -49,9 +46,7 @@ pub fn load_bundle_generator(
     dir: &std::path::Path,
     precision: DecodePrecision,
 ) -> anyhow::Result<fc4dfs::pipeline::BundleGenerator> {
-    let refused = |e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display());
-    let bundle = fc4dfs::bundle::model::ModelBundle::load(dir).map_err(refused)?;
-    let bundle = bundle.with_decode_precision(precision.into());
     tracing::debug!(precision = precision.as_str(), "decode precision");
-    fc4dfs::pipeline::BundleGenerator::new(bundle).map_err(refused)
+    fc4dfs::pipeline::BundleGenerator::load_with_decode_precision(dir, precision.into())
+        .map_err(|e| anyhow::anyhow!("model bundle {} refused: {e}", dir.display()))
 }

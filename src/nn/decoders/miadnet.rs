@@ -942,7 +942,7 @@ impl MiadNet {
                 let conv = &self.decoder[level];
                 let upsample = level < top;
                 Ok(match (&self.joins[level], upsample) {
-                    (Join::Skip, false) => LevelWeights::PerCall,
+                    _ if self.conv_runs_per_call(level) => LevelWeights::PerCall,
                     (join, true) if !matches!(join, Join::Attention(_)) => {
                         let c_x = conv.in_channels() - self.identity_channels_joined(level);
                         let map = self.hierarchy.up_spiral(level);
@@ -1402,15 +1402,21 @@ impl MiadNet {
             .collect()
     }
 
-    /// The skip shares a frozen decode reads as they are: the top level's (its conv runs per
-    /// call, [`LevelWeights::PerCall`]); every other skip level reads its whole bias. Keeping
-    /// the rest was 0.64 MB per cached neutral of the shipped model.
+    /// Whether a frozen decode runs `level`'s conv as the training path does, with no operands
+    /// made once ([`LevelWeights::PerCall`]): a skip join at the top level, which has no
+    /// up-sampling to fuse.
+    fn conv_runs_per_call(&self, level: usize) -> bool {
+        matches!(self.joins[level], Join::Skip) && level + 1 == self.hierarchy.level_count()
+    }
+
+    /// The skip shares a frozen decode reads as they are: those of the levels whose conv runs
+    /// per call ([`Self::conv_runs_per_call`]); every other skip level reads its whole bias.
+    /// Keeping the rest was 0.64 MB per cached neutral of the shipped model.
     fn per_call_skip_parts(&self, parts: Vec<Option<Tensor>>) -> Vec<Option<Tensor>> {
-        let top = self.hierarchy.level_count() - 1;
         parts
             .into_iter()
             .enumerate()
-            .map(|(level, part)| part.filter(|_| level == top))
+            .map(|(level, part)| part.filter(|_| self.conv_runs_per_call(level)))
             .collect()
     }
 
