@@ -309,8 +309,12 @@ pub struct DecoderReport {
     pub pipeline_decode_ms: f64,
     /// The same 29 frames in fixed chunks of `pipeline_chunk` (the decode before the ramp).
     pub fixed_chunk_decode_ms: f64,
-    /// Per-frame decode time at batch 1 over batch 8.
+    /// Per-frame decode time at batch 1 over batch 8 (the two batches' medians).
     pub batch8_speedup_over_1: f64,
+    /// The same ratio taken within each round of [`back_to_back_rounds`] (batch 1's timed call
+    /// and batch 8's a few milliseconds apart, so that the VM's drift between rounds cancels),
+    /// its median and quartiles over the rounds.
+    pub batch1_over_8_rounds: Spread,
     /// Per-frame decode time at batch 8 over batch 32: what batching decode work across
     /// requests (chunks of 8 from several requests into one call of 32) would gain.
     pub batch32_speedup_over_8: f64,
@@ -326,6 +330,8 @@ pub struct DecodeBatch {
     /// same decode from cold calls.
     pub ms_per_call: f64,
     pub ms_per_frame: f64,
+    /// The lower and upper quartiles of `ms_per_frame` over the rounds (nearest rank).
+    pub ms_per_frame_quartiles: [f64; 2],
     pub frames_per_s: f64,
     pub gflops: Option<f64>,
     /// `gflops` over the matmul roofline.
@@ -339,6 +345,39 @@ pub struct DecodeBatch {
     /// matmul of the same product as `matmul`, so that both see the machine at the same moment
     /// (on a shared VM the matmul alone moved between 81 and 176 GFLOP/s within minutes).
     pub interleaved: Option<InterleavedRoofline>,
+}
+
+/// A figure's median and quartiles (nearest rank) over a run's rounds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Spread {
+    pub median: f64,
+    pub quartile_low: f64,
+    pub quartile_high: f64,
+    pub rounds: usize,
+}
+
+impl Spread {
+    /// The spread of `values` (NaN figures and 0 rounds when empty).
+    pub fn of(values: &[f64]) -> Self {
+        Self {
+            median: median(values),
+            quartile_low: percentile(values, 25.0),
+            quartile_high: percentile(values, 75.0),
+            rounds: values.len(),
+        }
+    }
+}
+
+/// Round by round, `numerator[i] / denominator[i]` with each per-call time over its batch
+/// size: the per-frame ratio of two batches timed in the same round.
+fn per_frame_round_ratios(numerator: (&[f64], usize), denominator: (&[f64], usize)) -> Vec<f64> {
+    let per_frame = |ms: f64, batch: usize| ms / batch.max(1) as f64;
+    numerator
+        .0
+        .iter()
+        .zip(denominator.0)
+        .map(|(&a, &b)| per_frame(a, numerator.1) / per_frame(b, denominator.1))
+        .collect()
 }
 
 /// A decode batch against matmuls run between its calls.
@@ -1018,21 +1057,32 @@ impl<'a> Components<'a> {
         let warm = back_to_back_rounds(runs, &DECODE_BATCHES, |batch| {
             self.decode(&features, &rolled, 1, batch)
         })?;
-        for (batch, calls) in DECODE_BATCHES.into_iter().zip(warm) {
+        let rounds_of = |b: usize| {
+            let at = DECODE_BATCHES.iter().position(|&x| x == b);
+            (
+                at.and_then(|i| warm.get(i)).map_or(&[][..], Vec::as_slice),
+                b,
+            )
+        };
+        let batch1_over_8_rounds = Spread::of(&per_frame_round_ratios(rounds_of(1), rounds_of(8)));
+        for (batch, calls) in DECODE_BATCHES.into_iter().zip(warm.iter()) {
             let call = || self.decode(&features, &rolled, 1, batch);
             let (cold_calls, matmuls) = interleaved_with_matmul(probe, runs, call)?;
-            let ms_per_call = median(&calls);
+            let ms_per_call = median(calls);
             let interleaved = flops.zip(dense_flops).map(|(f, d)| {
                 let per_call = |count: u64| count as f64 * batch as f64;
                 interleaved_roofline(&cold_calls, &matmuls, batch, per_call(f), per_call(d))
             });
             let ms_per_frame = ms_per_call / batch as f64;
+            let frame_ms: Vec<f64> = calls.iter().map(|c| c / batch as f64).collect();
+            let ms_per_frame_quartiles = [percentile(&frame_ms, 25.0), percentile(&frame_ms, 75.0)];
             let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             let dense_gflops = dense_flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             batches.push(DecodeBatch {
                 batch,
                 ms_per_call,
                 ms_per_frame,
+                ms_per_frame_quartiles,
                 frames_per_s: 1e3 / ms_per_frame,
                 gflops,
                 fraction_of_matmul: gflops.map(|g| g / matmul_gflops),
@@ -1071,6 +1121,7 @@ impl<'a> Components<'a> {
             pipeline_decode_ms,
             fixed_chunk_decode_ms,
             batch8_speedup_over_1,
+            batch1_over_8_rounds,
             batch32_speedup_over_8,
             cross_request_batching_worth_it: batch32_speedup_over_8 > BATCHING_WORTH_IT,
         })
@@ -1674,9 +1725,11 @@ pub fn render_table(report: &BenchReport) -> String {
     for b in &d.batches {
         let _ = writeln!(
             out,
-            "decode batch {:>2}: {:8.3} ms/frame {:9.2} ms/call {:>8} GFLOP/s ({} of the maths as written)",
+            "decode batch {:>2}: {:8.3} ms/frame ({:.3} to {:.3}) {:9.2} ms/call {:>8} GFLOP/s ({} of the maths as written)",
             b.batch,
             b.ms_per_frame,
+            b.ms_per_frame_quartiles[0],
+            b.ms_per_frame_quartiles[1],
             b.ms_per_call,
             b.gflops.map_or_else(|| "n/a".into(), |g| format!("{g:.1}")),
             b.dense_gflops
@@ -1693,6 +1746,12 @@ pub fn render_table(report: &BenchReport) -> String {
             );
         }
     }
+    let r = &d.batch1_over_8_rounds;
+    let _ = writeln!(
+        out,
+        "decode batch 1 over 8 per frame: {:.2}x (within a round: {:.2}x, quartiles {:.2} to {:.2}, {} rounds)",
+        d.batch8_speedup_over_1, r.median, r.quartile_low, r.quartile_high, r.rounds
+    );
     let _ = writeln!(
         out,
         "decode batch 32 vs 8 per frame: {:.2}x (cross-request batching {})",
@@ -1847,6 +1906,31 @@ mod tests {
         assert_eq!(percentile(&v, 99.0), 99.0);
         assert_eq!(percentile(&[5.0, 1.0], 99.0), 5.0);
         assert_eq!(percentile(&[7.0], 0.0), 7.0);
+    }
+
+    #[test]
+    fn round_ratios_pair_the_rounds_per_frame_and_spread_over_them() {
+        // batch 1: 4, 3, 5, 6 ms a call; batch 8: 16, 24, 20, 16 ms a call (2, 3, 2.5, 2 a frame)
+        let ratios =
+            per_frame_round_ratios((&[4.0, 3.0, 5.0, 6.0], 1), (&[16.0, 24.0, 20.0, 16.0], 8));
+        assert_eq!(
+            ratios,
+            [2.0, 1.0, 2.0, 3.0],
+            "each round against its own batch-8 call"
+        );
+        let spread = Spread::of(&ratios);
+        assert_eq!(
+            spread,
+            Spread {
+                median: 2.0,
+                quartile_low: 1.0,
+                quartile_high: 2.0,
+                rounds: 4
+            }
+        );
+        let none = Spread::of(&per_frame_round_ratios((&[], 1), (&[2.0], 8)));
+        assert_eq!(none.rounds, 0);
+        assert!(none.median.is_nan() && none.quartile_low.is_nan());
     }
 
     #[test]

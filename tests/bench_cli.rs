@@ -102,6 +102,15 @@ fn quick_bench_reports_every_figure() {
         positive(&report, p);
     }
     assert!(report["decoder"]["cross_request_batching_worth_it"].is_boolean());
+    // batch 1 over 8 within each round: as many rounds as runs, the median between its quartiles
+    let rounds = &report["decoder"]["batch1_over_8_rounds"];
+    assert_eq!(rounds["rounds"], report["decoder"]["runs"]);
+    let (low, mid, high) = (
+        positive(&report, "/decoder/batch1_over_8_rounds/quartile_low"),
+        positive(&report, "/decoder/batch1_over_8_rounds/median"),
+        positive(&report, "/decoder/batch1_over_8_rounds/quartile_high"),
+    );
+    assert!(low <= mid && mid <= high, "{low} {mid} {high}");
     assert_eq!(
         report["decode_flops_per_frame"], report["decoder"]["decode_flops_per_frame"],
         "the headline is the decoder's per-frame count"
@@ -145,6 +154,18 @@ fn quick_bench_reports_every_figure() {
         ] {
             positive(&report, &format!("/decoder/batches/{i}/{key}"));
         }
+        let (low, high) = (
+            positive(
+                &report,
+                &format!("/decoder/batches/{i}/ms_per_frame_quartiles/0"),
+            ),
+            positive(
+                &report,
+                &format!("/decoder/batches/{i}/ms_per_frame_quartiles/1"),
+            ),
+        );
+        let median = batch["ms_per_frame"].as_f64().unwrap();
+        assert!(low <= median && median <= high, "{low} {median} {high}");
         // the roofline beside the batch: one matmul after each timed call (those calls cold,
         // timed apart from the batch's back-to-back `ms_per_frame`)
         for key in [
