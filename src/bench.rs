@@ -1075,7 +1075,8 @@ impl<'a> Components<'a> {
             });
             let ms_per_frame = ms_per_call / batch as f64;
             let frame_ms: Vec<f64> = calls.iter().map(|c| c / batch as f64).collect();
-            let ms_per_frame_quartiles = [percentile(&frame_ms, 25.0), percentile(&frame_ms, 75.0)];
+            let spread = Spread::of(&frame_ms);
+            let ms_per_frame_quartiles = [spread.quartile_low, spread.quartile_high];
             let gflops = flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             let dense_gflops = dense_flops.map(|f| f as f64 * batch as f64 / (ms_per_call * 1e6));
             batches.push(DecodeBatch {

@@ -197,10 +197,8 @@ fn arkit_basis_of(
     Ok(Some(basis))
 }
 
-/// The decoder's identity features of `neutral` (model units, normalised here), bound to its
-/// landmarks.
-/// A neutral's identity features as the pipeline caches them: encoded and bound to its
-/// landmarks.
+/// The decoder's identity features of `neutral` (model units, normalised here) as the
+/// pipeline caches them: encoded and bound to its landmarks.
 pub(crate) fn encode_neutral(
     bundle: &crate::bundle::model::ModelBundle,
     neutral: &[[f32; 3]],
