@@ -32,7 +32,7 @@ use std::path::Path;
 use std::sync::{Arc, OnceLock};
 
 use candle_core::{DType, Device, Result as CandleResult, Tensor};
-use candle_nn::{Linear, Module, VarBuilder, VarMap};
+use candle_nn::{Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::linear_map::{IdentityCode, LinearMapError, identity_features};
@@ -40,7 +40,8 @@ use super::{DecoderError, IdentityFeatures, MeshDecoder, MovedPanels, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
 use crate::nn::ops::{
-    Panels, Precision, Term, cross_attention, cross_attention_joined, panel_matmul, wide_matmul,
+    Panels, Precision, Term, cross_attention, cross_attention_joined, dense_linear, dense_matmul,
+    linear, panel_matmul, wide_matmul,
 };
 use crate::nn::spiral_conv::{MeshHierarchy, SpiralConv};
 
@@ -277,13 +278,19 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor) -> CandleResult<Tensor> {
-        self.second.forward(&self.first.forward(x)?.elu(1.0)?)
+        linear(&self.second, &linear(&self.first, x)?.elu(1.0)?)
+    }
+
+    /// [`Self::forward`] of a frozen model, by [`dense_linear`]: no gradient.
+    fn forward_dense(&self, x: &Tensor) -> CandleResult<Tensor> {
+        dense_linear(&self.second, &dense_linear(&self.first, x)?.elu(1.0)?)
     }
 
     /// [`Self::forward`] with the wide output layer split across the threads, from its weight
-    /// as panels `second` ([`Panels::from_linear_weight_as`]); no gradient.
+    /// as panels `second` ([`Panels::from_linear_weight_as`]); no gradient, and no candle
+    /// matmul ([`crate::nn::ops::dense`]).
     fn forward_frozen(&self, x: &Tensor, second: &Panels) -> CandleResult<Tensor> {
-        let h = self.first.forward(x)?.elu(1.0)?;
+        let h = dense_linear(&self.first, x)?.elu(1.0)?;
         let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
         panel_matmul(&[(&h, second)], &bias)
     }
@@ -541,15 +548,22 @@ impl TransferredMap {
         Ok(Tensor::from_vec(data, (rows, flat.len()), &Device::Cpu)?)
     }
 
-    /// The coefficients `(x - mu_T) C_T` of `delta`, `[T, K]`.
-    fn coefficients(&self, delta: &Tensor) -> Result<Tensor> {
-        map_coefficients(delta, &self.lm_mean, &self.coef)
+    /// The coefficients `(x - mu_T) C_T` of `delta`, `[T, K]` (`frozen`: see
+    /// [`map_coefficients`]).
+    fn coefficients(&self, delta: &Tensor, frozen: bool) -> Result<Tensor> {
+        map_coefficients(delta, &self.lm_mean, &self.coef, frozen)
     }
 }
 
-/// A factored map's coefficients `(x - mu) C`, `[T, K]`, with no gradient to `mu` or `C`.
-fn map_coefficients(x: &Tensor, mean: &Tensor, coef: &Tensor) -> Result<Tensor> {
-    Ok(x.broadcast_sub(&mean.detach())?.matmul(&coef.detach())?)
+/// A factored map's coefficients `(x - mu) C`, `[T, K]`, with no gradient to `mu` or `C`;
+/// `frozen` (a frozen decode), none to `x` either, and no candle matmul
+/// ([`crate::nn::ops::dense`]).
+fn map_coefficients(x: &Tensor, mean: &Tensor, coef: &Tensor, frozen: bool) -> Result<Tensor> {
+    let centred = x.broadcast_sub(&mean.detach())?;
+    Ok(match frozen {
+        true => dense_matmul(&centred, coef)?,
+        false => centred.matmul(&coef.detach())?,
+    })
 }
 
 /// The variable names of the prior in a decoder's weights file.
@@ -684,7 +698,8 @@ impl LinearPrior {
             None => delta.clone(),
             Some(code) => identity_features(delta, &code.code(neutral).map_err(prior_err)?)?,
         };
-        let c = map_coefficients(&x, &self.lm_mean, &self.coef)?;
+        let frozen = basis.is_some();
+        let c = map_coefficients(&x, &self.lm_mean, &self.coef, frozen)?;
         let Some(map) = &self.transfer else {
             let mean = [(1.0, &self.mesh_mean)];
             return Ok(match basis {
@@ -700,7 +715,7 @@ impl LinearPrior {
         // matrices (`moved` carries the blend b)
         let keep = 1.0 - map.blend;
         let c = (c * f64::from(keep))?;
-        let c_t = map.coefficients(delta)?;
+        let c_t = map.coefficients(delta, frozen)?;
         let Some(basis) = basis else {
             let moved = moved()?;
             let k = map.coef.dim(1)?;
@@ -1271,11 +1286,11 @@ impl MiadNet {
                     // inference: W_q^T made contiguous (the product packed its strided
                     // columns one float at a time), the attended rows written beside x
                     true => {
-                        let q = rows.matmul(&wq.weight().t()?.contiguous()?)?; // [T*V, d]
+                        let q = dense_matmul(&rows, &wq.weight().t()?.contiguous()?)?; // [T*V, d]
                         cross_attention_joined(&rows, &q, &f_en)?
                     }
                     false => {
-                        let q = wq.forward(&rows)?; // [T*V, d]
+                        let q = linear(wq, &rows)?; // [T*V, d]
                         // softmax(q F_en^T / sqrt(d)) F_en, fused per block of queries
                         let attended = cross_attention(&q, &f_en)?; // [T*V, d]
                         Tensor::cat(&[&rows, &attended], 1)?
@@ -1314,7 +1329,7 @@ impl MiadNet {
                         let (rows, f_en, (frames, vertices)) =
                             self.attention_rows(level, x, upsample, features)?;
                         let _attention = tracing::trace_span!("decode.attention", level).entered();
-                        let q = rows.matmul(wq_t)?; // [T*V, d]
+                        let q = dense_matmul(&rows, wq_t)?; // [T*V, d]
                         let joined = cross_attention_joined(&rows, &q, &f_en)?;
                         joined.reshape((frames, vertices, rows.dim(1)? + f_en.dim(1)?))?
                     }
@@ -1381,7 +1396,11 @@ impl MiadNet {
         {
             return Ok(Some(part.clone()));
         }
-        Ok(Some(mlp_n.forward(lm0)?.broadcast_mul(lambda)?))
+        let part = match self.frozen {
+            true => mlp_n.forward_dense(lm0)?,
+            false => mlp_n.forward(lm0)?,
+        };
+        Ok(Some(part.broadcast_mul(lambda)?))
     }
 
     /// The skip-join shares of the decoder convs for encoder maps `levels`.
@@ -2202,7 +2221,7 @@ mod tests {
         assert_eq!(moved.dims(), &[3, nv]);
         let k = moved.dim(0).unwrap() - 1;
         let share = map
-            .coefficients(&delta.reshape((3, nl)).unwrap())
+            .coefficients(&delta.reshape((3, nl)).unwrap(), false)
             .unwrap()
             .matmul(&moved.narrow(0, 0, k).unwrap())
             .unwrap()

@@ -39,6 +39,7 @@ use super::LandmarkError;
 use super::condition::{Condition, ConditionTensors, condition_tensors};
 use super::pos_enc::{FreqEmbedding, PositionalEncoding, check_length};
 use crate::data::controls::{ControlStats, N_CONTROLS};
+use crate::nn::ops::{linear, matmul};
 
 /// Default multiplier on `p~` inside the positional encoding: 2π.
 ///
@@ -219,7 +220,7 @@ impl Conditioning {
         lm0: &Tensor,
         cond: &ConditionTensors,
     ) -> Result<Tensor, LandmarkError> {
-        let l = cond.labels.matmul(self.label_emb.embeddings())?;
+        let l = matmul(&cond.labels, self.label_emb.embeddings())?;
         let p = self.profile_emb.forward(&cond.profiles)?;
         let mut parts = vec![lm0.clone(), l, p];
         parts.extend(cond.controls.iter().cloned());
@@ -360,7 +361,7 @@ impl FcLstmCell {
         let Some(w) = &self.w_freq else {
             return Ok(None);
         };
-        let fi = w.forward(freq)?;
+        let fi = linear(w, freq)?;
         let zeros = fi.zeros_like()?;
         Ok(Some(Tensor::cat(&[&fi, &zeros], D::Minus1)?))
     }
@@ -397,7 +398,7 @@ impl FcLstmCell {
         freq_gates: Option<&Tensor>,
     ) -> Result<(CellState, CellGates), LandmarkError> {
         let hx = Tensor::cat(&[&state.h, x], 1)?;
-        let mut z = self.w_hx.forward(&hx)?;
+        let mut z = linear(&self.w_hx, &hx)?;
         if let Some(fg) = freq_gates {
             z = z.broadcast_add(fg)?;
         }
@@ -439,8 +440,8 @@ impl FeatureNet {
 
     /// `x_t` from `lm_{t-1} - lm_0` `[B, K]` and the precomputed conditioning term `[B, hidden]`.
     fn forward(&self, prev_disp: &Tensor, cond_term: &Tensor) -> Result<Tensor, LandmarkError> {
-        let a = (self.l1_prev.forward(prev_disp)? + cond_term)?.silu()?;
-        Ok(self.l2.forward(&a)?)
+        let a = (linear(&self.l1_prev, prev_disp)? + cond_term)?.silu()?;
+        Ok(linear(&self.l2, &a)?)
     }
 }
 
@@ -526,7 +527,7 @@ impl RecurrentGenerator {
         let input = check_rollout_input(&self.cfg, lm0, conds, n, fps)?;
         let device = input.lm0.device().clone();
         let joined = self.cond.joined(&input.lm0, &input.cond)?;
-        let cond_term = self.feat.l1_cond.forward(&joined)?;
+        let cond_term = linear(&self.feat.l1_cond, &joined)?;
         let freq = self
             .freq_emb
             .steps_warped(n, fps, &input.cond.warps, &device)?;
@@ -552,7 +553,7 @@ impl RecurrentGenerator {
                 x = next.h.clone();
                 states[k] = next;
             }
-            let disp = self.head.forward(&x)?;
+            let disp = linear(&self.head, &x)?;
             frames.push((&input.lm0 + &disp)?);
             prev_disp = disp;
         }

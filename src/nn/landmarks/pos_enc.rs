@@ -13,10 +13,11 @@
 //! last frame `p_{t+1}` is extrapolated by one frame step (`p_{n-1} + 1/fps`, i.e. `p~ = n/(n-1)`).
 
 use candle_core::{Device, Tensor};
-use candle_nn::{Linear, Module, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 
 use super::LandmarkError;
 use crate::data::controls::Timing;
+use crate::nn::ops::linear;
 
 /// Checks `n >= 2` and a finite, positive frame rate.
 pub fn check_length(n: usize, fps: f32) -> Result<(), LandmarkError> {
@@ -271,7 +272,7 @@ impl FreqEmbedding {
     /// `freq_t` for every step t = 1..n-1: `[n - 1, out_dim]`.
     pub fn steps(&self, n: usize, fps: f32, device: &Device) -> Result<Tensor, LandmarkError> {
         let table = self.encoding.step_table(n, fps, device)?;
-        Ok(self.linear.forward(&table)?)
+        Ok(linear(&self.linear, &table)?)
     }
 
     /// `[n - 1, F]` when no sequence has a warp (shared by the batch), else `[B, n - 1, F]`.
@@ -286,12 +287,12 @@ impl FreqEmbedding {
             return self.steps(n, fps, device);
         }
         let table = self.encoding.step_table_warped(n, fps, warps, device)?;
-        Ok(self.linear.forward(&table)?)
+        Ok(linear(&self.linear, &table)?)
     }
 
     /// `freq` from an explicit `[*, 3 * pe_dim]` concatenation of encodings.
     pub fn forward(&self, triple: &Tensor) -> Result<Tensor, LandmarkError> {
-        Ok(self.linear.forward(triple)?)
+        Ok(linear(&self.linear, triple)?)
     }
 }
 

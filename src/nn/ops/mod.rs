@@ -9,6 +9,9 @@
 //! - [`slot_first`]: the up-sampling spiral conv for inference with the weights applied to the
 //!   coarse rows first (fewer FLOPs, no backward).
 //! - [`attention`]: [`cross_attention`], fused per block of query rows.
+//! - [`dense`]: [`dense_matmul`], plain products in row tiles, and [`matmul`] / [`linear`],
+//!   which take it where nothing is differentiated (candle's matmul reads `/proc/cpuinfo` in
+//!   every call).
 //! - [`gemm`]: the single-threaded strided `sgemm` (candle's own `gemm` kernel) both use.
 //! - `tiles`: the drivers the fused kernels share (a parallel pass over output tiles, of a given
 //!   buffer or of a new one each tile zeroes itself, and a
@@ -28,6 +31,7 @@
 use candle_core::{CpuStorage, Layout, Result, Storage, Tensor};
 
 pub mod attention;
+pub mod dense;
 pub mod fast_math;
 pub mod gather;
 pub mod gather_linear;
@@ -39,6 +43,7 @@ mod tiles;
 pub mod wide;
 
 pub use attention::{cross_attention, cross_attention_joined};
+pub use dense::{dense_linear, dense_matmul, linear, matmul};
 pub use gather::{Gather, MapEntry, RowMap, RowMapError};
 pub use gather_linear::{Activation, GatherLinear, transposed_weight};
 pub use panels::{Panels, Precision, panel_matmul};
