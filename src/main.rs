@@ -46,6 +46,7 @@ enum Command {
 }
 
 fn main() {
+    set_thread_count_variable();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(err) => exit_on_usage_error(err),
@@ -103,4 +104,23 @@ fn init_tracing(json: bool) {
     } else {
         builder.try_init()
     };
+}
+
+/// Sets `RAYON_NUM_THREADS`, unless the user set it (or rayon's older `RAYON_RS_NUM_CPUS`), to
+/// the count rayon takes without it (`available_parallelism`), so nothing changes for rayon.
+/// candle 0.11's CPU matmul asks for its thread count in every call and, with the variable
+/// unset, parses `/proc/cpuinfo` for it (about 35 µs a call on the 2-core VM): training makes
+/// tens of thousands of matmuls, and one epoch of `train lstm` took 18 to 19 s with the
+/// variable set against 22 to 24 s without, to the same weights (docs/performance.md). The
+/// inference paths avoid candle's matmul anyway (`fc4dfs::nn::ops::dense`).
+fn set_thread_count_variable() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some()
+        || std::env::var_os("RAYON_RS_NUM_CPUS").is_some()
+    {
+        return;
+    }
+    let threads = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+    // SAFETY: the first thing `main` does, before this process has started any other thread,
+    // so nothing reads or writes the environment concurrently
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
 }
