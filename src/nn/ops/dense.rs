@@ -239,6 +239,19 @@ mod tests {
     }
 
     #[test]
+    fn empty_operands_give_empty_or_zero_products() {
+        let zeros = |dims: (usize, usize)| {
+            Tensor::zeros(dims, candle_core::DType::F32, &Device::Cpu).unwrap()
+        };
+        let w = Tensor::randn(0f32, 1.0, (4, 3), &Device::Cpu).unwrap();
+        let none = dense_matmul(&zeros((0, 4)), &w).unwrap();
+        assert_eq!(none.dims(), [0, 3]);
+        // no inner terms: every sum is empty, so zero
+        let y = dense_matmul(&zeros((2, 0)), &zeros((0, 3))).unwrap();
+        assert_eq!(y.to_vec2::<f32>().unwrap(), vec![vec![0f32; 3]; 2]);
+    }
+
+    #[test]
     fn tiles_are_one_for_a_tasks_worth_and_even_above() {
         assert_eq!(dense_tile_rows(1, 256), 1);
         assert_eq!(dense_tile_rows(420, 64), 420);
