@@ -283,14 +283,19 @@ impl Mlp {
 
     /// [`Self::forward`] of a frozen model, by [`dense_linear`]: no gradient.
     fn forward_dense(&self, x: &Tensor) -> CandleResult<Tensor> {
-        dense_linear(&self.second, &dense_linear(&self.first, x)?.elu(1.0)?)
+        dense_linear(&self.second, &self.hidden_dense(x)?)
+    }
+
+    /// The hidden layer `elu(x W_1^T + b_1)` of a frozen model, by [`dense_linear`].
+    fn hidden_dense(&self, x: &Tensor) -> CandleResult<Tensor> {
+        dense_linear(&self.first, x)?.elu(1.0)
     }
 
     /// [`Self::forward`] with the wide output layer split across the threads, from its weight
     /// as panels `second` ([`Panels::from_linear_weight_as`]); no gradient, and no candle
     /// matmul ([`crate::nn::ops::dense`]).
     fn forward_frozen(&self, x: &Tensor, second: &Panels) -> CandleResult<Tensor> {
-        let h = dense_linear(&self.first, x)?.elu(1.0)?;
+        let h = self.hidden_dense(x)?;
         let bias: Vec<(f32, &Tensor)> = self.second.bias().map(|b| (1.0, b)).into_iter().collect();
         panel_matmul(&[(&h, second)], &bias)
     }

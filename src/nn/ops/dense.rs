@@ -55,8 +55,9 @@ pub fn matmul(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 /// `layer.forward(x)` (`x W^T + b`), from [`dense_linear`] where nothing tracks a gradient and
 /// `x` is a matrix.
 pub fn linear(layer: &Linear, x: &Tensor) -> Result<Tensor> {
-    let tracked = layer.bias().is_some_and(Tensor::track_op);
-    match differentiated(&[x, layer.weight()]) || tracked || x.rank() != 2 {
+    let tracked =
+        differentiated(&[x, layer.weight()]) || layer.bias().is_some_and(Tensor::track_op);
+    match tracked || x.rank() != 2 {
         true => layer.forward(x),
         false => dense_linear(layer, x),
     }
