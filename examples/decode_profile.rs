@@ -12,6 +12,8 @@
 //! f16: `MiadNet::with_prior_precision`), to compare the two;
 //! `FC4DFS_PANELS_F32=1` keeps the streamed matrices' panels f32 (the default is f16:
 //! `MiadNet::with_prior_precision`, `with_mlp_precision`);
+//! `FC4DFS_EVICT_MB=N` reads an `N` MB buffer before each timed call of a looped batch (the
+//! call then finds its weights out of the cache, as after other work);
 //! `FC4DFS_SPANS=1` prints the mean wall time per call of the decode's parts (its `decode.*`
 //! trace spans: the MLP, each level, the attention, the output conv, the prior).
 
@@ -87,7 +89,9 @@ fn main() -> anyhow::Result<()> {
             0.0,
             0.0,
         );
+        let evict: Vec<f32> = vec![1.0; evict_floats()];
         while t.elapsed().as_secs_f64() < secs && calls < max_calls {
+            std::hint::black_box(evict.iter().sum::<f32>());
             let c = Instant::now();
             std::hint::black_box(decoder.decode(&features, &d, &lm0)?);
             decode_s += c.elapsed().as_secs_f64();
@@ -135,10 +139,6 @@ fn main() -> anyhow::Result<()> {
             ms[i].push(t.elapsed().as_secs_f64() * 1e3 / (calls * b) as f64);
         }
     }
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     let eight = batches.iter().position(|&b| b == 8).unwrap_or(0);
     for (i, b) in batches.iter().enumerate() {
         let ratios = ms[i].iter().zip(&ms[eight]).map(|(a, e)| a / e).collect();
@@ -149,6 +149,20 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The median of `v` (the upper one of an even count); 0 for none.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// `FC4DFS_EVICT_MB`: floats read between timed calls (evicts the cache).
+fn evict_floats() -> usize {
+    std::env::var("FC4DFS_EVICT_MB")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .map_or(0, |mb| mb << 18)
 }
 
 /// A tracing layer that sums the wall time of the decode's `decode.*` spans by name (and level).
