@@ -320,6 +320,28 @@ pub struct DecoderReport {
     pub batch32_speedup_over_8: f64,
     /// Whether `batch32_speedup_over_8` exceeds `BATCHING_WORTH_IT`.
     pub cross_request_batching_worth_it: bool,
+    /// Batch 1 and 8 decoded one decode per thread, side by side, against batch 8 over the whole
+    /// pool; `null` with fewer than 2 rayon threads.
+    pub side_by_side: Option<SideBySide>,
+}
+
+/// One decode per rayon thread at once, each on a one-thread pool of its own, so that no frame
+/// is split between threads: how much of batch 1's cost per frame comes from splitting one
+/// frame's decode over the threads (each thread then reads what the other wrote, from its cache
+/// rather than its own) and how much from batch 1 itself. Per frame of all the decodes together.
+#[derive(Debug, Clone, Serialize)]
+pub struct SideBySide {
+    /// Decodes run at once (the rayon thread count), each on one thread.
+    pub decodes: usize,
+    /// Frames each decode makes in a timed block (after one untimed call).
+    pub frames_per_block: usize,
+    /// Medians over the rounds.
+    pub batch1_ms_per_frame: f64,
+    pub batch8_ms_per_frame: f64,
+    /// Per frame, over one batch-8 decode on the whole pool timed in the same round (the
+    /// pooled block makes as many frames as the side-by-side ones together).
+    pub batch1_over_pooled_8: Spread,
+    pub batch8_over_pooled_8: Spread,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -1108,6 +1130,7 @@ impl<'a> Components<'a> {
                 .find(|x| x.batch == b)
                 .map_or(f64::NAN, |x| x.ms_per_frame)
         };
+        let side_by_side = self.bench_side_by_side(&features, &rolled, runs)?;
         let batch32_speedup_over_8 = per_frame(8) / per_frame(32);
         let batch8_speedup_over_1 = per_frame(1) / per_frame(8);
         Ok(DecoderReport {
@@ -1125,8 +1148,120 @@ impl<'a> Components<'a> {
             batch1_over_8_rounds,
             batch32_speedup_over_8,
             cross_request_batching_worth_it: batch32_speedup_over_8 > BATCHING_WORTH_IT,
+            side_by_side,
         })
     }
+
+    /// [`SideBySide`]: rounds of a pooled batch-8 block, then batch 1 and batch 8 side by side.
+    fn bench_side_by_side(
+        &self,
+        features: &IdentityFeatures,
+        rolled: &Tensor,
+        runs: usize,
+    ) -> Result<Option<SideBySide>, BenchError> {
+        let decodes = rayon::current_num_threads();
+        if decodes < 2 {
+            return Ok(None);
+        }
+        let pools = one_thread_pools(decodes)?;
+        let frames = SIDE_BY_SIDE_FRAMES;
+        // each decode: one untimed call, then `frames` frames in calls of `batch`
+        let block = |batch: usize| {
+            move || -> Result<(), BenchError> {
+                self.decode(features, rolled, 1, batch)?;
+                Ok(())
+            }
+        };
+        let timed = |batch: usize| {
+            move || -> Result<(), BenchError> {
+                for _ in 0..frames / batch {
+                    self.decode(features, rolled, 1, batch)?;
+                }
+                Ok(())
+            }
+        };
+        let pooled_frames = frames * decodes;
+        let (mut pooled, mut one, mut eight) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..runs.max(1) {
+            block(8)()?;
+            let t = Instant::now();
+            for _ in 0..pooled_frames / 8 {
+                self.decode(features, rolled, 1, 8)?;
+            }
+            pooled.push(ms(t.elapsed()) / pooled_frames as f64);
+            one.push(side_by_side(&pools, block(1), timed(1))? / pooled_frames as f64);
+            eight.push(side_by_side(&pools, block(8), timed(8))? / pooled_frames as f64);
+        }
+        let over_pooled = |x: &[f64]| {
+            let ratios: Vec<f64> = x.iter().zip(&pooled).map(|(a, b)| a / b).collect();
+            Spread::of(&ratios)
+        };
+        Ok(Some(SideBySide {
+            decodes,
+            frames_per_block: frames,
+            batch1_ms_per_frame: median(&one),
+            batch8_ms_per_frame: median(&eight),
+            batch1_over_pooled_8: over_pooled(&one),
+            batch8_over_pooled_8: over_pooled(&eight),
+        }))
+    }
+}
+
+/// Frames each side-by-side decode makes per timed block ([`SideBySide`]): a multiple of 8.
+const SIDE_BY_SIDE_FRAMES: usize = 16;
+
+/// `count` rayon pools of one thread each.
+fn one_thread_pools(count: usize) -> Result<Vec<rayon::ThreadPool>, BenchError> {
+    (0..count)
+        .map(|i| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .thread_name(move |_| format!("fc4dfs-bench-side-{i}"))
+                .build()
+                .map_err(model_err("side-by-side pools"))
+        })
+        .collect()
+}
+
+/// Milliseconds from the moment every pool has run `warm` until every pool has run `timed`:
+/// one run of each per pool, all at once, each on its own pool's thread.
+fn side_by_side<W, T>(pools: &[rayon::ThreadPool], warm: W, timed: T) -> Result<f64, BenchError>
+where
+    W: Fn() -> Result<(), BenchError> + Sync,
+    T: Fn() -> Result<(), BenchError> + Sync,
+{
+    let ready = std::sync::Barrier::new(pools.len() + 1);
+    let (warm, timed, ready) = (&warm, &timed, &ready);
+    std::thread::scope(|scope| {
+        let runs: Vec<_> = pools
+            .iter()
+            .map(|pool| {
+                scope.spawn(move || {
+                    // a panic before the barrier would leave the others waiting on it
+                    let warmed = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        pool.install(warm)
+                    }))
+                    .unwrap_or_else(|_| {
+                        Err(BenchError::Model {
+                            stage: "side-by-side decode",
+                            message: "a warm-up call panicked".into(),
+                        })
+                    });
+                    ready.wait();
+                    warmed.and_then(|()| pool.install(timed))
+                })
+            })
+            .collect();
+        ready.wait();
+        let t = Instant::now();
+        for run in runs {
+            run.join().map_err(|_| BenchError::Model {
+                stage: "side-by-side decode",
+                message: "a decode thread panicked".into(),
+            })??;
+        }
+        Ok(ms(t.elapsed()))
+    })
 }
 
 /// The pipeline on this thread, timing frame 0, frame 1 and the end through the sink.
@@ -1753,6 +1888,16 @@ pub fn render_table(report: &BenchReport) -> String {
         "decode batch 1 over 8 per frame: {:.2}x (within a round: {:.2}x, quartiles {:.2} to {:.2}, {} rounds)",
         d.batch8_speedup_over_1, r.median, r.quartile_low, r.quartile_high, r.rounds
     );
+    if let Some(s) = &d.side_by_side {
+        let _ = writeln!(
+            out,
+            "decode one per thread, {} side by side: batch 1 {:.2}x and batch 8 {:.2}x batch 8 over all threads per frame (within a round, medians of {})",
+            s.decodes,
+            s.batch1_over_pooled_8.median,
+            s.batch8_over_pooled_8.median,
+            s.batch1_over_pooled_8.rounds
+        );
+    }
     let _ = writeln!(
         out,
         "decode batch 32 vs 8 per frame: {:.2}x (cross-request batching {})",
@@ -1950,5 +2095,53 @@ mod tests {
         );
         assert_eq!(pick_label(&labels(&["a", "b"])).unwrap(), "a");
         assert!(pick_label(&[]).is_err());
+    }
+
+    #[test]
+    fn side_by_side_runs_each_timed_closure_on_its_own_pool_thread_after_every_warm_up() {
+        use std::sync::Mutex;
+        let pools = one_thread_pools(2).unwrap();
+        let warmed = Mutex::new(Vec::new());
+        let timed = Mutex::new(Vec::new());
+        let record = |list: &Mutex<Vec<std::thread::ThreadId>>| {
+            list.lock().unwrap().push(std::thread::current().id());
+        };
+        let ms = side_by_side(
+            &pools,
+            || {
+                record(&warmed);
+                Ok(())
+            },
+            || {
+                // every warm-up is done before any timed run starts
+                assert_eq!(warmed.lock().unwrap().len(), 2);
+                std::thread::sleep(Duration::from_millis(20));
+                record(&timed);
+                Ok(())
+            },
+        )
+        .unwrap();
+        let timed = timed.into_inner().unwrap();
+        assert_eq!(timed.len(), 2);
+        assert_ne!(timed[0], timed[1], "both timed runs on one thread");
+        assert!(!timed.contains(&std::thread::current().id()));
+        assert_eq!(warmed.into_inner().unwrap().len(), 2);
+        // the timed runs are inside the clock, the warm-ups before it
+        assert!(ms >= 20.0, "{ms} ms");
+    }
+
+    #[test]
+    fn side_by_side_reports_a_failing_or_panicking_decode_as_an_error() {
+        let pools = one_thread_pools(2).unwrap();
+        let fail = || {
+            Err(BenchError::Model {
+                stage: "test",
+                message: "no".into(),
+            })
+        };
+        assert!(side_by_side(&pools, || Ok(()), fail).is_err());
+        assert!(side_by_side(&pools, fail, || Ok(())).is_err());
+        let panics = || -> Result<(), BenchError> { panic!("decode panicked") };
+        assert!(side_by_side(&pools, panics, || Ok(())).is_err());
     }
 }

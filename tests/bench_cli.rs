@@ -111,6 +111,27 @@ fn quick_bench_reports_every_figure() {
         positive(&report, "/decoder/batch1_over_8_rounds/quartile_high"),
     );
     assert!(low <= mid && mid <= high, "{low} {mid} {high}");
+    // one decode per rayon thread side by side, against batch 8 over the pool in each round
+    let side = &report["decoder"]["side_by_side"];
+    match report["meta"]["threads"]["rayon"].as_u64() {
+        Some(threads) if threads >= 2 => {
+            assert_eq!(side["decodes"].as_u64(), Some(threads));
+            assert_eq!(
+                side["batch1_over_pooled_8"]["rounds"],
+                report["decoder"]["runs"]
+            );
+            for p in [
+                "/decoder/side_by_side/frames_per_block",
+                "/decoder/side_by_side/batch1_ms_per_frame",
+                "/decoder/side_by_side/batch8_ms_per_frame",
+                "/decoder/side_by_side/batch1_over_pooled_8/median",
+                "/decoder/side_by_side/batch8_over_pooled_8/median",
+            ] {
+                positive(&report, p);
+            }
+        }
+        _ => assert!(side.is_null(), "one thread has no side-by-side decodes"),
+    }
     assert_eq!(
         report["decode_flops_per_frame"], report["decoder"]["decode_flops_per_frame"],
         "the headline is the decoder's per-frame count"
