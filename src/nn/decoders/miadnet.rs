@@ -1960,6 +1960,40 @@ mod tests {
     }
 
     #[test]
+    fn a_frozen_decode_gives_the_same_bits_on_any_thread_count() {
+        // wide coarse levels: at a few frames their convs take the few-rows product split by
+        // output columns, whose blocks once followed the thread count, as the row tiles did
+        let (h, pos) = hierarchy();
+        let config = MiadConfig {
+            encoder_filters: vec![3, 4, 64, 128],
+            decoder_filters: vec![128, 64, 8, 4],
+            ..small_config(Variant::Miad)
+        };
+        let (model, _vars) = MiadNet::fresh(config, h).unwrap();
+        let frozen = model.frozen();
+        let pools: Vec<_> = [1, 2, 3]
+            .map(|threads| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap()
+            })
+            .into();
+        let bits = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for frames in [1, 2, 3, 8] {
+            let (neutral, lm0, delta) = inputs(frames, &pos);
+            let feats = frozen.encode(&neutral).unwrap();
+            let decoded: Vec<Vec<f32>> = pools
+                .iter()
+                .map(|pool| bits(pool.install(|| frozen.decode(&feats, &delta, &lm0).unwrap())))
+                .collect();
+            for (threads, values) in [2, 3].iter().zip(&decoded[1..]) {
+                assert_eq!(values, &decoded[0], "{frames} frames, {threads} threads");
+            }
+        }
+    }
+
+    #[test]
     fn shapes_at_every_level() {
         let (h, pos) = hierarchy();
         assert_eq!(h.vertex_counts(), vec![168, 42, 12, 4]);

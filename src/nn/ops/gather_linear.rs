@@ -52,9 +52,8 @@ fn gather_matmul_with(
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
-    let threads = rayon::current_num_threads();
-    if total < FEW_ROWS && threads > 1 && n >= 2 * MIN_BLOCK_COLUMNS {
-        return gather_matmul_by_columns(map, x, batch, channels, k, epilogue, threads);
+    if total < FEW_ROWS && n >= 2 * MIN_BLOCK_COLUMNS {
+        return gather_matmul_by_columns(map, x, batch, channels, k, epilogue);
     }
     let rows_per_tile = forward_tile_rows(tile_rows(width, total), total);
     new_tiled_output(
@@ -82,8 +81,14 @@ const FEW_ROWS: usize = 128;
 /// The narrowest column block of [`gather_matmul_by_columns`].
 const MIN_BLOCK_COLUMNS: usize = 16;
 
-/// [`gather_matmul_with`] for few rows: the rows gathered once, the product in one block of
-/// output columns per thread (each packs its share of `k`), the epilogue over the whole result.
+/// Column blocks of [`gather_matmul_by_columns`], whatever the thread count: a block's values
+/// depend on its width (the GEMM's blocking), so a thread count of its own would make a frame's
+/// values depend on the pool that decodes it.
+const COLUMN_BLOCKS: usize = 2;
+
+/// [`gather_matmul_with`] for few rows: the rows gathered once, the product in
+/// [`COLUMN_BLOCKS`] blocks of output columns run in parallel (each packs its share of `k`),
+/// the epilogue over the whole result.
 fn gather_matmul_by_columns(
     map: &RowMap,
     x: &[f32],
@@ -91,12 +96,13 @@ fn gather_matmul_by_columns(
     channels: usize,
     k: MatView,
     epilogue: impl Fn(usize, &mut [f32]) + Sync + Send,
-    threads: usize,
 ) -> Result<Vec<f32>> {
     let n = k.cols;
     let width = map.slots_out() * channels;
     let total = batch * map.rows_out();
-    let block = n.div_ceil(threads).next_multiple_of(MIN_BLOCK_COLUMNS);
+    let block = n
+        .div_ceil(COLUMN_BLOCKS)
+        .next_multiple_of(MIN_BLOCK_COLUMNS);
     // the gather writes every value of the scratch before the products read it
     let blocks: Vec<Vec<f32>> = with_tile_scratch(total * width, |gathered| {
         map.gather_rows(x, channels, 0, total, gathered);

@@ -56,13 +56,19 @@ const FLOATS_PER_TASK: usize = 32 * 1024;
 /// Number of independent partial sums of a weight gradient (fixed, for determinism).
 const GRAD_GROUPS: usize = 16;
 
+/// The thread count forward tiles are balanced for, whatever the pool's. A tile's rows are its
+/// GEMM's shape, and the shape sets the GEMM's blocking and so its values' rounding: tiles that
+/// followed the pool made a frame's values depend on the thread count (in the last bits), so on
+/// the machine and, where decodes share the cores, on the load.
+const TILE_BALANCE_THREADS: usize = 2;
+
 /// Rows per tile of a forward pass over `total` rows: about `preferred`, in a number of tiles
-/// that is a multiple of the thread count and of near-equal sizes (at least 8 rows), so that a
-/// level of a few dozen rows (a coarse level at batch 1) still runs on every thread and the
-/// threads finish together. Only forward passes use it: the gradients' grouped sums keep tiles
-/// that do not depend on the thread count.
+/// that is a multiple of [`TILE_BALANCE_THREADS`] and of near-equal sizes (at least 8 rows), so
+/// that a level of a few dozen rows (a coarse level at batch 1) still runs on two threads and
+/// they finish together. The same tiles on any pool: a frame's values do not depend on the
+/// thread count. The gradients' grouped sums keep fixed tiles of their own.
 fn forward_tile_rows(preferred: usize, total: usize) -> usize {
-    balanced_tile_rows(preferred, total, rayon::current_num_threads())
+    balanced_tile_rows(preferred, total, TILE_BALANCE_THREADS)
 }
 
 /// [`forward_tile_rows`] for `threads` threads. Tiles of `preferred` rows left the threads

@@ -337,9 +337,44 @@ fn bad_hierarchies_are_rejected() {
 }
 
 #[test]
+fn few_rows_split_by_output_columns_give_the_same_bits_on_any_thread_count() {
+    // a batch-1 coarse level's shape (level 4: 27 rows, 7 x 256 inputs, 128 outputs): the
+    // column blocks, and so each value's GEMM blocking, must not follow the pool
+    let (h, _) = MeshHierarchy::grid(6, 5, &[7]).unwrap();
+    let map = VarMap::new();
+    let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+    let conv = SpiralConv::new(vb, h.level(0).clone(), 256, 128, true).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (1, 30, 256), &Device::Cpu).unwrap();
+    let w_t = conv.transposed_weight().unwrap();
+    let bits = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let decoded: Vec<_> = [1, 2, 3]
+        .iter()
+        .map(|&threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                (
+                    bits(conv.forward(&x).unwrap()),
+                    bits(conv.forward_transposed(&x, &w_t).unwrap()),
+                )
+            })
+        })
+        .collect();
+    for (threads, d) in [2, 3].iter().zip(&decoded[1..]) {
+        assert!(d.0 == decoded[0].0, "forward, {threads} threads against 1");
+        assert!(
+            d.1 == decoded[0].1,
+            "forward_transposed, {threads} threads against 1"
+        );
+    }
+}
+
+#[test]
 fn few_rows_split_by_output_columns_match_the_reference() {
     // 2 x 30 rows: fewer than the row tiles' floor, so the product runs per block of output
-    // columns (3 threads: blocks of 16, 16 and 8 of the 40 columns)
+    // columns (on any thread count: blocks of 32 and 8 of the 40 columns)
     let (h, _) = MeshHierarchy::grid(6, 5, &[7]).unwrap();
     let map = VarMap::new();
     let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
