@@ -42,6 +42,19 @@ pub(crate) mod test_support {
             .unwrap()
     }
 
+    /// A tensor's values in row-major order, to compare bit for bit.
+    pub(crate) fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    /// A rayon pool of `threads` threads, to run a kernel on a given thread count.
+    pub(crate) fn pool(threads: usize) -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+    }
+
     /// The largest absolute difference between two slices, element by element.
     pub(crate) fn max_abs_diff_slices(a: &[f32], b: &[f32]) -> f32 {
         a.iter()

@@ -1699,7 +1699,7 @@ fn encoder_channels(filters: &[usize]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::test_support::max_abs_diff;
+    use crate::nn::test_support::{max_abs_diff, pool, values};
 
     /// A 4-level grid hierarchy of 14x12 -> 7x6 -> 4x3 -> 2x2 (168, 42, 12, 4 vertices).
     fn hierarchy() -> (Arc<MeshHierarchy>, Vec<[f32; 3]>) {
@@ -1943,12 +1943,11 @@ mod tests {
                 ..feats.clone()
             };
             let each = per_call.decode(&bare, &delta, &lm0).unwrap();
-            let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            assert_eq!(bits(&once), bits(&each), "{variant}");
+            assert_eq!(values(&once), values(&each), "{variant}");
             // features without the joined biases decode the same through the operands too
             assert_eq!(
-                bits(&frozen.decode(&bare, &delta, &lm0).unwrap()),
-                bits(&once)
+                values(&frozen.decode(&bare, &delta, &lm0).unwrap()),
+                values(&once)
             );
             // thawing drops the operands: the training path, its own kernels
             let mut thawed = frozen.clone();
@@ -1971,24 +1970,16 @@ mod tests {
         };
         let (model, _vars) = MiadNet::fresh(config, h).unwrap();
         let frozen = model.frozen();
-        let pools: Vec<_> = [1, 2, 3]
-            .map(|threads| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap()
-            })
-            .into();
-        let bits = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let pools = [1, 2, 3].map(pool);
         for frames in [1, 2, 3, 8] {
             let (neutral, lm0, delta) = inputs(frames, &pos);
             let feats = frozen.encode(&neutral).unwrap();
             let decoded: Vec<Vec<f32>> = pools
                 .iter()
-                .map(|pool| bits(pool.install(|| frozen.decode(&feats, &delta, &lm0).unwrap())))
+                .map(|pool| values(&pool.install(|| frozen.decode(&feats, &delta, &lm0).unwrap())))
                 .collect();
-            for (threads, values) in [2, 3].iter().zip(&decoded[1..]) {
-                assert_eq!(values, &decoded[0], "{frames} frames, {threads} threads");
+            for (threads, decode) in [2, 3].iter().zip(&decoded[1..]) {
+                assert_eq!(decode, &decoded[0], "{frames} frames, {threads} threads");
             }
         }
     }
@@ -2282,7 +2273,6 @@ mod tests {
         // neutral's carried by encode (or made in decode); f32 panels the same values as
         // thawed, f16 ones (the default) within their rounding, and the same bits whether
         // carried or made
-        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         // one frame (one row per panel pass), two and four (the strip kernels)
         let four = Tensor::cat(&[&delta, &delta.narrow(0, 0, 1).unwrap()], 0).unwrap();
         let inputs = [
@@ -2301,7 +2291,7 @@ mod tests {
             assert_eq!(carried.map(|p| p.directions.dims()), Some((2, nv)));
             assert_eq!(carried.map(|p| p.directions.precision()), Some(precision));
             let mean = feats.prior_moved.as_ref().unwrap().narrow(0, 2, 1).unwrap();
-            assert_eq!(bits(&carried.unwrap().mean), bits(&mean));
+            assert_eq!(values(&carried.unwrap().mean), values(&mean));
             let made_now = IdentityFeatures {
                 prior_moved_panels: None,
                 ..frozen_feats.clone()
@@ -2318,8 +2308,8 @@ mod tests {
                 );
                 let again = frozen.decode(&made_now, d, &lm0).unwrap();
                 assert_eq!(
-                    bits(&streamed),
-                    bits(&again),
+                    values(&streamed),
+                    values(&again),
                     "{precision:?} {frames} frames"
                 );
             }
@@ -2344,7 +2334,7 @@ mod tests {
                     basis,
                 )
                 .unwrap();
-            assert_eq!(bits(&among.narrow(0, 0, 1).unwrap()), bits(&alone));
+            assert_eq!(values(&among.narrow(0, 0, 1).unwrap()), values(&alone));
             let whole = frozen.decode(&frozen_feats, &twenty, &lm0).unwrap();
             let first = frozen.decode(&frozen_feats, &inputs[0], &lm0).unwrap();
             let off = max_abs_diff(&whole.narrow(0, 0, 1).unwrap(), &first);

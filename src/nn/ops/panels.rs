@@ -538,13 +538,10 @@ mod avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::{pool, values};
 
     fn randn(shape: (usize, usize)) -> Tensor {
         Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
-    }
-
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
     }
 
     /// `sum lhs_i @ m_i + sum s_j b_j` in f64, `[T * N]`.
@@ -698,11 +695,8 @@ mod tests {
                 assert_eq!(alone, all[r * 300..(r + 1) * 300], "{precision:?} row {r}");
             }
             for threads in [1, 3] {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap();
-                let pooled = pool.install(|| panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
+                let pooled =
+                    pool(threads).install(|| panel_matmul(&[(&lhs, &p)], &[(1.0, &b)]).unwrap());
                 assert_eq!(values(&pooled), all, "{precision:?} {threads} threads");
             }
         }

@@ -693,7 +693,7 @@ impl<'b, B: Fn(usize) -> &'b [f32]> GatherTile<'_, 'b, '_, B> {
 #[cfg(test)]
 mod tests {
     use crate::nn::spiral_conv::MeshHierarchy;
-    use crate::nn::test_support::{max_abs_diff, max_abs_diff_slices};
+    use crate::nn::test_support::{max_abs_diff, max_abs_diff_slices, values};
     use candle_core::{Device, Tensor};
 
     use super::*;
@@ -882,11 +882,6 @@ mod tests {
     fn slots_width(n: usize) -> usize {
         let (h, _) = MeshHierarchy::grid(10, 9, &[9, 7]).unwrap();
         h.level(0).len() * n
-    }
-
-    /// A tensor's values, flattened.
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1().unwrap()
     }
 
     /// A small grid's level-0 up-sampling conv with random input (2 items, 4 channels), weights

@@ -1,7 +1,7 @@
 //! Tests of SpiralConv, its fused kernel against the unfused orders, and the mesh hierarchy.
 
 use super::*;
-use crate::nn::test_support::max_abs_diff;
+use crate::nn::test_support::{max_abs_diff, pool, values};
 use candle_core::{DType, Device, Var};
 use candle_nn::VarMap;
 
@@ -346,22 +346,16 @@ fn few_rows_split_by_output_columns_give_the_same_bits_on_any_thread_count() {
     let conv = SpiralConv::new(vb, h.level(0).clone(), 256, 128, true).unwrap();
     let x = Tensor::randn(0f32, 1.0, (1, 30, 256), &Device::Cpu).unwrap();
     let w_t = conv.transposed_weight().unwrap();
-    let bits = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let decoded: Vec<_> = [1, 2, 3]
-        .iter()
-        .map(|&threads| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
+        .map(|threads| {
+            pool(threads).install(|| {
                 (
-                    bits(conv.forward(&x).unwrap()),
-                    bits(conv.forward_transposed(&x, &w_t).unwrap()),
+                    values(&conv.forward(&x).unwrap()),
+                    values(&conv.forward_transposed(&x, &w_t).unwrap()),
                 )
             })
         })
-        .collect();
+        .into();
     for (threads, d) in [2, 3].iter().zip(&decoded[1..]) {
         assert!(d.0 == decoded[0].0, "forward, {threads} threads against 1");
         assert!(
@@ -385,11 +379,7 @@ fn few_rows_split_by_output_columns_match_the_reference() {
     let reference = conv.forward_reference(&x).unwrap();
     let w_t = conv.transposed_weight().unwrap();
     for threads in [1, 3] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        let (fused, once) = pool.install(|| {
+        let (fused, once) = pool(threads).install(|| {
             (
                 conv.forward(&x).unwrap(),
                 conv.forward_transposed(&x, &w_t).unwrap(),
