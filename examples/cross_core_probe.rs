@@ -6,7 +6,12 @@
 //! on the writing thread or on a second thread that waits for it (the two threads spin, so
 //! they run on two cores). Prints the median read time and bandwidth of each.
 
+#[path = "support/probe.rs"]
+mod probe;
+
 use std::sync::atomic::{AtomicUsize, Ordering};
+
+use probe::{median, sum};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
@@ -105,22 +110,4 @@ fn wait_for(turn: &AtomicUsize, value: usize) {
     while turn.load(Ordering::Acquire) != value {
         std::hint::spin_loop();
     }
-}
-
-/// The sum in 16 independent lanes, so that the read, not the additions, sets the pace.
-fn sum(values: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    let chunks = values.chunks_exact(16);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for chunk in chunks {
-        for (lane, v) in lanes.iter_mut().zip(chunk) {
-            *lane += v;
-        }
-    }
-    lanes.iter().sum::<f32>() + tail
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
