@@ -176,6 +176,42 @@ fn same_request_same_bits() {
     assert_eq!(a, b);
 }
 
+/// The shipped bundle (a trained `miad-lp`: its linear prior, f16 panels and frozen paths).
+fn shipped() -> &'static BundleGenerator {
+    static GEN: OnceLock<BundleGenerator> = OnceLock::new();
+    GEN.get_or_init(|| BundleGenerator::load(Path::new("models/default")).unwrap())
+}
+
+/// A request's frames depend on the request alone, not on how many threads make them: a
+/// 16-core machine gives the bits CI checks on 2. 12 frames: the ramp's calls of 1, 2, 4 and 4.
+#[test]
+fn a_sequence_is_the_same_bits_on_any_thread_count() {
+    for (name, g) in [("random", generator()), ("shipped", shipped())] {
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| g.generate_all(&params(12)).unwrap())
+        };
+        let two = on(2);
+        for threads in [1, 3] {
+            let other = on(threads);
+            let differing = other
+                .iter()
+                .zip(&two)
+                .flat_map(|(a, b)| a.values.iter().zip(&b.values))
+                .filter(|(a, b)| a != b)
+                .count();
+            assert_eq!(differing, 0, "{name} bundle: {threads} threads against 2");
+            assert!(
+                other == two,
+                "{name} bundle: {threads} threads' landmarks against 2"
+            );
+        }
+    }
+}
+
 #[test]
 fn intensity_scales_displacements_about_the_neutral() {
     let g = generator();
