@@ -17,10 +17,14 @@
 //! `FC4DFS_SPANS=1` prints the mean wall time per call of the decode's parts (its `decode.*`
 //! trace spans: the MLP, each level, the attention, the output conv, the prior).
 
+#[path = "support/probe.rs"]
+mod probe;
+
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use fc4dfs::pipeline::BundleGenerator;
+use probe::{median, sum};
 
 /// The fc4dfs binary's allocator, so the profile sees its buffers' alignment.
 #[global_allocator]
@@ -91,7 +95,7 @@ fn main() -> anyhow::Result<()> {
         );
         let evict: Vec<f32> = vec![1.0; evict_floats()];
         while t.elapsed().as_secs_f64() < secs && calls < max_calls {
-            std::hint::black_box(evict.iter().sum::<f32>());
+            std::hint::black_box(sum(&evict));
             let c = Instant::now();
             std::hint::black_box(decoder.decode(&features, &d, &lm0)?);
             decode_s += c.elapsed().as_secs_f64();
@@ -149,12 +153,6 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// The median of `v` (the upper one of an even count); 0 for none.
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(0.0)
 }
 
 /// `FC4DFS_EVICT_MB`: floats read between timed calls (evicts the cache).
