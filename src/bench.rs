@@ -1165,14 +1165,9 @@ impl<'a> Components<'a> {
         }
         let pools = one_thread_pools(decodes)?;
         let frames = SIDE_BY_SIDE_FRAMES;
-        // each decode: one untimed call, then `frames` frames in calls of `batch`
-        let block = |batch: usize| {
-            move || -> Result<(), BenchError> {
-                self.decode(features, rolled, 1, batch)?;
-                Ok(())
-            }
-        };
-        let timed = |batch: usize| {
+        // `frames` frames in calls of `batch`; each block follows one untimed call (`frames` =
+        // `batch`) of its size
+        let calls = |batch: usize, frames: usize| {
             move || -> Result<(), BenchError> {
                 for _ in 0..frames / batch {
                     self.decode(features, rolled, 1, batch)?;
@@ -1183,14 +1178,14 @@ impl<'a> Components<'a> {
         let pooled_frames = frames * decodes;
         let (mut pooled, mut one, mut eight) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
-            block(8)()?;
+            calls(8, 8)()?;
             let t = Instant::now();
-            for _ in 0..pooled_frames / 8 {
-                self.decode(features, rolled, 1, 8)?;
-            }
+            calls(8, pooled_frames)()?;
             pooled.push(ms(t.elapsed()) / pooled_frames as f64);
-            one.push(side_by_side(&pools, block(1), timed(1))? / pooled_frames as f64);
-            eight.push(side_by_side(&pools, block(8), timed(8))? / pooled_frames as f64);
+            for (batch, per_frame) in [(1, &mut one), (8, &mut eight)] {
+                let block = side_by_side(&pools, calls(batch, batch), calls(batch, frames))?;
+                per_frame.push(block / pooled_frames as f64);
+            }
         }
         let over_pooled = |x: &[f64]| {
             let ratios: Vec<f64> = x.iter().zip(&pooled).map(|(a, b)| a / b).collect();
