@@ -505,7 +505,7 @@ pub fn write_random_bundle(
         .map_err(|e| invalid(dir, e.to_string()))?;
     let config = MiadConfig::default();
     let hierarchy = hierarchy_of(&topology).map_err(|m| invalid(topology_file, m))?;
-    let (_, varmap) = MiadNet::fresh(config.clone(), Arc::new(hierarchy))
+    let (_, varmap) = MiadNet::fresh_seeded(config.clone(), Arc::new(hierarchy), seed)
         .map_err(|e| invalid(dir, e.to_string()))?;
     MiadNet::save(&varmap, &dir.join(MIADNET_FILE)).map_err(|e| invalid(dir, e.to_string()))?;
     let section = DecoderSection {

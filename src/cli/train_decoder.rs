@@ -158,6 +158,8 @@ pub struct TrainDecoderArgs {
         env = "FC4DFS_DECODER_PRIOR_TRANSFER_BLEND"
     )]
     pub prior_transfer_blend: f32,
+    /// Seeds the batches, the prior's frames and the network's initial weights: one machine
+    /// gives the same weights for the same seed.
     #[arg(long, default_value_t = 0, env = "FC4DFS_DECODER_SEED")]
     pub seed: u64,
     /// Output weights; default `<bundle>/miadnet.safetensors` for `miad-lp` on the train split,
@@ -182,6 +184,8 @@ pub struct TrainClassifierArgs {
     pub lr: f64,
     #[arg(long, default_value_t = 32, env = "FC4DFS_CLASSIFIER_BATCH")]
     pub batch: usize,
+    /// Seeds the batches and the initial weights: one machine gives the same weights for the
+    /// same seed.
     #[arg(long, default_value_t = 0, env = "FC4DFS_CLASSIFIER_SEED")]
     pub seed: u64,
 }
@@ -196,6 +200,9 @@ const OUTPUT_INIT_SCALE: f64 = 0.1;
 /// input and output scales.
 const SCALE_BATCHES: usize = 24;
 const SCALE_SEED: u64 = 0x5ca1e;
+/// Mixed into the run's seed for the network's initial weights (decoder and classifier), so
+/// that they are not drawn from the same stream as the batches.
+const INIT_SEED: u64 = 0x1417;
 
 /// Scales the output conv's initial weights (0: the conv and its bias start at zero).
 fn shrink_output_layer(varmap: &candle_nn::VarMap, scale: f64) -> anyhow::Result<()> {
@@ -507,7 +514,8 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             }),
             ..MiadConfig::for_variant(variant)
         };
-        let (model, mut varmap) = MiadNet::fresh(config.clone(), hierarchy)?;
+        let (model, mut varmap) =
+            MiadNet::fresh_seeded(config.clone(), hierarchy, args.seed ^ INIT_SEED)?;
         match &prior {
             // the residual starts at exactly zero: a fresh miad-lp is its linear prior
             Some(FittedPrior {
@@ -633,7 +641,7 @@ pub fn run_classifier(args: TrainClassifierArgs) -> anyhow::Result<()> {
         n_labels: ds.labels().len(),
         ..ClassifierConfig::default()
     };
-    let (model, varmap) = classifier::build(&cfg)?;
+    let (model, varmap) = classifier::build(&cfg, args.seed ^ INIT_SEED)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let train_cfg = ClassifierTrainConfig {
         steps: args.steps,

@@ -9,6 +9,8 @@ use candle_nn::rnn::{Direction, LSTM, LSTMConfig, RNN};
 use candle_nn::{Linear, Module, Optimizer, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+use super::init::seeded_var_builder;
+
 /// Hyper-parameters of the classifier (stored in the bundle manifest).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ClassifierConfig {
@@ -124,10 +126,10 @@ pub fn train(
     Ok(losses)
 }
 
-/// A fresh classifier with its variables on the CPU.
-pub fn build(cfg: &ClassifierConfig) -> Result<(ExpressionClassifier, VarMap)> {
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+/// A fresh classifier with its variables on the CPU, drawn from `seed`: the same seed gives the
+/// same weights.
+pub fn build(cfg: &ClassifierConfig, seed: u64) -> Result<(ExpressionClassifier, VarMap)> {
+    let (varmap, vb) = seeded_var_builder(seed, DType::F32, &Device::Cpu);
     let model = ExpressionClassifier::new(cfg, vb)?;
     Ok((model, varmap))
 }
@@ -167,8 +169,28 @@ mod tests {
     }
 
     #[test]
+    fn the_same_seed_builds_the_same_weights_and_another_seed_others() -> Result<()> {
+        let weights = |seed| -> Result<Vec<Vec<f32>>> {
+            let (_, varmap) = build(&tiny(), seed)?;
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("lock".into()))?;
+            let mut named: Vec<_> = data.iter().collect();
+            named.sort_by(|a, b| a.0.cmp(b.0));
+            named
+                .into_iter()
+                .map(|(_, v)| v.as_tensor().flatten_all()?.to_vec1::<f32>())
+                .collect()
+        };
+        assert_eq!(weights(7)?, weights(7)?);
+        assert_ne!(weights(7)?, weights(8)?);
+        Ok(())
+    }
+
+    #[test]
     fn logits_shape_and_length_independence() -> Result<()> {
-        let (m, _) = build(&tiny())?;
+        let (m, _) = build(&tiny(), 0)?;
         for n in [2, 5, 17] {
             let b = toy_batch(n)?;
             assert_eq!(m.logits(&b.disp)?.dims(), &[6, 3]);
@@ -178,7 +200,7 @@ mod tests {
 
     #[test]
     fn training_learns_a_separable_toy_task_and_grads_reach_all_params() -> Result<()> {
-        let (m, varmap) = build(&tiny())?;
+        let (m, varmap) = build(&tiny(), 0)?;
         let b = toy_batch(8)?;
         let loss = candle_nn::loss::cross_entropy(&m.logits(&b.disp)?, &b.labels)?;
         let grads = loss.backward()?;
@@ -201,7 +223,7 @@ mod tests {
 
     #[test]
     fn save_and_load_give_identical_logits() -> Result<()> {
-        let (m, varmap) = build(&tiny())?;
+        let (m, varmap) = build(&tiny(), 0)?;
         let dir = tempfile::tempdir().map_err(candle_core::Error::wrap)?;
         let path = dir.path().join("classifier.safetensors");
         varmap.save(&path)?;

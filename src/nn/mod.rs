@@ -1,10 +1,12 @@
 //! Candle network modules: the fused CPU kernels (`ops`), SpiralConv and the mesh hierarchy
 //! (`spiral_conv`), the landmark generators (`landmarks`: FC-LSTM and its `lstm`/`mlp`
 //! baselines), the mesh decoders (`decoders`: MIADNet and its variants, PCA, the linear prior)
-//! and the expression classifier. The layout is in `docs/architecture.md`.
+//! and the expression classifier; the seeded initialisation of their variables (`init`). The
+//! layout is in `docs/architecture.md`.
 
 pub mod classifier;
 pub mod decoders;
+pub mod init;
 pub mod landmarks;
 pub mod ops;
 pub mod spiral_conv;

@@ -39,6 +39,7 @@ use super::linear_map::{IdentityCode, LinearMapError, identity_features};
 use super::{DecoderError, IdentityFeatures, MeshDecoder, MovedPanels, Result};
 use crate::face_model::DeformationTransfer;
 use crate::mesh::rows3;
+use crate::nn::init::seeded_var_builder;
 use crate::nn::ops::{
     Panels, Precision, Term, cross_attention, cross_attention_joined, dense_linear, dense_matmul,
     linear, panel_matmul, wide_matmul,
@@ -1003,10 +1004,18 @@ impl MiadNet {
         }
     }
 
-    /// A freshly initialised model and its variables.
+    /// A freshly initialised model and its variables, drawn from seed 0 ([`Self::fresh_seeded`]).
     pub fn fresh(config: MiadConfig, hierarchy: Arc<MeshHierarchy>) -> Result<(Self, VarMap)> {
-        let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        Self::fresh_seeded(config, hierarchy, 0)
+    }
+
+    /// A freshly initialised model and its variables: the same `seed` gives the same weights.
+    pub fn fresh_seeded(
+        config: MiadConfig,
+        hierarchy: Arc<MeshHierarchy>,
+        seed: u64,
+    ) -> Result<(Self, VarMap)> {
+        let (varmap, vb) = seeded_var_builder(seed, DType::F32, &Device::Cpu);
         let model = Self::new(config, hierarchy, vb)?;
         Ok((model, varmap))
     }
@@ -1734,6 +1743,27 @@ mod tests {
     }
 
     #[test]
+    fn the_same_seed_gives_the_same_weights_and_another_seed_others() {
+        let (h, _) = hierarchy();
+        let weights = |seed| {
+            let (_, vars) =
+                MiadNet::fresh_seeded(small_config(Variant::Miad), h.clone(), seed).unwrap();
+            let data = vars.data().lock().unwrap();
+            let mut named: Vec<_> = data
+                .iter()
+                .map(|(n, v)| (n.clone(), values(v.as_tensor())))
+                .collect();
+            named.sort_by(|a, b| a.0.cmp(&b.0));
+            named
+        };
+        assert_eq!(weights(5), weights(5));
+        let (a, b) = (weights(5), weights(6));
+        // the zero-initialised biases agree; every randomly drawn weight differs
+        let differing = a.iter().zip(&b).filter(|(x, y)| x.1 != y.1).count();
+        assert!(differing > a.len() / 3, "{differing} of {}", a.len());
+    }
+
+    #[test]
     fn flops_split_per_frame_and_per_sequence() {
         let (h, _) = hierarchy();
         let (model, _vars) = MiadNet::fresh(small_config(Variant::Miad), h.clone()).unwrap();
@@ -2129,7 +2159,9 @@ mod tests {
         let (h, pos) = hierarchy();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("miadnet.safetensors");
-        let (model, vars) = MiadNet::fresh(small_config(Variant::Miad), h.clone()).unwrap();
+        // seed 3: `load` starts from seed 0's weights, so a load that read nothing would fail
+        let (model, vars) =
+            MiadNet::fresh_seeded(small_config(Variant::Miad), h.clone(), 3).unwrap();
         MiadNet::save(&vars, &path).unwrap();
         let (neutral, lm0, delta) = inputs(4, &pos);
         let a = model
@@ -2140,8 +2172,8 @@ mod tests {
             .decode(&loaded.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();
         assert_eq!(max_abs_diff(&a, &b), 0.0);
-        // a fresh model (different random init) differs, so the equality above is meaningful
-        let (other, _) = MiadNet::fresh(small_config(Variant::Miad), h).unwrap();
+        // a model of another seed differs, so the equality above is meaningful
+        let (other, _) = MiadNet::fresh_seeded(small_config(Variant::Miad), h, 4).unwrap();
         let c = other
             .decode(&other.encode(&neutral).unwrap(), &delta, &lm0)
             .unwrap();

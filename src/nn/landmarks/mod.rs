@@ -1,7 +1,7 @@
 //! The landmark generators: FC-LSTM ([`fc_lstm`]), its `lstm` and `mlp` ablation baselines
 //! ([`baselines`]), the positional and frequency encodings they share ([`pos_enc`]), and the one
 //! interface that treats `fc | lstm | mlp` alike ([`model`]: [`LandmarkGenerator`],
-//! [`LandmarkModel`], [`SeededVarMap`]). The error type of them all, [`LandmarkError`], lives
+//! [`LandmarkModel`]). The error type of them all, [`LandmarkError`], lives
 //! here so that no file imports another for it.
 
 use std::path::PathBuf;
@@ -12,8 +12,9 @@ pub mod fc_lstm;
 pub mod model;
 pub mod pos_enc;
 
+pub use crate::nn::init::SeededVarMap;
 pub use condition::{Condition, pure_conditions};
-pub use model::{LandmarkGenerator, LandmarkModel, ModelSpec, SeededVarMap, Variant, read_spec};
+pub use model::{LandmarkGenerator, LandmarkModel, ModelSpec, Variant, read_spec};
 
 /// Errors of the landmark generators.
 #[derive(Debug, thiserror::Error)]

@@ -1,6 +1,6 @@
 //! The one interface that treats the landmark generators `fc | lstm | mlp` alike:
-//! [`LandmarkGenerator`], plus [`LandmarkModel`] (weights + save/load) and [`SeededVarMap`]
-//! (seeded initialisation). The two baselines ([`super::baselines`]):
+//! [`LandmarkGenerator`], plus [`LandmarkModel`] (weights + save/load, seeded initialisation
+//! by [`crate::nn::init`]). The two baselines ([`super::baselines`]):
 //!
 //! * `lstm`: the same model as FC-LSTM ([`RecurrentGenerator`]) with a standard LSTM cell: no
 //!   frequency term in the gates (no `cell{k}.w_freq.*` tensors); the same `freq_t` embedding
@@ -17,20 +17,16 @@
 use std::collections::HashMap;
 use std::path::Path;
 use std::str::FromStr;
-use std::sync::Mutex;
 
-use candle_core::{DType, Device, Shape, Tensor, Var};
-use candle_nn::var_builder::SimpleBackend;
-use candle_nn::{Init, VarBuilder, VarMap};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use super::LandmarkError;
 use super::baselines::MlpGenerator;
 use super::condition::{Condition, pure_conditions};
 use super::fc_lstm::{LandmarkGeneratorConfig, LandmarkNormalizer, RecurrentGenerator};
+use crate::nn::init::seeded_var_builder;
 
 /// Which landmark generator.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -187,9 +183,7 @@ impl std::fmt::Debug for LandmarkModel {
 impl LandmarkModel {
     /// A freshly initialised model; the same `seed` gives the same weights.
     pub fn new(spec: ModelSpec, device: &Device, seed: u64) -> Result<Self, LandmarkError> {
-        let varmap = VarMap::new();
-        let backend = SeededVarMap::new(varmap.clone(), seed);
-        let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
+        let (varmap, vb) = seeded_var_builder(seed, DType::F32, device);
         let generator = LandmarkGenerator::new(spec.variant, &spec.config, vb)?;
         Ok(Self {
             spec,
@@ -366,115 +360,6 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), LandmarkError>
         path: path.to_path_buf(),
         source,
     })
-}
-
-/// A `VarMap` backend whose new variables are drawn from a seeded ChaCha generator (candle's own
-/// initialisers use an unseedable CPU generator). Same init distributions as candle's `Init`.
-pub struct SeededVarMap {
-    varmap: VarMap,
-    rng: Mutex<ChaCha8Rng>,
-}
-
-impl SeededVarMap {
-    /// New variables go into `varmap`, drawn from `seed`.
-    pub fn new(varmap: VarMap, seed: u64) -> Self {
-        Self {
-            varmap,
-            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed)),
-        }
-    }
-
-    fn sample(&self, shape: &Shape, init: Init) -> Vec<f32> {
-        let count = shape.elem_count();
-        let mut rng = self.rng.lock().unwrap_or_else(|p| p.into_inner());
-        let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| -> Vec<f32> {
-            (0..count)
-                .map(|_| {
-                    let z: f64 = StandardNormal.sample(rng);
-                    (mean + std * z) as f32
-                })
-                .collect()
-        };
-        let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| -> Vec<f32> {
-            (0..count)
-                .map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32)
-                .collect()
-        };
-        match init {
-            Init::Const(v) => vec![v as f32; count],
-            Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
-            Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
-            Init::Kaiming {
-                dist,
-                fan,
-                non_linearity,
-            } => {
-                let std = non_linearity.gain() / (fan.for_shape(shape).max(1) as f64).sqrt();
-                match dist {
-                    candle_nn::init::NormalOrUniform::Normal => normal(&mut rng, 0.0, std),
-                    candle_nn::init::NormalOrUniform::Uniform => {
-                        let bound = 3f64.sqrt() * std;
-                        uniform(&mut rng, -bound, bound)
-                    }
-                }
-            }
-        }
-    }
-}
-
-impl SimpleBackend for SeededVarMap {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        h: Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        if let Some(var) = self.lookup(name)? {
-            if var.shape() != &s {
-                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
-            }
-            return Ok(var.as_tensor().clone());
-        }
-        let values = self.sample(&s, h);
-        let t = Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?;
-        let var = Var::from_tensor(&t)?;
-        let out = var.as_tensor().clone();
-        self.varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?
-            .insert(name.to_string(), var);
-        Ok(out)
-    }
-
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        match self.lookup(name)? {
-            Some(v) => Ok(v.as_tensor().clone()),
-            None => candle_core::bail!("cannot find tensor {name}"),
-        }
-    }
-
-    fn contains_tensor(&self, name: &str) -> bool {
-        matches!(self.lookup(name), Ok(Some(_)))
-    }
-}
-
-impl SeededVarMap {
-    fn lookup(&self, name: &str) -> candle_core::Result<Option<Var>> {
-        let data = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        Ok(data.get(name).cloned())
-    }
 }
 
 #[cfg(test)]
