@@ -558,6 +558,7 @@ pub fn run_decoder(args: TrainDecoderArgs) -> anyhow::Result<()> {
             loss: loss_cfg,
             seed: args.seed,
             progress: fc4dfs::train::progress::on_terminal(),
+            run: run_settings(&args, &config, &loss_cfg),
         };
         let ckpt = args.bundle.join("checkpoints").join(
             out.file_stem()
@@ -623,6 +624,34 @@ fn classifier_batch(
     Ok(ClassifierBatch {
         disp: candle_core::Tensor::from_vec(data, (batch, n, l * 3), &dev)?,
         labels: candle_core::Tensor::new(labels.as_slice(), &dev)?,
+    })
+}
+
+/// What a `train decoder` run is, for its checkpoint (`DecoderTrainConfig::run`): a rerun
+/// resumes the checkpoint only with the same network (its config holds the measured scales),
+/// fold, prior, batches, loss and seed; the epochs and the learning-rate schedule may change.
+fn run_settings(
+    args: &TrainDecoderArgs,
+    config: &MiadConfig,
+    loss: &LossConfig,
+) -> serde_json::Value {
+    serde_json::json!({
+        "network": config,
+        "fold": args.fold,
+        "prior": {
+            "kind": format!("{:?}", args.prior),
+            "components": args.prior_components,
+            "ridge": args.prior_ridge,
+            "batches": args.prior_batches,
+            "identity_modes": args.prior_identity_modes,
+            "transfer_blend": args.prior_transfer_blend,
+        },
+        "batches": {
+            "frames": args.frames_per_batch,
+            "sequences": args.sequences_per_batch,
+        },
+        "loss": loss,
+        "seed": args.seed,
     })
 }
 

@@ -21,8 +21,9 @@
 //! `0.99` per epoch (the paper), or a per-step cosine from the lr down to `lr_min_ratio`
 //! of it. The `prior.*` variables of a `miad-lp` model are frozen (not given to Adam). Checkpoints are written after every epoch: `checkpoint.safetensors`
 //! (weights), `checkpoint.adam.safetensors` (Adam moments and step) and `checkpoint.json`
-//! (epochs done, next lr, loss history, written last); a run given the same directory resumes
-//! from them on the same trajectory. `loss_history.json` has one record per epoch.
+//! (epochs done, next lr, loss history and the run's settings, written last); a run given the
+//! same directory resumes from them on the same trajectory, and one whose settings differ
+//! (`DecoderTrainConfig::run`) is refused. `loss_history.json` has one record per epoch.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -445,6 +446,11 @@ pub struct DecoderTrainConfig {
     pub loss: LossConfig,
     /// Draw a progress bar on a terminal.
     pub progress: bool,
+    /// What this run is: the settings a checkpoint must have been written with to be resumed
+    /// by it (`fc4dfs train decoder` gives its network, prior, batches, loss and seed; the
+    /// epochs and the learning-rate schedule may change between runs). `Null` resumes any.
+    #[serde(skip)]
+    pub run: serde_json::Value,
 }
 
 impl Default for DecoderTrainConfig {
@@ -461,6 +467,7 @@ impl Default for DecoderTrainConfig {
             seed: 0,
             loss: LossConfig::default(),
             progress: true,
+            run: serde_json::Value::Null,
         }
     }
 }
@@ -508,6 +515,10 @@ pub struct CheckpointState {
     /// Learning rate for the next epoch.
     pub learning_rate: f64,
     pub history: Vec<EpochRecord>,
+    /// The [`DecoderTrainConfig::run`] that wrote it (absent in checkpoints written before it
+    /// was recorded, and for runs that give none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<serde_json::Value>,
 }
 
 /// The result of a training run.
@@ -634,20 +645,24 @@ pub fn train_decoder(
         epochs_done: 0,
         learning_rate: config.learning_rate,
         history: Vec::new(),
+        run: (!config.run.is_null()).then(|| config.run.clone()),
     };
     let mut resumed_from_epoch = None;
     let checkpoint = checkpoint_dir
         .map(|dir| CheckpointDir::create(dir, CHECKPOINT_STATE))
         .transpose()?;
     if let Some(ckpt) = &checkpoint
-        && let Some(saved) = load_checkpoint_from(ckpt, varmap)?
+        && let Some(saved) = resume_checkpoint(ckpt, varmap, &config.run)?
     {
         tracing::info!(
             epoch = saved.epochs_done,
             "resuming decoder training from checkpoint"
         );
         resumed_from_epoch = Some(saved.epochs_done);
-        state = saved;
+        state = CheckpointState {
+            run: state.run.or(saved.run.clone()),
+            ..saved
+        };
     }
     let mut optimizer = new_adam(varmap, state.learning_rate)?;
     if let (Some(ckpt), Some(_)) = (&checkpoint, resumed_from_epoch)
@@ -866,6 +881,64 @@ fn save_checkpoint_to(
     ckpt.save_vars(CHECKPOINT_WEIGHTS, varmap)?;
     ckpt.save_optimizer(CHECKPOINT_ADAM, optimizer)?;
     Ok(ckpt.finish(LOSS_HISTORY, &state.history, state)?)
+}
+
+/// [`load_checkpoint_from`] for a run that is `run`: a checkpoint written by a run with other
+/// settings is refused before its weights are loaded (`varmap` is left as it was), one that
+/// records none is resumed with a warning.
+fn resume_checkpoint(
+    ckpt: &CheckpointDir,
+    varmap: &mut VarMap,
+    run: &serde_json::Value,
+) -> Result<Option<CheckpointState>> {
+    let Some(state) = ckpt.read_state::<CheckpointState>()? else {
+        return Ok(None);
+    };
+    let run = &as_read_back(run);
+    match &state.run {
+        _ if run.is_null() => {}
+        None => tracing::warn!(
+            dir = %ckpt.dir().display(),
+            "the checkpoint does not record the settings it was written with: resumed as this run"
+        ),
+        Some(saved) if saved != run => {
+            return Err(DecoderTrainError::Checkpoint {
+                path: ckpt.dir().to_path_buf(),
+                message: format!(
+                    "was written by a run with other {}; start over with --fresh, or write to \
+                     another --out",
+                    differing_settings(saved, run).join(", ")
+                ),
+            });
+        }
+        Some(_) => {}
+    }
+    ckpt.load_vars(CHECKPOINT_WEIGHTS, varmap)?;
+    Ok(Some(state))
+}
+
+/// `value` written as JSON text and parsed again, as a checkpoint's is: serde_json's parser
+/// may read a float back an ulp away from the one written, so only two values that both came
+/// through the text compare equal.
+fn as_read_back(value: &serde_json::Value) -> serde_json::Value {
+    serde_json::from_str(&value.to_string()).unwrap_or_else(|_| value.clone())
+}
+
+/// The top-level keys in which two run descriptions differ (`settings` when they are not both
+/// objects).
+fn differing_settings(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return vec!["settings".into()];
+    };
+    let mut keys: Vec<String> = a
+        .keys()
+        .chain(b.keys())
+        .filter(|k| a.get(*k) != b.get(*k))
+        .cloned()
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
 }
 
 /// Loads a checkpoint into `varmap` if `dir` has one.

@@ -4,6 +4,7 @@ use super::*;
 use crate::nn::decoders::miadnet::{MiadConfig, Variant};
 use crate::nn::spiral_conv::MeshHierarchy;
 use candle_core::DType;
+use std::path::Path;
 use std::sync::Arc;
 
 const LMS: usize = 5;
@@ -304,6 +305,113 @@ fn checkpoints_resume_exactly_and_record_history() {
         .unwrap();
     assert!(d < 1e-6, "resumed run diverged by {d}");
     assert_eq!(straight.history[3].mean_loss, resumed.history[3].mean_loss);
+}
+
+/// Every variable of `vars`, by name, as values.
+fn var_values(vars: &VarMap) -> Vec<(String, Vec<f32>)> {
+    let data = vars.data().lock().unwrap();
+    let mut named: Vec<_> = data
+        .iter()
+        .map(|(n, v)| {
+            let values = v
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            (n.clone(), values)
+        })
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+}
+
+/// `epochs` small epochs (2 steps of 4 frames) of the model with variables `vars`, checkpointed
+/// in `dir` as the run `run`.
+fn train_into(
+    (model, vars): (&MiadNet, &mut VarMap),
+    src: &mut InMemorySource,
+    dir: &Path,
+    epochs: usize,
+    run: serde_json::Value,
+) -> Result<TrainReport> {
+    let loss = DecoderLoss::new(&vec![1.0; model.vertex_count()], LossConfig::default())?;
+    let cfg = DecoderTrainConfig {
+        epochs,
+        steps_per_epoch: 2,
+        frames_per_batch: 4,
+        progress: false,
+        run,
+        ..DecoderTrainConfig::default()
+    };
+    train_decoder(model, vars, src, &loss, &cfg, Some(dir))
+}
+
+/// The run a checkpoint in `dir` records.
+fn recorded_run(dir: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join(CHECKPOINT_STATE)).unwrap();
+    serde_json::from_str::<CheckpointState>(&text).unwrap().run
+}
+
+#[test]
+fn a_checkpoint_resumes_only_into_the_run_that_wrote_it() {
+    let (h, pos) = hierarchy();
+    let mut src = source(&pos, 2, 6);
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    // an f32 widened to f64, as the network's measured scales are: serde_json reads this one
+    // back an ulp away from the value written
+    let scale = f64::from(0.049_751_006_f32);
+    let run = |seed: u64| serde_json::json!({"prior": {"scale": scale}, "seed": seed});
+    let fresh = |seed| MiadNet::fresh_seeded(config(Variant::Miad), h.clone(), seed).unwrap();
+    let (model, mut vars) = fresh(1);
+    train_into((&model, &mut vars), &mut src, dir, 1, run(0)).unwrap();
+    // another run: refused, and its fresh weights are left as they were
+    let (other, mut other_vars) = fresh(2);
+    let before = var_values(&other_vars);
+    let err = train_into((&other, &mut other_vars), &mut src, dir, 2, run(1)).unwrap_err();
+    assert!(
+        matches!(&err, DecoderTrainError::Checkpoint { message, .. }
+            if message.contains("seed") && !message.contains("prior")),
+        "{err}"
+    );
+    assert_eq!(var_values(&other_vars), before);
+    // the same run with more epochs resumes (its floats read back from the checkpoint's text)
+    let resumed = train_into((&other, &mut other_vars), &mut src, dir, 2, run(0)).unwrap();
+    assert_eq!(resumed.resumed_from_epoch, Some(1));
+    // a caller that names no run resumes any checkpoint
+    let (third, mut third_vars) = fresh(3);
+    let any = train_into(
+        (&third, &mut third_vars),
+        &mut src,
+        dir,
+        2,
+        serde_json::Value::Null,
+    );
+    assert_eq!(any.unwrap().resumed_from_epoch, Some(2));
+}
+
+#[test]
+fn a_checkpoint_that_records_no_run_is_resumed_by_a_run_that_names_one() {
+    let (h, pos) = hierarchy();
+    let mut src = source(&pos, 2, 6);
+    let dir = tempfile::tempdir().unwrap();
+    let dir = dir.path();
+    let (model, mut vars) = MiadNet::fresh_seeded(config(Variant::Miad), h, 1).unwrap();
+    train_into(
+        (&model, &mut vars),
+        &mut src,
+        dir,
+        1,
+        serde_json::Value::Null,
+    )
+    .unwrap();
+    assert_eq!(recorded_run(dir), None);
+    let named = serde_json::json!({"seed": 0});
+    let report = train_into((&model, &mut vars), &mut src, dir, 2, named.clone()).unwrap();
+    assert_eq!(report.resumed_from_epoch, Some(1));
+    // from then on the checkpoint records the run
+    assert_eq!(recorded_run(dir), Some(named));
 }
 
 #[test]
