@@ -190,10 +190,13 @@ async function run(browser, url, downloads) {
     'the curl command names the key as $FC4DFS_API_KEY, never the key itself');
   const frames = await page.$eval('#scrub', (e) => Number(e.max) + 1);
   check(frames === FRAMES, `the scrub slider spans ${FRAMES} frames (${frames})`);
-  const seen = [];
-  for (let i = 0; i < 6; i++) {
+  // Uneven pauses: on a loaded machine each read waits about 0.25 s for the software-rendered
+  // page, and even 0.25 s pauses made the reads land every half of the 1 s loop, on two
+  // frames only (23 -> 9 -> 23 -> 9 ...) while it played.
+  const seen = [await frameNumber(page)];
+  for (const pause of [120, 310, 190, 410, 260, 150, 340]) {
+    await new Promise((r) => setTimeout(r, pause));
     seen.push(await frameNumber(page));
-    await new Promise((r) => setTimeout(r, 250));
   }
   check(new Set(seen).size >= 3 && seen.every((f) => f >= 0 && f < FRAMES),
     `the frame counter advances while playing (${seen.join(' -> ')})`);
