@@ -4,7 +4,8 @@
 //! default model (`fc`, temporal weight 0.3), `ablations/lm_<variant>_tw<W>.safetensors`
 //! otherwise; beside it `<stem>.json` (model spec), `<stem>.training.json` (provenance) and
 //! `<stem>.history.json` (per-epoch losses). Checkpoints go to
-//! `<bundle>/checkpoints/lm_<variant>_tw<W>/` and a rerun resumes from them unless `--fresh`.
+//! `<bundle>/checkpoints/lm_<variant>_tw<W>/` and a rerun resumes from them unless `--fresh`
+//! (a rerun with another seed, batch size, frame range or clip is refused).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

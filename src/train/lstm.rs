@@ -17,7 +17,9 @@
 //!   `optimizer.safetensors` (Adam state), `state.json` ([`CheckpointState`]: epochs done,
 //!   optimiser step, config, history) and `history.json` ([`TrainHistory`], for plots), each
 //!   written to a temporary file and renamed. A run resumed after epoch `k` continues exactly as
-//!   the uninterrupted run would (the shuffles are re-derived from `(seed, epoch)`).
+//!   the uninterrupted run would (the shuffles are re-derived from `(seed, epoch)`). A checkpoint
+//!   of another model, or of another seed, batch size, frame range, temporal weight or clip, is
+//!   refused; the epochs, learning rate and validation lengths may change on a resume.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -502,6 +504,16 @@ impl<'a> LstmTrainer<'a> {
                 message: "history length disagrees with epochs_done".into(),
             });
         }
+        let other = trajectory_changes(&state.history.config, &self.cfg);
+        if !other.is_empty() {
+            return Err(TrainError::Checkpoint {
+                path: state_path,
+                message: format!(
+                    "was written by a run with other {}; start over with --fresh",
+                    other.join(", ")
+                ),
+            });
+        }
         ckpt.load_vars(CHECKPOINT_WEIGHTS, self.model.varmap())?;
         self.adam.load_state(&ckpt.path(CHECKPOINT_ADAM))?;
         if self.adam.step_count() != state.optimizer_step {
@@ -511,7 +523,10 @@ impl<'a> LstmTrainer<'a> {
             });
         }
         if state.history.config != self.cfg {
-            tracing::warn!("resuming with a changed training config; the new one applies");
+            tracing::warn!(
+                "resuming with a changed schedule (epochs, learning rate, checkpoints or \
+                 validation lengths); the new one applies"
+            );
         }
         self.history.epochs = state.history.epochs;
         tracing::info!(
@@ -521,6 +536,28 @@ impl<'a> LstmTrainer<'a> {
         );
         Ok(())
     }
+}
+
+/// The settings in which `new` differs from the run `saved` that wrote a checkpoint, among
+/// those that make it another run (the seed, the batches and the loss); the schedule (epochs,
+/// learning rate), the checkpoint interval and the validation lengths may change on a resume.
+fn trajectory_changes(saved: &LstmTrainConfig, new: &LstmTrainConfig) -> Vec<&'static str> {
+    [
+        ("seed", saved.seed != new.seed),
+        ("batch size", saved.batch_size != new.batch_size),
+        (
+            "frame range",
+            (saved.min_frames, saved.max_frames) != (new.min_frames, new.max_frames),
+        ),
+        (
+            "temporal weight",
+            saved.temporal_weight != new.temporal_weight,
+        ),
+        ("gradient clip", saved.clip_norm != new.clip_norm),
+    ]
+    .into_iter()
+    .filter_map(|(name, differs)| differs.then_some(name))
+    .collect()
 }
 
 /// Mean loss of `model` over every sequence of `source` at each of `lengths`.

@@ -250,6 +250,33 @@ fn resumed_training_continues_exactly() {
     let history: TrainHistory = read_json(&ckpt.join("history.json")).unwrap();
     assert_eq!(history.epochs.len(), 2);
 
+    // The same model and data with another seed is another run: refused, and named.
+    let reseeded = LstmTrainConfig {
+        seed: cfg.seed + 1,
+        epochs: 3,
+        ..cfg.clone()
+    };
+    let err = LstmTrainer::new(&resumed_model, reseeded)
+        .unwrap()
+        .with_checkpoints(&ckpt, true)
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("other seed") && err.to_string().contains("--fresh"),
+        "{err}"
+    );
+    // more epochs and another learning rate resume
+    let longer = LstmTrainConfig {
+        epochs: 3,
+        lr: cfg.lr / 2.0,
+        ..cfg.clone()
+    };
+    let trainer = LstmTrainer::new(&resumed_model, longer)
+        .unwrap()
+        .with_checkpoints(&ckpt, true)
+        .unwrap();
+    assert_eq!(trainer.epochs_done(), 2);
+
     // Another model in the same directory is refused.
     let other = LandmarkModel::new(tiny_spec(Variant::Lstm), &Device::Cpu, 9).unwrap();
     let err = LstmTrainer::new(&other, cfg)
