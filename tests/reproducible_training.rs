@@ -8,7 +8,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use fc4dfs::bundle::model::{Limits, pack, write_random_bundle};
 
@@ -37,13 +37,12 @@ const DECODER: &str = "train decoder --variant miad-lp --prior regression \
 /// `fc4dfs` with the words of `command`, then `extra`, on `threads` rayon threads: its output,
 /// whatever its exit status.
 fn fc4dfs_on(threads: usize, command: &str, extra: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
-        .args(command.split_whitespace())
-        .args(extra)
-        .env("FC4DFS_LOG", "warn")
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .output()
-        .unwrap()
+    let args: Vec<&str> = command
+        .split_whitespace()
+        .chain(extra.iter().copied())
+        .collect();
+    let threads = threads.to_string();
+    common::fc4dfs_output_env(&args, &[("RAYON_NUM_THREADS", &threads)])
 }
 
 /// [`fc4dfs_on`], asserting that the command succeeded.

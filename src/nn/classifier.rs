@@ -137,6 +137,7 @@ pub fn build(cfg: &ClassifierConfig, seed: u64) -> Result<(ExpressionClassifier,
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::test_support::var_values;
 
     fn tiny() -> ClassifierConfig {
         ClassifierConfig {
@@ -170,19 +171,7 @@ mod tests {
 
     #[test]
     fn the_same_seed_builds_the_same_weights_and_another_seed_others() -> Result<()> {
-        let weights = |seed| -> Result<Vec<Vec<f32>>> {
-            let (_, varmap) = build(&tiny(), seed)?;
-            let data = varmap
-                .data()
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("lock".into()))?;
-            let mut named: Vec<_> = data.iter().collect();
-            named.sort_by(|a, b| a.0.cmp(b.0));
-            named
-                .into_iter()
-                .map(|(_, v)| v.as_tensor().flatten_all()?.to_vec1::<f32>())
-                .collect()
-        };
+        let weights = |seed| build(&tiny(), seed).map(|(_, vars)| var_values(&vars));
         assert_eq!(weights(7)?, weights(7)?);
         assert_ne!(weights(7)?, weights(8)?);
         Ok(())

@@ -49,6 +49,18 @@ pub(crate) mod test_support {
         t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
     }
 
+    /// Every variable of `vars` with its values in row-major order, sorted by name: two models'
+    /// weights, to compare.
+    pub(crate) fn var_values(vars: &candle_nn::VarMap) -> Vec<(String, Vec<f32>)> {
+        let data = vars.data().lock().unwrap();
+        let mut named: Vec<_> = data
+            .iter()
+            .map(|(name, var)| (name.clone(), values(var.as_tensor())))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
+    }
+
     /// A rayon pool of `threads` threads, to run a kernel on a given thread count.
     pub(crate) fn pool(threads: usize) -> rayon::ThreadPool {
         rayon::ThreadPoolBuilder::new()

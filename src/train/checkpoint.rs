@@ -192,6 +192,34 @@ fn vars_to_safetensors(path: &Path, varmap: &VarMap) -> Result<Vec<u8>, Checkpoi
     serialize(&tensors, &BTreeMap::new()).map_err(bad)
 }
 
+/// The top-level settings in which two run descriptions differ (`["settings"]` when they are
+/// not both objects), sorted: empty when they describe the same run. A description read from a
+/// checkpoint compares with a new one only through [`as_read_back`].
+pub fn run_differences(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return match a == b {
+            true => Vec::new(),
+            false => vec!["settings".into()],
+        };
+    };
+    let mut keys: Vec<String> = a
+        .keys()
+        .chain(b.keys())
+        .filter(|k| a.get(*k) != b.get(*k))
+        .cloned()
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
+}
+
+/// `value` written as JSON text and parsed again, as a checkpoint's state is: serde_json's
+/// parser may read a float back an ulp away from the one written, so a value read from a
+/// checkpoint equals only a new one that came through the text too.
+pub fn as_read_back(value: &serde_json::Value) -> serde_json::Value {
+    serde_json::from_str(&value.to_string()).unwrap_or_else(|_| value.clone())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -39,7 +39,7 @@ use crate::nn::decoders::miadnet::{MiadNet, PRIOR_VARS};
 use crate::nn::decoders::pca::{PcaConfig, PcaDecoder, PcaError, PcaFitData};
 use crate::nn::decoders::{DecoderError, MeshDecoder};
 use crate::train::adam::{Adam, AdamError, AdamParams};
-use crate::train::checkpoint::{CheckpointDir, CheckpointError};
+use crate::train::checkpoint::{CheckpointDir, CheckpointError, as_read_back, run_differences};
 use crate::train::progress::Progress;
 
 /// Errors of decoder training.
@@ -660,7 +660,7 @@ pub fn train_decoder(
         );
         resumed_from_epoch = Some(saved.epochs_done);
         state = CheckpointState {
-            run: state.run.or(saved.run.clone()),
+            run: state.run.or(saved.run),
             ..saved
         };
     }
@@ -883,9 +883,19 @@ fn save_checkpoint_to(
     Ok(ckpt.finish(LOSS_HISTORY, &state.history, state)?)
 }
 
-/// [`load_checkpoint_from`] for a run that is `run`: a checkpoint written by a run with other
-/// settings is refused before its weights are loaded (`varmap` is left as it was), one that
-/// records none is resumed with a warning.
+/// Loads a checkpoint into `varmap` if `dir` has one.
+pub fn load_checkpoint(dir: &Path, varmap: &mut VarMap) -> Result<Option<CheckpointState>> {
+    resume_checkpoint(
+        &CheckpointDir::open(dir, CHECKPOINT_STATE),
+        varmap,
+        &serde_json::Value::Null,
+    )
+}
+
+/// The checkpoint in `ckpt`, if any, loaded into `varmap` for a run that is `run`
+/// ([`DecoderTrainConfig::run`]; `Null` takes any): one written by a run with other settings is
+/// refused before its weights are loaded (`varmap` is left as it was), one that records none is
+/// resumed with a warning.
 fn resume_checkpoint(
     ckpt: &CheckpointDir,
     varmap: &mut VarMap,
@@ -894,65 +904,26 @@ fn resume_checkpoint(
     let Some(state) = ckpt.read_state::<CheckpointState>()? else {
         return Ok(None);
     };
-    let run = &as_read_back(run);
     match &state.run {
         _ if run.is_null() => {}
         None => tracing::warn!(
             dir = %ckpt.dir().display(),
             "the checkpoint does not record the settings it was written with: resumed as this run"
         ),
-        Some(saved) if saved != run => {
-            return Err(DecoderTrainError::Checkpoint {
-                path: ckpt.dir().to_path_buf(),
-                message: format!(
-                    "was written by a run with other {}; start over with --fresh, or write to \
-                     another --out",
-                    differing_settings(saved, run).join(", ")
-                ),
-            });
+        Some(saved) => {
+            let other = run_differences(saved, &as_read_back(run));
+            if !other.is_empty() {
+                return Err(DecoderTrainError::Checkpoint {
+                    path: ckpt.dir().to_path_buf(),
+                    message: format!(
+                        "was written by a run with other {}; start over with --fresh, or write \
+                         to another --out",
+                        other.join(", ")
+                    ),
+                });
+            }
         }
-        Some(_) => {}
     }
-    ckpt.load_vars(CHECKPOINT_WEIGHTS, varmap)?;
-    Ok(Some(state))
-}
-
-/// `value` written as JSON text and parsed again, as a checkpoint's is: serde_json's parser
-/// may read a float back an ulp away from the one written, so only two values that both came
-/// through the text compare equal.
-fn as_read_back(value: &serde_json::Value) -> serde_json::Value {
-    serde_json::from_str(&value.to_string()).unwrap_or_else(|_| value.clone())
-}
-
-/// The top-level keys in which two run descriptions differ (`settings` when they are not both
-/// objects).
-fn differing_settings(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
-    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
-        return vec!["settings".into()];
-    };
-    let mut keys: Vec<String> = a
-        .keys()
-        .chain(b.keys())
-        .filter(|k| a.get(*k) != b.get(*k))
-        .cloned()
-        .collect();
-    keys.sort();
-    keys.dedup();
-    keys
-}
-
-/// Loads a checkpoint into `varmap` if `dir` has one.
-pub fn load_checkpoint(dir: &Path, varmap: &mut VarMap) -> Result<Option<CheckpointState>> {
-    load_checkpoint_from(&CheckpointDir::open(dir, CHECKPOINT_STATE), varmap)
-}
-
-fn load_checkpoint_from(
-    ckpt: &CheckpointDir,
-    varmap: &mut VarMap,
-) -> Result<Option<CheckpointState>> {
-    let Some(state) = ckpt.read_state::<CheckpointState>()? else {
-        return Ok(None);
-    };
     ckpt.load_vars(CHECKPOINT_WEIGHTS, varmap)?;
     Ok(Some(state))
 }

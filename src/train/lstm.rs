@@ -31,7 +31,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamError, AdamParams};
-use super::checkpoint::{CheckpointDir, CheckpointError};
+use super::checkpoint::{CheckpointDir, CheckpointError, run_differences};
 use super::progress::Progress;
 use crate::data::Profile;
 use crate::nn::landmarks::LandmarkError;
@@ -504,7 +504,7 @@ impl<'a> LstmTrainer<'a> {
                 message: "history length disagrees with epochs_done".into(),
             });
         }
-        let other = trajectory_changes(&state.history.config, &self.cfg);
+        let other = run_differences(&trajectory(&state.history.config), &trajectory(&self.cfg));
         if !other.is_empty() {
             return Err(TrainError::Checkpoint {
                 path: state_path,
@@ -538,26 +538,17 @@ impl<'a> LstmTrainer<'a> {
     }
 }
 
-/// The settings in which `new` differs from the run `saved` that wrote a checkpoint, among
-/// those that make it another run (the seed, the batches and the loss); the schedule (epochs,
-/// learning rate), the checkpoint interval and the validation lengths may change on a resume.
-fn trajectory_changes(saved: &LstmTrainConfig, new: &LstmTrainConfig) -> Vec<&'static str> {
-    [
-        ("seed", saved.seed != new.seed),
-        ("batch size", saved.batch_size != new.batch_size),
-        (
-            "frame range",
-            (saved.min_frames, saved.max_frames) != (new.min_frames, new.max_frames),
-        ),
-        (
-            "temporal weight",
-            saved.temporal_weight != new.temporal_weight,
-        ),
-        ("gradient clip", saved.clip_norm != new.clip_norm),
-    ]
-    .into_iter()
-    .filter_map(|(name, differs)| differs.then_some(name))
-    .collect()
+/// The settings of a run that make it another run (the seed, the batches and the loss), for
+/// [`run_differences`] (both sides made here from typed configs, so compared exactly): the schedule (epochs, learning rate), the checkpoint
+/// interval and the validation lengths may change on a resume.
+fn trajectory(cfg: &LstmTrainConfig) -> serde_json::Value {
+    serde_json::json!({
+        "seed": cfg.seed,
+        "batch size": cfg.batch_size,
+        "frame range": [cfg.min_frames, cfg.max_frames],
+        "temporal weight": cfg.temporal_weight,
+        "gradient clip": cfg.clip_norm,
+    })
 }
 
 /// Mean loss of `model` over every sequence of `source` at each of `lengths`.

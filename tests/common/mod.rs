@@ -531,9 +531,15 @@ pub fn face_model_or_skip() -> Option<std::path::PathBuf> {
 
 /// The `fc4dfs` binary run with `args` (logs at `warn`): its output, whatever its exit status.
 pub fn fc4dfs_output(args: &[&str]) -> std::process::Output {
+    fc4dfs_output_env(args, &[])
+}
+
+/// [`fc4dfs_output`] with the environment variables `env` set as well.
+pub fn fc4dfs_output_env(args: &[&str], env: &[(&str, &str)]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_fc4dfs"))
         .args(args)
         .env("FC4DFS_LOG", "warn")
+        .envs(env.iter().copied())
         .output()
         .unwrap()
 }

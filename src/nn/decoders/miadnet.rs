@@ -1708,7 +1708,7 @@ fn encoder_channels(filters: &[usize]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::test_support::{max_abs_diff, pool, values};
+    use crate::nn::test_support::{max_abs_diff, pool, values, var_values};
 
     /// A 4-level grid hierarchy of 14x12 -> 7x6 -> 4x3 -> 2x2 (168, 42, 12, 4 vertices).
     fn hierarchy() -> (Arc<MeshHierarchy>, Vec<[f32; 3]>) {
@@ -1748,13 +1748,7 @@ mod tests {
         let weights = |seed| {
             let (_, vars) =
                 MiadNet::fresh_seeded(small_config(Variant::Miad), h.clone(), seed).unwrap();
-            let data = vars.data().lock().unwrap();
-            let mut named: Vec<_> = data
-                .iter()
-                .map(|(n, v)| (n.clone(), values(v.as_tensor())))
-                .collect();
-            named.sort_by(|a, b| a.0.cmp(&b.0));
-            named
+            var_values(&vars)
         };
         assert_eq!(weights(5), weights(5));
         let (a, b) = (weights(5), weights(6));

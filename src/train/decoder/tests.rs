@@ -3,6 +3,7 @@
 use super::*;
 use crate::nn::decoders::miadnet::{MiadConfig, Variant};
 use crate::nn::spiral_conv::MeshHierarchy;
+use crate::nn::test_support::var_values;
 use candle_core::DType;
 use std::path::Path;
 use std::sync::Arc;
@@ -305,25 +306,6 @@ fn checkpoints_resume_exactly_and_record_history() {
         .unwrap();
     assert!(d < 1e-6, "resumed run diverged by {d}");
     assert_eq!(straight.history[3].mean_loss, resumed.history[3].mean_loss);
-}
-
-/// Every variable of `vars`, by name, as values.
-fn var_values(vars: &VarMap) -> Vec<(String, Vec<f32>)> {
-    let data = vars.data().lock().unwrap();
-    let mut named: Vec<_> = data
-        .iter()
-        .map(|(n, v)| {
-            let values = v
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            (n.clone(), values)
-        })
-        .collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named
 }
 
 /// `epochs` small epochs (2 steps of 4 frames) of the model with variables `vars`, checkpointed
